@@ -1,0 +1,43 @@
+//! Policy versions released by the learner.
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::Message;
+
+/// A new policy version is available (learner → policy server). The checkpoint bytes are
+/// fetched from the queryable at `checkpoint_key` and must hash to `sha256`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyRelease {
+    pub t_ns: u64,
+    pub version: u64,
+    /// Key expression of the checkpoint queryable (`react/learner/checkpoint/<version>`).
+    pub checkpoint_key: String,
+    /// Hex SHA-256 of the checkpoint bytes.
+    pub sha256: String,
+    pub bytes: u64,
+    /// Episode after which this version was produced.
+    #[serde(default)]
+    pub episode: u64,
+    /// Architecture preset or config summary, for logs.
+    #[serde(default)]
+    pub config: String,
+}
+
+impl Message for PolicyRelease {
+    const TYPE_NAME: &'static str = "PolicyRelease";
+
+    fn stamp_ns(&self) -> Option<u64> {
+        Some(self.t_ns)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let hex = self.sha256.len() == 64 && self.sha256.bytes().all(|b| b.is_ascii_hexdigit());
+        if !hex {
+            return Err(format!("sha256 must be 64 hex digits, got {:?}", self.sha256));
+        }
+        if self.checkpoint_key.is_empty() {
+            return Err("checkpoint_key must not be empty".into());
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,72 @@
+//! PIV acquisition: triggers aligned with the data stream and (synthetic) velocity fields.
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::Message;
+
+/// Start of a PIV burst: `frames` images at `rate_hz`, the first aligned to tick `seq`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PivTrigger {
+    pub t_ns: u64,
+    pub seq: u64,
+    pub burst: u64,
+    pub frames: u32,
+    pub rate_hz: f32,
+}
+
+impl Message for PivTrigger {
+    const TYPE_NAME: &'static str = "PivTrigger";
+
+    fn stamp_ns(&self) -> Option<u64> {
+        Some(self.t_ns)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
+            return Err(format!("rate_hz must be finite and > 0, got {}", self.rate_hz));
+        }
+        Ok(())
+    }
+}
+
+/// One two-component velocity field on an x–z grid behind the base, row-major
+/// (`index = ix * nz + iz`), velocities in m/s, coordinates in m from the base centre.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PivFrame {
+    pub t_ns: u64,
+    /// The tick the frame belongs to.
+    pub seq: u64,
+    pub burst: u64,
+    /// Frame number within the burst.
+    pub index: u32,
+    pub nx: u32,
+    pub nz: u32,
+    pub x_m: Vec<f32>,
+    pub z_m: Vec<f32>,
+    pub u_mps: Vec<f32>,
+    pub w_mps: Vec<f32>,
+}
+
+impl Message for PivFrame {
+    const TYPE_NAME: &'static str = "PivFrame";
+
+    fn stamp_ns(&self) -> Option<u64> {
+        Some(self.t_ns)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        let cells = self.nx as usize * self.nz as usize;
+        let checks = [
+            ("x_m", self.x_m.len(), self.nx as usize),
+            ("z_m", self.z_m.len(), self.nz as usize),
+            ("u_mps", self.u_mps.len(), cells),
+            ("w_mps", self.w_mps.len(), cells),
+        ];
+        for (field, got, want) in checks {
+            if got != want {
+                return Err(format!("{field} has {got} values, expected {want} (nx={}, nz={})", self.nx, self.nz));
+            }
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,383 @@
+//! Every key expression of the system, built here and nowhere else.
+//!
+//! `<rig>` names one tunnel or simulated tunnel (`t2`, `sim0`); several rigs share a bus.
+//! Names are validated once ([`RigName`], [`NodeName`]) so builders cannot produce a key
+//! with wildcards or empty chunks.
+
+use std::fmt;
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::{decode, DecodeError, Message};
+use crate::{
+    ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, NodeStats, PivFrame,
+    PivTrigger, PolicyRelease, SensorFrame, SimControlReply, SimControlRequest,
+};
+
+/// First chunk of every key of the system.
+pub const ROOT: &str = "react";
+
+/// Why a name cannot be used as a key chunk.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid {what} name {name:?}: {problem}")]
+pub struct NameError {
+    pub what: &'static str,
+    pub name: String,
+    pub problem: &'static str,
+}
+
+fn check_chunk(what: &'static str, name: &str) -> Result<(), NameError> {
+    let err = |problem| NameError { what, name: name.to_string(), problem };
+    if name.is_empty() {
+        return Err(err("must not be empty"));
+    }
+    if name.len() > 64 {
+        return Err(err("must be at most 64 characters"));
+    }
+    if name.starts_with('@') {
+        return Err(err("must not start with '@' (reserved by zenoh)"));
+    }
+    let ok = name
+        .chars()
+        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.');
+    if !ok {
+        return Err(err("may contain only ASCII letters, digits, '-', '_' and '.'"));
+    }
+    Ok(())
+}
+
+macro_rules! name_type {
+    ($ty:ident, $what:literal) => {
+        #[doc = concat!("A validated ", $what, " name, usable as one key chunk.")]
+        #[derive(Debug, Clone, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+        #[serde(try_from = "String", into = "String")]
+        pub struct $ty(String);
+
+        impl $ty {
+            pub fn new(name: impl Into<String>) -> Result<Self, NameError> {
+                let name = name.into();
+                check_chunk($what, &name)?;
+                Ok(Self(name))
+            }
+            pub fn as_str(&self) -> &str {
+                &self.0
+            }
+        }
+        impl TryFrom<String> for $ty {
+            type Error = NameError;
+            fn try_from(s: String) -> Result<Self, NameError> {
+                Self::new(s)
+            }
+        }
+        impl From<$ty> for String {
+            fn from(n: $ty) -> String {
+                n.0
+            }
+        }
+        impl std::str::FromStr for $ty {
+            type Err = NameError;
+            fn from_str(s: &str) -> Result<Self, NameError> {
+                Self::new(s)
+            }
+        }
+        impl fmt::Display for $ty {
+            fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                f.write_str(&self.0)
+            }
+        }
+    };
+}
+
+name_type!(RigName, "rig");
+name_type!(NodeName, "node");
+
+/// `react/<rig>/sensors`: SensorFrame, 100 Hz.
+pub fn sensors(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/sensors")
+}
+/// `react/<rig>/cmd`: FlapCommand, 100 Hz.
+pub fn cmd(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/cmd")
+}
+/// `react/<rig>/setpoint`: FlapSetpoint, 100 Hz.
+pub fn setpoint(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/setpoint")
+}
+/// `react/<rig>/mode`: ControlMode, on change.
+pub fn mode(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/mode")
+}
+/// `react/<rig>/episode`: EpisodeEvent, per phase.
+pub fn episode(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/episode")
+}
+/// `react/<rig>/estop`: EStop, on demand.
+pub fn estop(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/estop")
+}
+/// `react/<rig>/piv/trigger`: PivTrigger, per burst.
+pub fn piv_trigger(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/piv/trigger")
+}
+/// `react/<rig>/piv/frame`: PivFrame, burst rate.
+pub fn piv_frame(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/piv/frame")
+}
+/// `react/<rig>/sim/control`: queryable, SimControlRequest → SimControlReply.
+pub fn sim_control(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/sim/control")
+}
+/// `react/<rig>/**`: everything of one rig.
+pub fn rig_all(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/**")
+}
+/// `react/learner/policy`: PolicyRelease, per version.
+pub fn learner_policy() -> String {
+    format!("{ROOT}/learner/policy")
+}
+/// `react/learner/checkpoint/<version>`: queryable answering safetensors bytes.
+pub fn learner_checkpoint(version: u64) -> String {
+    format!("{ROOT}/learner/checkpoint/{version}")
+}
+/// `react/stats/<node>`: NodeStats, 1 Hz.
+pub fn stats(node: &NodeName) -> String {
+    format!("{ROOT}/stats/{node}")
+}
+/// `react/stats/*`: the stats of every node.
+pub fn stats_all() -> String {
+    format!("{ROOT}/stats/*")
+}
+/// `react/@alive/<node>`: the node's liveliness token.
+pub fn alive(node: &NodeName) -> String {
+    format!("{ROOT}/@alive/{node}")
+}
+/// `react/@alive/*`: every node's liveliness token.
+pub fn alive_all() -> String {
+    format!("{ROOT}/@alive/*")
+}
+/// `react/**`: every topic of the system (not liveliness, whose chunk is verbatim).
+pub fn everything() -> String {
+    format!("{ROOT}/**")
+}
+
+/// The node name of a liveliness or stats key (`react/@alive/<node>`, `react/stats/<node>`).
+pub fn node_of_key(key: &str) -> Option<&str> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+    let name = rest.strip_prefix("@alive/").or_else(|| rest.strip_prefix("stats/"))?;
+    (!name.is_empty() && !name.contains('/')).then_some(name)
+}
+
+/// The message type carried on a key, as `react tap` and the logger need to know it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum MessageKind {
+    SensorFrame,
+    FlapCommand,
+    FlapSetpoint,
+    ControlMode,
+    EpisodeEvent,
+    EStop,
+    PivTrigger,
+    PivFrame,
+    PolicyRelease,
+    NodeStats,
+    SimControlRequest,
+    SimControlReply,
+}
+
+impl MessageKind {
+    pub const ALL: [MessageKind; 12] = [
+        Self::SensorFrame,
+        Self::FlapCommand,
+        Self::FlapSetpoint,
+        Self::ControlMode,
+        Self::EpisodeEvent,
+        Self::EStop,
+        Self::PivTrigger,
+        Self::PivFrame,
+        Self::PolicyRelease,
+        Self::NodeStats,
+        Self::SimControlRequest,
+        Self::SimControlReply,
+    ];
+
+    /// The type's name, as in `Message::TYPE_NAME`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::SensorFrame => SensorFrame::TYPE_NAME,
+            Self::FlapCommand => FlapCommand::TYPE_NAME,
+            Self::FlapSetpoint => FlapSetpoint::TYPE_NAME,
+            Self::ControlMode => ControlMode::TYPE_NAME,
+            Self::EpisodeEvent => EpisodeEvent::TYPE_NAME,
+            Self::EStop => EStop::TYPE_NAME,
+            Self::PivTrigger => PivTrigger::TYPE_NAME,
+            Self::PivFrame => PivFrame::TYPE_NAME,
+            Self::PolicyRelease => PolicyRelease::TYPE_NAME,
+            Self::NodeStats => NodeStats::TYPE_NAME,
+            Self::SimControlRequest => SimControlRequest::TYPE_NAME,
+            Self::SimControlReply => SimControlReply::TYPE_NAME,
+        }
+    }
+
+    /// Looks a type up by name (case-insensitive).
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| k.name().eq_ignore_ascii_case(name))
+    }
+
+    /// The type published on `key`, if the key is one of the system's topics.
+    pub fn of_key(key: &str) -> Option<Self> {
+        let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+        let chunks: Vec<&str> = rest.split('/').collect();
+        match chunks.as_slice() {
+            ["learner", "policy"] => Some(Self::PolicyRelease),
+            ["stats", _] => Some(Self::NodeStats),
+            [_, "sensors"] => Some(Self::SensorFrame),
+            [_, "cmd"] => Some(Self::FlapCommand),
+            [_, "setpoint"] => Some(Self::FlapSetpoint),
+            [_, "mode"] => Some(Self::ControlMode),
+            [_, "episode"] => Some(Self::EpisodeEvent),
+            [_, "estop"] => Some(Self::EStop),
+            [_, "piv", "trigger"] => Some(Self::PivTrigger),
+            [_, "piv", "frame"] => Some(Self::PivFrame),
+            _ => None,
+        }
+    }
+
+    /// Decodes a payload of this type (strictly, as nodes do) into JSON.
+    pub fn decode_to_json(self, bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
+        fn typed<M: Message>(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
+            let msg: M = decode(bytes)?;
+            serde_json::to_value(&msg).map_err(|e| DecodeError {
+                type_name: M::TYPE_NAME,
+                len: bytes.len(),
+                problem: format!("not representable as JSON: {e}"),
+            })
+        }
+        match self {
+            Self::SensorFrame => typed::<SensorFrame>(bytes),
+            Self::FlapCommand => typed::<FlapCommand>(bytes),
+            Self::FlapSetpoint => typed::<FlapSetpoint>(bytes),
+            Self::ControlMode => typed::<ControlMode>(bytes),
+            Self::EpisodeEvent => typed::<EpisodeEvent>(bytes),
+            Self::EStop => typed::<EStop>(bytes),
+            Self::PivTrigger => typed::<PivTrigger>(bytes),
+            Self::PivFrame => typed::<PivFrame>(bytes),
+            Self::PolicyRelease => typed::<PolicyRelease>(bytes),
+            Self::NodeStats => typed::<NodeStats>(bytes),
+            Self::SimControlRequest => typed::<SimControlRequest>(bytes),
+            Self::SimControlReply => typed::<SimControlReply>(bytes),
+        }
+    }
+
+    /// Encodes a JSON value as this type (used by `react pub`): the JSON is checked
+    /// against the type exactly as a decoder would check the bytes.
+    pub fn encode_from_json(self, value: serde_json::Value) -> Result<Vec<u8>, String> {
+        fn typed<M: Message>(value: serde_json::Value) -> Result<Vec<u8>, String> {
+            let msg: M = serde_json::from_value(value)
+                .map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
+            msg.validate().map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
+            crate::encode(&msg).map_err(|e| e.to_string())
+        }
+        match self {
+            Self::SensorFrame => typed::<SensorFrame>(value),
+            Self::FlapCommand => typed::<FlapCommand>(value),
+            Self::FlapSetpoint => typed::<FlapSetpoint>(value),
+            Self::ControlMode => typed::<ControlMode>(value),
+            Self::EpisodeEvent => typed::<EpisodeEvent>(value),
+            Self::EStop => typed::<EStop>(value),
+            Self::PivTrigger => typed::<PivTrigger>(value),
+            Self::PivFrame => typed::<PivFrame>(value),
+            Self::PolicyRelease => typed::<PolicyRelease>(value),
+            Self::NodeStats => typed::<NodeStats>(value),
+            Self::SimControlRequest => typed::<SimControlRequest>(value),
+            Self::SimControlReply => typed::<SimControlReply>(value),
+        }
+    }
+}
+
+/// Decodes any MessagePack payload into JSON without knowing its type (for unknown keys).
+pub fn decode_untyped_to_json(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
+    rmp_serde::from_slice(bytes).map_err(|e| DecodeError {
+        type_name: "MessagePack value",
+        len: bytes.len(),
+        problem: e.to_string(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rig() -> RigName {
+        RigName::new("sim0").expect("valid")
+    }
+
+    #[test]
+    fn builders_match_the_contract() {
+        let r = rig();
+        assert_eq!(sensors(&r), "react/sim0/sensors");
+        assert_eq!(cmd(&r), "react/sim0/cmd");
+        assert_eq!(setpoint(&r), "react/sim0/setpoint");
+        assert_eq!(mode(&r), "react/sim0/mode");
+        assert_eq!(episode(&r), "react/sim0/episode");
+        assert_eq!(estop(&r), "react/sim0/estop");
+        assert_eq!(piv_trigger(&r), "react/sim0/piv/trigger");
+        assert_eq!(piv_frame(&r), "react/sim0/piv/frame");
+        assert_eq!(sim_control(&r), "react/sim0/sim/control");
+        assert_eq!(learner_policy(), "react/learner/policy");
+        assert_eq!(learner_checkpoint(12), "react/learner/checkpoint/12");
+        let n = NodeName::new("wake-sim").expect("valid");
+        assert_eq!(stats(&n), "react/stats/wake-sim");
+        assert_eq!(alive(&n), "react/@alive/wake-sim");
+    }
+
+    #[test]
+    fn every_published_key_maps_to_its_type() {
+        let r = rig();
+        let n = NodeName::new("x").expect("valid");
+        let cases = [
+            (sensors(&r), MessageKind::SensorFrame),
+            (cmd(&r), MessageKind::FlapCommand),
+            (setpoint(&r), MessageKind::FlapSetpoint),
+            (mode(&r), MessageKind::ControlMode),
+            (episode(&r), MessageKind::EpisodeEvent),
+            (estop(&r), MessageKind::EStop),
+            (piv_trigger(&r), MessageKind::PivTrigger),
+            (piv_frame(&r), MessageKind::PivFrame),
+            (learner_policy(), MessageKind::PolicyRelease),
+            (stats(&n), MessageKind::NodeStats),
+        ];
+        for (key, kind) in cases {
+            assert_eq!(MessageKind::of_key(&key), Some(kind), "{key}");
+        }
+        assert_eq!(MessageKind::of_key("react/sim0/unknown"), None);
+        assert_eq!(MessageKind::of_key("other/sim0/sensors"), None);
+        assert_eq!(MessageKind::of_key(&sim_control(&r)), None);
+    }
+
+    #[test]
+    fn names_reject_wildcards_and_separators() {
+        for bad in ["", "a/b", "*", "a**", "@x", "has space", "a$b", "é"] {
+            assert!(RigName::new(bad).is_err(), "{bad:?} accepted");
+        }
+        let e = NodeName::new("a/b").expect_err("must fail");
+        assert!(e.to_string().contains("node name \"a/b\""), "{e}");
+        assert!(RigName::new("t2").is_ok());
+        assert!(NodeName::new("policy-server_2.b").is_ok());
+    }
+
+    #[test]
+    fn node_of_key_reads_alive_and_stats() {
+        assert_eq!(node_of_key("react/@alive/sim"), Some("sim"));
+        assert_eq!(node_of_key("react/stats/learner"), Some("learner"));
+        assert_eq!(node_of_key("react/sim0/sensors"), None);
+        assert_eq!(node_of_key("react/stats/"), None);
+    }
+
+    #[test]
+    fn kind_names_round_trip() {
+        for k in MessageKind::ALL {
+            assert_eq!(MessageKind::from_name(k.name()), Some(k));
+        }
+        assert_eq!(MessageKind::from_name("sensorframe"), Some(MessageKind::SensorFrame));
+    }
+}

@@ -1,0 +1,171 @@
+//! Command-line arguments shared by every node and tool that joins the bus.
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+use serde_json::json;
+
+use crate::error::RuntimeError;
+
+/// The default bus endpoint: the router `react up` serves on loopback.
+pub const DEFAULT_ENDPOINT: &str = "tcp/127.0.0.1:7447";
+
+/// zenoh session mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, serde::Deserialize, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Talks to everyone directly once introduced (lowest latency between nodes).
+    Peer,
+    /// Talks only through a router; fails fast when the router is unreachable.
+    Client,
+    /// Routes for others (`react up` runs one in-process).
+    Router,
+}
+
+impl Mode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+            Mode::Router => "router",
+        }
+    }
+}
+
+/// How to join the bus (zenoh's `CommonArgs`, with REACT's safe defaults: multicast
+/// scouting off, the loopback router as the default endpoint).
+#[derive(Debug, Clone, Default, Args)]
+pub struct BusArgs {
+    /// zenoh configuration file (JSON5); the flags below override it.
+    #[arg(long = "zenoh-config", value_name = "FILE", env = "REACT_ZENOH_CONFIG")]
+    pub zenoh_config: Option<PathBuf>,
+    /// Session mode [default: from the config file, else peer].
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// Endpoints to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)
+    /// [default: from the config file, else tcp/127.0.0.1:7447].
+    #[arg(long, value_name = "ENDPOINT", env = "REACT_CONNECT", value_delimiter = ',')]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on (repeatable) [default: tcp/127.0.0.1:0 for peers].
+    #[arg(long, value_name = "ENDPOINT", value_delimiter = ',')]
+    pub listen: Vec<String>,
+    /// Enable zenoh multicast scouting (off by default: on shared machines it finds
+    /// other graphs' sessions).
+    #[arg(long)]
+    pub multicast_scouting: bool,
+    /// Accepted for compatibility with zenoh's examples; multicast is off unless enabled.
+    #[arg(long, hide = true)]
+    pub no_multicast_scouting: bool,
+}
+
+/// Checks an endpoint string (`proto/address:port`) is one this build can use.
+pub fn validate_endpoint(field: &str, ep: &str) -> Result<(), RuntimeError> {
+    let (proto, addr) = ep
+        .split_once('/')
+        .ok_or_else(|| RuntimeError::config(field, format!("{ep:?} is not an endpoint like tcp/127.0.0.1:7447")))?;
+    if proto.is_empty() || addr.is_empty() {
+        return Err(RuntimeError::config(field, format!("{ep:?} is not an endpoint like tcp/127.0.0.1:7447")));
+    }
+    let supported = ["tcp"];
+    let known_but_off = ["tls", "quic", "udp", "ws", "unixsock-stream"];
+    if !supported.contains(&proto) && !(cfg!(feature = "tls") && proto == "tls") {
+        let why = if known_but_off.contains(&proto) {
+            "this build supports tcp (build react-runtime with --features tls for tls)"
+        } else {
+            "unknown protocol, expected tcp"
+        };
+        return Err(RuntimeError::config(field, format!("{ep:?}: {why}")));
+    }
+    Ok(())
+}
+
+impl BusArgs {
+    /// Arguments that connect to `endpoint` in `mode`, multicast off.
+    pub fn connect_to(endpoint: impl Into<String>, mode: Mode) -> Self {
+        Self { connect: vec![endpoint.into()], mode: Some(mode), ..Self::default() }
+    }
+
+    /// Builds the zenoh configuration: the file if given, then the flags. Without a file,
+    /// a peer listens on an ephemeral loopback port (never on every interface) and
+    /// connects to the loopback router.
+    pub fn to_zenoh_config(&self) -> Result<zenoh::Config, RuntimeError> {
+        let mut config = match &self.zenoh_config {
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| {
+                RuntimeError::config("--zenoh-config", format!("{}: {e}", path.display()))
+            })?,
+            None => zenoh::Config::default(),
+        };
+        let from_file = self.zenoh_config.is_some();
+        let mut set = |key: &str, value: serde_json::Value| {
+            config
+                .insert_json5(key, &value.to_string())
+                .map_err(|e| RuntimeError::config(key, e.to_string()))
+        };
+        let mode = self.mode.or(if from_file { None } else { Some(Mode::Peer) });
+        if let Some(mode) = mode {
+            set("mode", json!(mode.as_str()))?;
+        }
+        for ep in &self.connect {
+            validate_endpoint("--connect", ep)?;
+        }
+        for ep in &self.listen {
+            validate_endpoint("--listen", ep)?;
+        }
+        if !self.connect.is_empty() {
+            set("connect/endpoints", json!(self.connect))?;
+        } else if !from_file && mode != Some(Mode::Router) {
+            set("connect/endpoints", json!([DEFAULT_ENDPOINT]))?;
+        }
+        if !self.listen.is_empty() {
+            set("listen/endpoints", json!(self.listen))?;
+        } else if !from_file && mode == Some(Mode::Peer) {
+            set("listen/endpoints", json!(["tcp/127.0.0.1:0"]))?;
+        }
+        set("scouting/multicast/enabled", json!(self.multicast_scouting))?;
+        // Peers take the timestamps from payloads (t_ns); zenoh's own are not needed.
+        Ok(config)
+    }
+}
+
+/// Arguments every node binary takes: its name, its config file, and how to join the bus.
+#[derive(Debug, Clone, Args)]
+pub struct NodeArgs {
+    /// Node name (liveliness and stats key); `react up` passes the manifest's name.
+    #[arg(long = "node-name", env = "REACT_NODE_NAME")]
+    pub node_name: Option<String>,
+    /// Node configuration file (TOML); `react up` writes the manifest's `[node.config]`.
+    #[arg(long = "node-config", value_name = "FILE", env = "REACT_NODE_CONFIG")]
+    pub node_config: Option<PathBuf>,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_loopback_peer_without_multicast() {
+        let c = BusArgs::default().to_zenoh_config().expect("valid");
+        let s = format!("{c}");
+        assert!(s.contains("127.0.0.1:7447"), "{s}");
+        assert!(s.contains("tcp/127.0.0.1:0"), "{s}");
+    }
+
+    #[test]
+    fn bad_endpoints_are_named() {
+        let a = BusArgs { connect: vec!["127.0.0.1:7447".into()], ..Default::default() };
+        let e = a.to_zenoh_config().expect_err("no protocol");
+        assert!(e.to_string().contains("--connect"), "{e}");
+        let a = BusArgs { listen: vec!["quic/127.0.0.1:1".into()], ..Default::default() };
+        let e = a.to_zenoh_config().expect_err("quic not built");
+        assert!(e.to_string().contains("--listen") && e.to_string().contains("quic"), "{e}");
+    }
+
+    #[test]
+    fn missing_config_file_is_named() {
+        let a = BusArgs { zenoh_config: Some("/nonexistent/z.json5".into()), ..Default::default() };
+        let e = a.to_zenoh_config().expect_err("missing");
+        assert!(e.to_string().contains("/nonexistent/z.json5"), "{e}");
+    }
+}

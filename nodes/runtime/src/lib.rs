@@ -1,0 +1,40 @@
+//! The bus runtime of REACT-rs: the only crate that touches zenoh.
+//!
+//! A node is a process that opens a [`Bus`], declares a liveliness token
+//! (`react/@alive/<node>`), publishes its [`NodeStats`](react_messages::NodeStats) at 1 Hz
+//! and stops on SIGINT/SIGTERM with a bounded drain and an explicit session close. The
+//! [`Node`] type does all of that; [`run_node`] wraps it for a four-line `main.rs`.
+//!
+//! [`Bus`] has two backends with one interface: zenoh ([`Bus::open`]) and in-memory
+//! ([`Bus::memory`]), so node logic is tested by feeding messages into its `run` function
+//! with no network. Publishers and subscribers are typed over the one codec of
+//! `react-messages`; a payload that does not decode is counted and logged, never fatal.
+//!
+//! Depends on: react-messages, zenoh, tokio, tracing. Never on tch.
+
+mod args;
+mod bus;
+mod config;
+mod error;
+mod memory;
+mod node;
+mod ratelimit;
+mod shutdown;
+mod stats;
+mod telemetry;
+
+pub use args::{validate_endpoint, BusArgs, Mode, NodeArgs, DEFAULT_ENDPOINT};
+pub use bus::{
+    AliveToken, Bus, IncomingQuery, Publisher, Queryable, RawSample, RawSubscriber, Received,
+    Reply, Subscriber, SubscribeOptions,
+};
+pub use config::{load_config, ConfigError, FieldError, NodeConfig};
+pub use error::RuntimeError;
+pub use node::{run_node, Node, DEFAULT_DRAIN};
+pub use ratelimit::RateLimited;
+pub use shutdown::Shutdown;
+pub use stats::{LatencyWindow, StatsRecorder};
+pub use telemetry::init_tracing;
+
+/// Result type of this crate.
+pub type Result<T, E = RuntimeError> = std::result::Result<T, E>;

@@ -1,0 +1,157 @@
+//! A node's life: open the bus, announce liveliness, publish stats, run, drain, close.
+
+use std::future::Future;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Duration;
+
+use react_messages::{topics, NodeName};
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+use tracing::{error, info, warn};
+
+use crate::args::NodeArgs;
+use crate::bus::{AliveToken, Bus};
+use crate::config::{load_config, NodeConfig};
+use crate::shutdown::Shutdown;
+use crate::stats::StatsRecorder;
+use crate::telemetry::init_tracing;
+use crate::Result;
+
+/// How long a node may take to finish its work and close the session after shutdown.
+pub const DEFAULT_DRAIN: Duration = Duration::from_secs(2);
+
+/// A running node: its bus handle (with its counters), liveliness and stats publisher.
+#[derive(Debug)]
+pub struct Node {
+    name: NodeName,
+    bus: Bus,
+    token: AliveToken,
+    stats_stop: CancellationToken,
+    stats_task: JoinHandle<()>,
+}
+
+impl Node {
+    /// Joins `bus` as `name`: declares `react/@alive/<name>` and starts the 1 Hz
+    /// `react/stats/<name>` publisher.
+    pub async fn join(name: NodeName, bus: &Bus) -> Result<Node> {
+        let stats = Arc::new(StatsRecorder::new(name.as_str()));
+        let bus = bus.for_node(stats.clone());
+        let token = bus.declare_alive(&name).await?;
+        let publisher = bus.publisher(&topics::stats(&name)).await?;
+        let stats_stop = CancellationToken::new();
+        let stop = stats_stop.clone();
+        let stats_task = tokio::spawn(async move {
+            let mut every = tokio::time::interval(Duration::from_secs(1));
+            every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+            loop {
+                tokio::select! {
+                    _ = stop.cancelled() => break,
+                    _ = every.tick() => {
+                        if let Err(e) = publisher.put(&stats.snapshot()).await {
+                            warn!(error = %e, "cannot publish node stats");
+                        }
+                    }
+                }
+            }
+            // Final counters, so tools see the totals of a node that stopped.
+            let _ = publisher.put(&stats.snapshot()).await;
+        });
+        info!(node = %name, "joined the bus");
+        Ok(Node { name, bus, token, stats_stop, stats_task })
+    }
+
+    pub fn name(&self) -> &NodeName {
+        &self.name
+    }
+
+    /// The node's bus handle; publishers and subscribers made from it count in its stats.
+    pub fn bus(&self) -> &Bus {
+        &self.bus
+    }
+
+    /// Stops the stats publisher (after a final report), undeclares liveliness and closes
+    /// the session, all within `drain`.
+    pub async fn finish(self, drain: Duration) -> Result<()> {
+        self.stats_stop.cancel();
+        let _ = tokio::time::timeout(drain / 2, self.stats_task).await;
+        let _ = tokio::time::timeout(drain / 4, self.token.undeclare()).await;
+        self.bus.close(drain / 2).await
+    }
+}
+
+/// Runs a node binary: tracing, config (TOML, validated), signals, bus, `body`, drain.
+///
+/// `body(config, bus, shutdown)` is the node's `run`; it should return soon after
+/// `shutdown` fires. Exit codes: 0 clean, 1 runtime failure, 2 bad config or arguments.
+pub fn run_node<C, F, Fut>(default_name: &str, args: NodeArgs, body: F) -> ExitCode
+where
+    C: NodeConfig,
+    F: FnOnce(C, Bus, Shutdown) -> Fut,
+    Fut: Future<Output = anyhow::Result<()>>,
+{
+    let name_str = args.node_name.clone().unwrap_or_else(|| default_name.to_string());
+    init_tracing(&name_str);
+    let name = match NodeName::new(name_str) {
+        Ok(n) => n,
+        Err(e) => {
+            error!("{e}");
+            return ExitCode::from(2);
+        }
+    };
+    let config: C = match load_config(args.node_config.as_deref()) {
+        Ok(c) => c,
+        Err(e) => {
+            error!("{e}");
+            return ExitCode::from(2);
+        }
+    };
+    let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+        Ok(r) => r,
+        Err(e) => {
+            error!("cannot start the async runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    runtime.block_on(async move {
+        let shutdown = Shutdown::new();
+        if let Err(e) = shutdown.listen_for_signals() {
+            error!("cannot install signal handlers: {e}");
+            return ExitCode::from(1);
+        }
+        let bus = match Bus::open(&args.bus).await {
+            Ok(b) => b,
+            Err(e) => {
+                error!("{e}");
+                return ExitCode::from(if matches!(e, crate::RuntimeError::Config { .. }) { 2 } else { 1 });
+            }
+        };
+        let node = match Node::join(name, &bus).await {
+            Ok(n) => n,
+            Err(e) => {
+                error!("{e}");
+                return ExitCode::from(1);
+            }
+        };
+        let node_bus = node.bus().clone();
+        let stop = shutdown.clone();
+        let outcome = tokio::select! {
+            r = body(config, node_bus, shutdown.clone()) => r,
+            // The body had its drain period after shutdown and did not return: abandon it.
+            _ = async { stop.wait().await; tokio::time::sleep(DEFAULT_DRAIN).await } => {
+                warn!("node did not stop within {DEFAULT_DRAIN:?} of shutdown; abandoning its work");
+                Ok(())
+            }
+        };
+        if let Err(e) = node.finish(DEFAULT_DRAIN).await {
+            warn!("{e}");
+        }
+        match outcome {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                error!("{e:#}");
+                ExitCode::from(1)
+            }
+        }
+    })
+}
