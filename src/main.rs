@@ -1,1 +1,37 @@
-fn main(){}
+//! `react`: start, supervise and inspect the REACT-rs node graph.
+//!
+//! The CLI is a thin layer: manifests and supervision (`up`), live monitoring (`tap`,
+//! `topics`, `nodes`, `pub`) and benchmarks (`bench`). It never links libtorch.
+
+mod bench_bus;
+mod cli;
+mod inspect;
+mod manifest;
+mod supervisor;
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+fn main() -> ExitCode {
+    let cli = cli::Cli::parse();
+    react_runtime::init_tracing("react");
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("react: cannot start the async runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(cli::run(cli)) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("react: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

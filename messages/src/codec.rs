@@ -55,7 +55,10 @@ pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
     let msg = M::deserialize(&mut de).map_err(|e| err(e.to_string()))?;
     let used = de.position() as usize;
     if used != bytes.len() {
-        return Err(err(format!("{} trailing bytes after the message", bytes.len() - used)));
+        return Err(err(format!(
+            "{} trailing bytes after the message",
+            bytes.len() - used
+        )));
     }
     msg.validate().map_err(err)?;
     Ok(msg)

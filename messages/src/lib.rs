@@ -24,8 +24,7 @@ pub mod topics;
 
 pub use codec::{decode, encode, DecodeError, EncodeError, Message};
 pub use control::{
-    ControlMode, EStop, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply,
-    SimControlRequest,
+    ControlMode, EStop, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply, SimControlRequest,
 };
 pub use learner::PolicyRelease;
 pub use piv::{PivFrame, PivTrigger};

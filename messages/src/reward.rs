@@ -34,7 +34,12 @@ pub struct MovingMean {
 
 impl MovingMean {
     pub fn new(window: usize) -> Self {
-        Self { buf: vec![0.0; window.max(1)], next: 0, filled: 0, sum: 0.0 }
+        Self {
+            buf: vec![0.0; window.max(1)],
+            next: 0,
+            filled: 0,
+            sum: 0.0,
+        }
     }
 
     pub fn push(&mut self, v: f64) -> f64 {
@@ -179,7 +184,12 @@ mod tests {
     use crate::rig::RigGeometry;
 
     fn input(drag_n: f32, flap_power_w: f32) -> RewardInput {
-        RewardInput { drag_n, flap_power_w, u_inf_mps: 15.0, rho_kgm3: 1.225 }
+        RewardInput {
+            drag_n,
+            flap_power_w,
+            u_inf_mps: 15.0,
+            rho_kgm3: 1.225,
+        }
     }
 
     #[test]
@@ -208,7 +218,13 @@ mod tests {
         // Dimensional r = (1.357 − 1.30)·15 − 0.12 W, divided by P_ref = q·U·A.
         let expected = ((1.357 - 1.30) * 15.0 - 0.12) / (q * 15.0 * area);
         assert!((last - expected).abs() < 1e-5, "{last} vs {expected}");
-        assert_eq!(r.push(RewardInput { u_inf_mps: 0.0, ..input(1.3, 0.1) }), None);
+        assert_eq!(
+            r.push(RewardInput {
+                u_inf_mps: 0.0,
+                ..input(1.3, 0.1)
+            }),
+            None
+        );
     }
 
     #[test]

@@ -5,7 +5,13 @@ use react_messages::topics::MessageKind;
 use react_messages::*;
 
 fn frame(seq: u64) -> SensorFrame {
-    let mut f = SensorFrame::zeroed(seq, 1_700_000_000_000_000_000u64.wrapping_add(seq), 15.0, 1.225, 1.5e-5);
+    let mut f = SensorFrame::zeroed(
+        seq,
+        1_700_000_000_000_000_000u64.wrapping_add(seq),
+        15.0,
+        1.225,
+        1.5e-5,
+    );
     for (k, p) in f.pressure_pa.iter_mut().enumerate() {
         *p = -13.7 + k as f32 * 0.01;
     }
@@ -17,11 +23,25 @@ fn frame(seq: u64) -> SensorFrame {
 }
 
 fn command() -> FlapCommand {
-    FlapCommand { seq: 7, t_ns: 9, action: [0.25, -0.5], controller: "react:v12".into(), policy_version: 12, compute_us: 410.5 }
+    FlapCommand {
+        seq: 7,
+        t_ns: 9,
+        action: [0.25, -0.5],
+        controller: "react:v12".into(),
+        policy_version: 12,
+        compute_us: 410.5,
+    }
 }
 
 fn setpoint() -> FlapSetpoint {
-    FlapSetpoint { seq: 7, t_ns: 10, action: [0.25, -0.4], angle_rad: [0.065, -0.104], limited: true, reason: SetpointReason::Slew }
+    FlapSetpoint {
+        seq: 7,
+        t_ns: 10,
+        action: [0.25, -0.4],
+        angle_rad: [0.065, -0.104],
+        limited: true,
+        reason: SetpointReason::Slew,
+    }
 }
 
 #[test]
@@ -37,12 +57,30 @@ fn hot_path_messages_round_trip() {
 #[test]
 fn payloads_are_maps_with_the_contract_field_names() {
     let v: serde_json::Value = rmp_serde::from_slice(&encode(&frame(1)).unwrap()).unwrap();
-    for field in ["seq", "t_ns", "pressure_pa", "drag_n", "flap_power_w", "flap_voltage_v", "flap_angle_rad", "u_inf_mps", "rho_kgm3", "nu_m2s"] {
+    for field in [
+        "seq",
+        "t_ns",
+        "pressure_pa",
+        "drag_n",
+        "flap_power_w",
+        "flap_voltage_v",
+        "flap_angle_rad",
+        "u_inf_mps",
+        "rho_kgm3",
+        "nu_m2s",
+    ] {
         assert!(v.get(field).is_some(), "SensorFrame lacks {field}: {v}");
     }
     assert_eq!(v["pressure_pa"].as_array().unwrap().len(), 64);
     let v: serde_json::Value = rmp_serde::from_slice(&encode(&command()).unwrap()).unwrap();
-    for field in ["seq", "t_ns", "action", "controller", "policy_version", "compute_us"] {
+    for field in [
+        "seq",
+        "t_ns",
+        "action",
+        "controller",
+        "policy_version",
+        "compute_us",
+    ] {
         assert!(v.get(field).is_some(), "FlapCommand lacks {field}");
     }
     let v: serde_json::Value = rmp_serde::from_slice(&encode(&setpoint()).unwrap()).unwrap();
@@ -60,7 +98,10 @@ fn decode_errors_name_the_type_and_the_problem() {
     let bytes = rmp_serde::to_vec_named(&v).unwrap();
     let e = decode::<SensorFrame>(&bytes).unwrap_err();
     assert_eq!(e.type_name, "SensorFrame");
-    assert!(e.to_string().contains("SensorFrame") && e.to_string().contains("64"), "{e}");
+    assert!(
+        e.to_string().contains("SensorFrame") && e.to_string().contains("64"),
+        "{e}"
+    );
 
     // A command where a setpoint was expected.
     let e = decode::<FlapSetpoint>(&encode(&command()).unwrap()).unwrap_err();
@@ -100,21 +141,58 @@ fn every_kind_round_trips_through_json() {
         (MessageKind::SensorFrame, encode(&frame(3)).unwrap()),
         (MessageKind::FlapCommand, encode(&command()).unwrap()),
         (MessageKind::FlapSetpoint, encode(&setpoint()).unwrap()),
-        (MessageKind::EStop, encode(&EStop { t_ns: 1, engage: true, source: "test".into(), reason: "r".into() }).unwrap()),
-        (MessageKind::PivFrame, encode(&PivFrame { t_ns: 1, seq: 2, burst: 0, index: 0, nx: 2, nz: 1, x_m: vec![0.1, 0.2], z_m: vec![0.0], u_mps: vec![1.0, 2.0], w_mps: vec![0.0, 0.5] }).unwrap()),
+        (
+            MessageKind::EStop,
+            encode(&EStop {
+                t_ns: 1,
+                engage: true,
+                source: "test".into(),
+                reason: "r".into(),
+            })
+            .unwrap(),
+        ),
+        (
+            MessageKind::PivFrame,
+            encode(&PivFrame {
+                t_ns: 1,
+                seq: 2,
+                burst: 0,
+                index: 0,
+                nx: 2,
+                nz: 1,
+                x_m: vec![0.1, 0.2],
+                z_m: vec![0.0],
+                u_mps: vec![1.0, 2.0],
+                w_mps: vec![0.0, 0.5],
+            })
+            .unwrap(),
+        ),
     ];
     for (kind, bytes) in samples {
         let json = kind.decode_to_json(&bytes).unwrap();
         let again = kind.encode_from_json(json).unwrap();
         assert_eq!(again, bytes, "{kind:?}");
     }
-    let bad = MessageKind::FlapCommand.encode_from_json(serde_json::json!({"seq": 1})).unwrap_err();
+    let bad = MessageKind::FlapCommand
+        .encode_from_json(serde_json::json!({"seq": 1}))
+        .unwrap_err();
     assert!(bad.contains("FlapCommand"), "{bad}");
 }
 
 #[test]
 fn piv_frame_lengths_must_agree() {
-    let f = PivFrame { t_ns: 1, seq: 2, burst: 0, index: 0, nx: 2, nz: 2, x_m: vec![0.1, 0.2], z_m: vec![0.0, 0.1], u_mps: vec![1.0; 3], w_mps: vec![0.0; 4] };
+    let f = PivFrame {
+        t_ns: 1,
+        seq: 2,
+        burst: 0,
+        index: 0,
+        nx: 2,
+        nz: 2,
+        x_m: vec![0.1, 0.2],
+        z_m: vec![0.0, 0.1],
+        u_mps: vec![1.0; 3],
+        w_mps: vec![0.0; 4],
+    };
     let e = decode::<PivFrame>(&rmp_serde::to_vec_named(&f).unwrap()).unwrap_err();
     assert!(e.problem.contains("u_mps has 3 values, expected 4"), "{e}");
 }

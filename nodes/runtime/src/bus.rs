@@ -65,7 +65,10 @@ impl std::fmt::Debug for Bus {
             Backend::Zenoh(_) => "zenoh",
             Backend::Memory(_) => "memory",
         };
-        f.debug_struct("Bus").field("backend", &kind).field("node", &self.stats.node()).finish()
+        f.debug_struct("Bus")
+            .field("backend", &kind)
+            .field("node", &self.stats.node())
+            .finish()
     }
 }
 
@@ -87,18 +90,27 @@ impl Bus {
         let session = zenoh::open(config)
             .await
             .map_err(|e| RuntimeError::zenoh("opening session", e))?;
-        Ok(Bus { backend: Backend::Zenoh(session), stats: Arc::new(StatsRecorder::new("unnamed")) })
+        Ok(Bus {
+            backend: Backend::Zenoh(session),
+            stats: Arc::new(StatsRecorder::new("unnamed")),
+        })
     }
 
     /// A fresh in-memory bus (one per test); clone it or use [`Bus::for_node`] to give
     /// several nodes their own handles.
     pub fn memory() -> Bus {
-        Bus { backend: Backend::Memory(MemoryBus::default()), stats: Arc::new(StatsRecorder::new("unnamed")) }
+        Bus {
+            backend: Backend::Memory(MemoryBus::default()),
+            stats: Arc::new(StatsRecorder::new("unnamed")),
+        }
     }
 
     /// The same bus with another node's counters.
     pub fn for_node(&self, stats: Arc<StatsRecorder>) -> Bus {
-        Bus { backend: self.backend.clone(), stats }
+        Bus {
+            backend: self.backend.clone(),
+            stats,
+        }
     }
 
     /// This handle's counters.
@@ -125,21 +137,40 @@ impl Bus {
             }
             Backend::Memory(m) => PublisherInner::Memory(m.clone(), key.to_string()),
         };
-        Ok(Publisher { key: key.to_string(), inner, stats: self.stats.clone(), _type: PhantomData })
+        Ok(Publisher {
+            key: key.to_string(),
+            inner,
+            stats: self.stats.clone(),
+            _type: PhantomData,
+        })
     }
 
     /// A typed subscriber on a key expression (wildcards allowed).
     pub async fn subscribe<M: Message>(&self, keyexpr: &str) -> Result<Subscriber<M>> {
-        self.subscribe_with(keyexpr, SubscribeOptions::default()).await
+        self.subscribe_with(keyexpr, SubscribeOptions::default())
+            .await
     }
 
-    pub async fn subscribe_with<M: Message>(&self, keyexpr: &str, opts: SubscribeOptions) -> Result<Subscriber<M>> {
+    pub async fn subscribe_with<M: Message>(
+        &self,
+        keyexpr: &str,
+        opts: SubscribeOptions,
+    ) -> Result<Subscriber<M>> {
         let raw = self.subscribe_raw(keyexpr, opts).await?;
-        Ok(Subscriber { raw, stats: self.stats.clone(), decode_log: RateLimited::per_second(), _type: PhantomData })
+        Ok(Subscriber {
+            raw,
+            stats: self.stats.clone(),
+            decode_log: RateLimited::per_second(),
+            _type: PhantomData,
+        })
     }
 
     /// A subscriber that hands over payloads undecoded (logger, `react tap`).
-    pub async fn subscribe_raw(&self, keyexpr: &str, opts: SubscribeOptions) -> Result<RawSubscriber> {
+    pub async fn subscribe_raw(
+        &self,
+        keyexpr: &str,
+        opts: SubscribeOptions,
+    ) -> Result<RawSubscriber> {
         let ke = key_expr(keyexpr)?;
         let (tx, rx) = mpsc::channel(opts.capacity.max(1));
         let guard = match &self.backend {
@@ -160,10 +191,14 @@ impl Bus {
                         deliver(&tx, raw, &stats, &log);
                     })
                     .await
-                    .map_err(|e| RuntimeError::zenoh(format!("declaring subscriber on {keyexpr}"), e))?;
+                    .map_err(|e| {
+                        RuntimeError::zenoh(format!("declaring subscriber on {keyexpr}"), e)
+                    })?;
                 SubscriptionGuard::Zenoh(sub)
             }
-            Backend::Memory(m) => SubscriptionGuard::Memory(m.subscribe(ke, tx, self.stats.clone())),
+            Backend::Memory(m) => {
+                SubscriptionGuard::Memory(m.subscribe(ke, tx, self.stats.clone()))
+            }
         };
         Ok(RawSubscriber { rx, _guard: guard })
     }
@@ -195,11 +230,15 @@ impl Bus {
                     .declare_token(key_expr(&key)?)
                     .await
                     .map_err(|e| RuntimeError::zenoh(format!("declaring liveliness {key}"), e))?;
-                Ok(AliveToken { inner: Some(AliveInner::Zenoh(token)) })
+                Ok(AliveToken {
+                    inner: Some(AliveInner::Zenoh(token)),
+                })
             }
             Backend::Memory(m) => {
                 m.set_alive(&key, true);
-                Ok(AliveToken { inner: Some(AliveInner::Memory(m.clone(), key)) })
+                Ok(AliveToken {
+                    inner: Some(AliveInner::Memory(m.clone(), key)),
+                })
             }
         }
     }
@@ -225,7 +264,11 @@ impl Bus {
                 }
                 names
             }
-            Backend::Memory(m) => m.alive_keys().iter().filter_map(|k| topics::node_of_key(k).map(str::to_string)).collect(),
+            Backend::Memory(m) => m
+                .alive_keys()
+                .iter()
+                .filter_map(|k| topics::node_of_key(k).map(str::to_string))
+                .collect(),
         };
         names.sort();
         names.dedup();
@@ -247,7 +290,12 @@ impl Bus {
     }
 
     /// Sends a query and collects every reply that arrives within `timeout`.
-    pub async fn query(&self, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Result<Vec<Reply>> {
+    pub async fn query(
+        &self,
+        key: &str,
+        payload: Option<Vec<u8>>,
+        timeout: Duration,
+    ) -> Result<Vec<Reply>> {
         let ke = key_expr(key)?;
         match &self.backend {
             Backend::Zenoh(s) => {
@@ -255,7 +303,9 @@ impl Bus {
                 if let Some(p) = payload {
                     get = get.payload(p);
                 }
-                let replies = get.await.map_err(|e| RuntimeError::zenoh(format!("query {key}"), e))?;
+                let replies = get
+                    .await
+                    .map_err(|e| RuntimeError::zenoh(format!("query {key}"), e))?;
                 let mut out = Vec::new();
                 while let Ok(reply) = replies.recv_async().await {
                     out.push(match reply.into_result() {
@@ -265,7 +315,9 @@ impl Bus {
                         },
                         Err(e) => Reply {
                             key: key.to_string(),
-                            result: Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
+                            result: Err(
+                                String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()
+                            ),
                         },
                     });
                 }
@@ -285,7 +337,10 @@ impl Bus {
         let replies = self.query(key, Some(encode(request)?), timeout).await?;
         Ok(replies
             .into_iter()
-            .map(|r| r.result.and_then(|b| decode::<Rep>(&b).map_err(|e| e.to_string())))
+            .map(|r| {
+                r.result
+                    .and_then(|b| decode::<Rep>(&b).map_err(|e| e.to_string()))
+            })
             .collect())
     }
 
@@ -294,7 +349,10 @@ impl Bus {
         match &self.backend {
             Backend::Zenoh(s) => match tokio::time::timeout(timeout, s.close()).await {
                 Ok(r) => r.map_err(|e| RuntimeError::zenoh("closing session", e)),
-                Err(_) => Err(RuntimeError::Timeout(timeout, "the zenoh session to close".into())),
+                Err(_) => Err(RuntimeError::Timeout(
+                    timeout,
+                    "the zenoh session to close".into(),
+                )),
             },
             Backend::Memory(m) => {
                 m.close();
@@ -313,7 +371,12 @@ impl Bus {
 }
 
 /// Hands a sample from a transport callback to the subscriber's queue without blocking.
-pub(crate) fn deliver(tx: &mpsc::Sender<RawSample>, raw: RawSample, stats: &StatsRecorder, log: &RateLimited) {
+pub(crate) fn deliver(
+    tx: &mpsc::Sender<RawSample>,
+    raw: RawSample,
+    stats: &StatsRecorder,
+    log: &RateLimited,
+) {
     match tx.try_send(raw) {
         Ok(()) => {}
         Err(mpsc::error::TrySendError::Full(raw)) => {
@@ -456,9 +519,15 @@ impl<M: Message> Subscriber<M> {
             Ok(msg) => {
                 self.stats.received();
                 if let Some(stamp) = msg.stamp_ns() {
-                    self.stats.record_latency_ns(raw.recv_ns.saturating_sub(stamp));
+                    self.stats
+                        .record_latency_ns(raw.recv_ns.saturating_sub(stamp));
                 }
-                Some(Received { key: raw.key, msg, recv_ns: raw.recv_ns, size: raw.payload.len() })
+                Some(Received {
+                    key: raw.key,
+                    msg,
+                    recv_ns: raw.recv_ns,
+                    size: raw.payload.len(),
+                })
             }
             Err(e) => {
                 self.stats.decode_error();
@@ -491,7 +560,10 @@ impl AliveToken {
     /// Undeclares the token now (otherwise on drop).
     pub async fn undeclare(mut self) -> Result<()> {
         match self.inner.take() {
-            Some(AliveInner::Zenoh(t)) => t.undeclare().await.map_err(|e| RuntimeError::zenoh("undeclaring liveliness", e)),
+            Some(AliveInner::Zenoh(t)) => t
+                .undeclare()
+                .await
+                .map_err(|e| RuntimeError::zenoh("undeclaring liveliness", e)),
             Some(AliveInner::Memory(m, key)) => {
                 m.set_alive(&key, false);
                 Ok(())
@@ -559,7 +631,9 @@ pub struct IncomingQuery {
 
 impl std::fmt::Debug for IncomingQuery {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("IncomingQuery").field("key", &self.key).finish_non_exhaustive()
+        f.debug_struct("IncomingQuery")
+            .field("key", &self.key)
+            .finish_non_exhaustive()
     }
 }
 
@@ -579,7 +653,9 @@ impl IncomingQuery {
 
     /// Decodes the payload as `M` (an absent payload is an error).
     pub fn decode<M: Message>(&self) -> std::result::Result<M, String> {
-        let bytes = self.payload().ok_or_else(|| format!("query carries no {} payload", M::TYPE_NAME))?;
+        let bytes = self
+            .payload()
+            .ok_or_else(|| format!("query carries no {} payload", M::TYPE_NAME))?;
         decode::<M>(bytes).map_err(|e| e.to_string())
     }
 
@@ -590,7 +666,10 @@ impl IncomingQuery {
                 .await
                 .map_err(|e| RuntimeError::zenoh("replying to query", e)),
             Responder::Memory(r) => {
-                r.send(Reply { key: self.key, result: Ok(payload) });
+                r.send(Reply {
+                    key: self.key,
+                    result: Ok(payload),
+                });
                 Ok(())
             }
         }
@@ -608,7 +687,10 @@ impl IncomingQuery {
                 .await
                 .map_err(|e| RuntimeError::zenoh("replying to query", e)),
             Responder::Memory(r) => {
-                r.send(Reply { key: self.key, result: Err(message.to_string()) });
+                r.send(Reply {
+                    key: self.key,
+                    result: Err(message.to_string()),
+                });
                 Ok(())
             }
         }

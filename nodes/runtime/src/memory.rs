@@ -62,19 +62,39 @@ impl MemoryBus {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    pub(crate) fn subscribe(&self, keyexpr: KeyExpr<'static>, tx: mpsc::Sender<RawSample>, stats: Arc<StatsRecorder>) -> MemorySubscription {
+    pub(crate) fn subscribe(
+        &self,
+        keyexpr: KeyExpr<'static>,
+        tx: mpsc::Sender<RawSample>,
+        stats: Arc<StatsRecorder>,
+    ) -> MemorySubscription {
         let mut s = self.lock();
         s.next_id += 1;
         let id = s.next_id;
-        s.subs.push(Sub { id, keyexpr, tx, stats, log: RateLimited::per_second() });
-        MemorySubscription { bus: self.clone(), id }
+        s.subs.push(Sub {
+            id,
+            keyexpr,
+            tx,
+            stats,
+            log: RateLimited::per_second(),
+        });
+        MemorySubscription {
+            bus: self.clone(),
+            id,
+        }
     }
 
     pub(crate) fn publish(&self, key: &str, payload: Vec<u8>) {
-        let Ok(ke) = KeyExpr::try_from(key) else { return };
+        let Ok(ke) = KeyExpr::try_from(key) else {
+            return;
+        };
         let s = self.lock();
         for sub in s.subs.iter().filter(|sub| sub.keyexpr.intersects(&ke)) {
-            let raw = RawSample { key: key.to_string(), payload: payload.clone(), recv_ns: now_ns() };
+            let raw = RawSample {
+                key: key.to_string(),
+                payload: payload.clone(),
+                recv_ns: now_ns(),
+            };
             deliver(&sub.tx, raw, &sub.stats, &sub.log);
         }
     }
@@ -104,7 +124,12 @@ impl MemoryBus {
         rx
     }
 
-    pub(crate) async fn query(&self, ke: &KeyExpr<'static>, payload: Option<Vec<u8>>, timeout: Duration) -> Vec<Reply> {
+    pub(crate) async fn query(
+        &self,
+        ke: &KeyExpr<'static>,
+        payload: Option<Vec<u8>>,
+        timeout: Duration,
+    ) -> Vec<Reply> {
         let (tx, mut rx) = mpsc::unbounded_channel();
         {
             let mut s = self.lock();

@@ -35,7 +35,12 @@ impl RateLimited {
         if now >= next
             && self
                 .next_ns
-                .compare_exchange(next, now + self.interval_ns, Ordering::Relaxed, Ordering::Relaxed)
+                .compare_exchange(
+                    next,
+                    now + self.interval_ns,
+                    Ordering::Relaxed,
+                    Ordering::Relaxed,
+                )
                 .is_ok()
         {
             return Some(self.suppressed.swap(0, Ordering::Relaxed));

@@ -1,0 +1,39 @@
+# The targets are exactly what CI and the README run. Every target first makes sure the
+# cached Python environment exists (scripts/setup.sh: PyTorch 2.13.0 for libtorch, plus
+# the interop packages); that is quick when it is already there.
+SHELL := bash
+CARGO ?= cargo
+# Exports the environment tch-linked builds and the interop tests need.
+ENV = venv="$$(scripts/setup.sh)" && export VIRTUAL_ENV="$$venv" PATH="$$venv/bin:$$PATH" \
+      LIBTORCH_USE_PYTORCH=1 REACT_PYTHON="$$venv/bin/python"
+
+.PHONY: all setup build test lint bench run clean
+
+all: build
+
+setup:
+	@scripts/setup.sh >/dev/null
+
+build:
+	@$(ENV) && $(CARGO) build --workspace --bins
+
+# The test suite: unit, integration and system tests (real processes on loopback).
+test:
+	@$(ENV) && $(CARGO) build --workspace --bins && $(CARGO) test --workspace
+
+lint:
+	$(CARGO) fmt --all --check
+	@$(ENV) && $(CARGO) clippy --workspace --all-targets -- -D warnings
+
+# Benchmarks print JSON lines.
+bench:
+	@$(ENV) && $(CARGO) build --release --workspace --bins && \
+	  ./target/release/react bench bus --json
+
+# The main job: the simulated tunnel (see README).
+run:
+	@$(ENV) && $(CARGO) build --release --workspace --bins && \
+	  ./target/release/react up deploy/sim.toml
+
+clean:
+	$(CARGO) clean

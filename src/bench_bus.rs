@@ -1,0 +1,188 @@
+//! `react bench bus`: the bus hop between two processes on loopback. A sink process
+//! (this binary, `react bench bus-sink`) timestamps every SensorFrame in the zenoh
+//! callback; latency is callback time minus the publisher's `t_ns` (same machine clock).
+
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use hdrhistogram::Histogram;
+use react_messages::{decode, encode, now_ns, topics, NodeName, RigName, SensorFrame};
+use react_runtime::{Bus, BusArgs, Mode, SubscribeOptions};
+use serde_json::json;
+use tokio::io::AsyncReadExt;
+
+/// Frames from this seq on belong to the throughput phase.
+const THROUGHPUT_BASE: u64 = 1 << 40;
+/// The end-of-run marker.
+const END: u64 = u64::MAX;
+
+#[derive(Debug, Clone)]
+pub struct BenchBusOptions {
+    pub count: u64,
+    pub rate_hz: f64,
+    pub throughput_count: u64,
+}
+
+fn frame() -> SensorFrame {
+    let mut f = SensorFrame::zeroed(0, 0, 15.0, 1.225, 1.5e-5);
+    for (k, p) in f.pressure_pa.iter_mut().enumerate() {
+        *p = -13.7 - 0.01 * k as f32;
+    }
+    f.drag_n = 1.357;
+    f.flap_angle_rad = Some([0.0, 0.0]);
+    f
+}
+
+fn free_port() -> anyhow::Result<u16> {
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port())
+}
+
+pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
+    if opts.count == 0 || !(opts.rate_hz > 0.0) {
+        bail!("--count must be > 0 and --rate > 0 Hz");
+    }
+    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let rig = RigName::new(format!("bench{}", std::process::id()))?;
+    let bus = Bus::open(&BusArgs {
+        mode: Some(Mode::Peer),
+        listen: vec![endpoint.clone()],
+        ..BusArgs::default()
+    })
+    .await?;
+    let publisher = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
+
+    let exe = std::env::current_exe().context("locating the react binary")?;
+    let mut child = tokio::process::Command::new(exe)
+        .args([
+            "bench",
+            "bus-sink",
+            "--rig",
+            rig.as_str(),
+            "--connect",
+            &endpoint,
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .kill_on_drop(true)
+        .spawn()
+        .context("starting the sink process")?;
+
+    // The sink declares its subscriber before its liveliness token, on the same link:
+    // once the token is visible, the subscription is too.
+    let sink = format!("bench-sink-{rig}");
+    let t0 = Instant::now();
+    while !bus
+        .alive_nodes(Duration::from_millis(200))
+        .await?
+        .contains(&sink)
+    {
+        if t0.elapsed() > Duration::from_secs(20) {
+            bail!("the sink process did not join the bus within 20 s");
+        }
+    }
+
+    let mut f = frame();
+    let mut every = tokio::time::interval(Duration::from_secs_f64(1.0 / opts.rate_hz));
+    every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+    let size = encode(&f)?.len();
+    for i in 0..opts.count {
+        every.tick().await;
+        f.seq = i;
+        f.t_ns = now_ns();
+        publisher.put_encoded(encode(&f)?).await?;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let pub_t0 = Instant::now();
+    for i in 0..opts.throughput_count {
+        f.seq = THROUGHPUT_BASE + i;
+        f.t_ns = now_ns();
+        publisher.put_encoded(encode(&f)?).await?;
+    }
+    let pub_secs = pub_t0.elapsed().as_secs_f64();
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    f.seq = END;
+    publisher.put(&f).await?;
+
+    let mut out = String::new();
+    let mut stdout = child.stdout.take().context("sink stdout")?;
+    tokio::time::timeout(Duration::from_secs(60), stdout.read_to_string(&mut out))
+        .await
+        .context("the sink did not report within 60 s")??;
+    let _ = child.wait().await;
+    bus.close(Duration::from_secs(2)).await.ok();
+    let sink: serde_json::Value =
+        serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
+
+    let lat = &sink["latency"];
+    println!(
+        "{}",
+        json!({
+            "bench": "bus_hop_latency",
+            "transport": "zenoh 1.10 tcp loopback, two processes, peer to peer",
+            "message": "SensorFrame", "bytes": size,
+            "rate_hz": opts.rate_hz, "sent": opts.count, "received": lat["count"],
+            "p50_us": lat["p50_us"], "p90_us": lat["p90_us"], "p99_us": lat["p99_us"], "max_us": lat["max_us"],
+            "goal_p99_us": 200.0,
+        })
+    );
+    let thr = &sink["throughput"];
+    println!(
+        "{}",
+        json!({
+            "bench": "bus_throughput",
+            "message": "SensorFrame", "bytes": size,
+            "sent": opts.throughput_count, "received": thr["count"],
+            "publish_msgs_per_s": opts.throughput_count as f64 / pub_secs.max(1e-9),
+            "receive_msgs_per_s": thr["msgs_per_s"],
+            "receive_mib_per_s": thr["msgs_per_s"].as_f64().map(|r| r * size as f64 / (1024.0 * 1024.0)),
+        })
+    );
+    Ok(())
+}
+
+/// The receiving side, run as a separate process by `bench_bus`.
+pub async fn bench_sink(rig: &str, endpoint: &str) -> anyhow::Result<()> {
+    let rig = RigName::new(rig)?;
+    let bus = Bus::open(&BusArgs::connect_to(endpoint, Mode::Peer)).await?;
+    let mut sub = bus
+        .subscribe_raw(
+            &topics::sensors(&rig),
+            SubscribeOptions { capacity: 1 << 20 },
+        )
+        .await?;
+    let _token = bus
+        .declare_alive(&NodeName::new(format!("bench-sink-{rig}"))?)
+        .await?;
+    let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
+    let (mut n_thr, mut first, mut last) = (0u64, 0u64, 0u64);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(600);
+    while let Ok(Some(s)) = tokio::time::timeout_at(deadline, sub.recv()).await {
+        let Ok(f) = decode::<SensorFrame>(&s.payload) else {
+            continue;
+        };
+        if f.seq == END {
+            break;
+        }
+        if f.seq >= THROUGHPUT_BASE {
+            if n_thr == 0 {
+                first = s.recv_ns;
+            }
+            last = s.recv_ns;
+            n_thr += 1;
+        } else {
+            hist.saturating_record(s.recv_ns.saturating_sub(f.t_ns).max(1));
+        }
+    }
+    let us = |q: f64| hist.value_at_quantile(q) as f64 / 1000.0;
+    let secs = (last.saturating_sub(first)) as f64 / 1e9;
+    let report = json!({
+        "latency": {"count": hist.len(), "p50_us": us(0.5), "p90_us": us(0.9), "p99_us": us(0.99), "max_us": hist.max() as f64 / 1000.0},
+        "throughput": {"count": n_thr, "msgs_per_s": if secs > 0.0 { (n_thr.saturating_sub(1)) as f64 / secs } else { 0.0 }},
+    });
+    println!("{report}");
+    bus.close(Duration::from_secs(2)).await.ok();
+    Ok(())
+}

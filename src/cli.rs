@@ -1,0 +1,241 @@
+//! The `react` command line.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+use react_runtime::{BusArgs, Shutdown};
+
+use crate::{bench_bus, inspect, supervisor};
+
+/// REACT-rs: real-time RL flow control over a zenoh node graph.
+#[derive(Debug, Parser)]
+#[command(name = "react", version, about)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Cmd {
+    /// Start this host's nodes of a deploy manifest and supervise them until Ctrl-C.
+    Up {
+        manifest: PathBuf,
+        /// Which host of the manifest this is [default: the only one, or this hostname].
+        #[arg(long)]
+        host: Option<String>,
+        /// Replace every bus endpoint of the manifest (e.g. tcp/127.0.0.1:7500).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Validate the manifest and print the plan; start nothing.
+        #[arg(long)]
+        check: bool,
+    },
+    /// Print every sample on a key expression, decoded by its topic's type.
+    Tap {
+        /// Key expression, e.g. react/sim0/sensors or 'react/**'.
+        keyexpr: String,
+        /// One JSON object per line: {key, type, recv_ns, size, msg | error}.
+        #[arg(long)]
+        json: bool,
+        /// Exit after N samples.
+        #[arg(long)]
+        count: Option<u64>,
+        /// Give up after this many seconds (exit status 3 if --count was not reached).
+        #[arg(long)]
+        timeout: Option<f64>,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// Live keys with message rate and mean size.
+    Topics {
+        #[arg(long, default_value = "react/**")]
+        keyexpr: String,
+        /// Measurement window, s.
+        #[arg(long, default_value_t = 2.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// Live nodes (liveliness tokens) with their latest stats.
+    Nodes {
+        /// How long to wait for liveliness replies, s.
+        #[arg(long, default_value_t = 1.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// Publish a message given as JSON (t_ns is stamped when left out).
+    Pub {
+        key: String,
+        /// The message as JSON, e.g. '{"engage": true, "source": "me"}'.
+        message: String,
+        /// Message type [default: the key's].
+        #[arg(long = "type")]
+        type_name: Option<String>,
+        #[arg(long, default_value_t = 1)]
+        count: u64,
+        #[arg(long, default_value_t = 10.0)]
+        rate: f64,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
+    /// Benchmarks that print JSON lines.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCmd,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCmd {
+    /// Bus hop between two processes on loopback: latency percentiles and throughput.
+    Bus {
+        /// Frames in the latency phase.
+        #[arg(long, default_value_t = 5_000)]
+        count: u64,
+        /// Publish rate of the latency phase, Hz.
+        #[arg(long, default_value_t = 1_000.0)]
+        rate: f64,
+        /// Frames in the throughput phase (as fast as possible).
+        #[arg(long, default_value_t = 50_000)]
+        throughput_count: u64,
+        /// Accepted for symmetry with other benches: output is always JSON lines.
+        #[arg(long)]
+        json: bool,
+    },
+    /// (internal) the receiving process of `bench bus`.
+    #[command(hide = true)]
+    BusSink {
+        #[arg(long)]
+        rig: String,
+        #[arg(long)]
+        connect: String,
+    },
+}
+
+fn seconds(s: f64, what: &str) -> anyhow::Result<Duration> {
+    Duration::try_from_secs_f64(s)
+        .map_err(|_| anyhow::anyhow!("{what} must be a non-negative number of seconds, got {s}"))
+}
+
+/// Runs a parsed command.
+pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    match cli.command {
+        Cmd::Up {
+            manifest,
+            host,
+            endpoint,
+            check,
+        } => {
+            supervisor::up(supervisor::UpOptions {
+                manifest,
+                host,
+                endpoint,
+                check,
+            })
+            .await
+        }
+        Cmd::Tap {
+            keyexpr,
+            json,
+            count,
+            timeout,
+            bus,
+        } => {
+            let timeout = timeout.map(|t| seconds(t, "--timeout")).transpose()?;
+            let shutdown = Shutdown::new();
+            shutdown.listen_for_signals()?;
+            let b = inspect::open_tool_bus(&bus).await?;
+            let complete = inspect::tap(
+                &b,
+                inspect::TapOptions {
+                    keyexpr,
+                    json,
+                    count,
+                    timeout,
+                },
+                shutdown,
+            )
+            .await;
+            b.close(Duration::from_secs(2)).await.ok();
+            Ok(if complete? {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(3)
+            })
+        }
+        Cmd::Topics {
+            keyexpr,
+            seconds: s,
+            json,
+            bus,
+        } => {
+            let b = inspect::open_tool_bus(&bus).await?;
+            inspect::topics_report(&b, &keyexpr, seconds(s, "--seconds")?, json).await?;
+            b.close(Duration::from_secs(2)).await.ok();
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Nodes {
+            seconds: s,
+            json,
+            bus,
+        } => {
+            let b = inspect::open_tool_bus(&bus).await?;
+            inspect::nodes_report(&b, seconds(s, "--seconds")?, json).await?;
+            b.close(Duration::from_secs(2)).await.ok();
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Pub {
+            key,
+            message,
+            type_name,
+            count,
+            rate,
+            bus,
+        } => {
+            let shutdown = Shutdown::new();
+            shutdown.listen_for_signals()?;
+            let b = inspect::open_tool_bus(&bus).await?;
+            let r = inspect::publish(
+                &b,
+                inspect::PubOptions {
+                    key,
+                    type_name,
+                    json: message,
+                    count,
+                    rate_hz: rate,
+                },
+                shutdown,
+            )
+            .await;
+            b.close(Duration::from_secs(2)).await.ok();
+            r.map(|_| ExitCode::SUCCESS)
+        }
+        Cmd::Bench { which } => match which {
+            BenchCmd::Bus {
+                count,
+                rate,
+                throughput_count,
+                json: _,
+            } => {
+                bench_bus::bench_bus(bench_bus::BenchBusOptions {
+                    count,
+                    rate_hz: rate,
+                    throughput_count,
+                })
+                .await?;
+                Ok(ExitCode::SUCCESS)
+            }
+            BenchCmd::BusSink { rig, connect } => {
+                bench_bus::bench_sink(&rig, &connect).await?;
+                Ok(ExitCode::SUCCESS)
+            }
+        },
+    }
+}

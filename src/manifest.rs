@@ -1,0 +1,562 @@
+//! Deploy manifests: which nodes run on which host, how they find the bus, how they are
+//! supervised. TOML, strict: an unknown field, a duplicate name, a bad endpoint or a
+//! missing binary is reported with the file and the field before anything starts.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+use react_messages::NodeName;
+use react_runtime::{validate_endpoint, DEFAULT_ENDPOINT};
+use serde::Deserialize;
+
+/// A manifest error: the file, the field and what was expected.
+#[derive(Debug, thiserror::Error)]
+#[error("{file}: {field}: {problem}")]
+pub struct ManifestError {
+    pub file: PathBuf,
+    pub field: String,
+    pub problem: String,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Manifest {
+    /// A label for logs.
+    #[serde(default)]
+    pub name: String,
+    #[serde(default)]
+    pub bus: BusSection,
+    #[serde(default)]
+    pub supervisor: SupervisorSection,
+    /// The machines of the graph. Optional when everything runs on one host.
+    #[serde(default)]
+    pub hosts: BTreeMap<String, HostSection>,
+    #[serde(default, rename = "node")]
+    pub nodes: Vec<NodeSpec>,
+    /// Directory of the manifest file (relative paths resolve against it).
+    #[serde(skip)]
+    pub dir: PathBuf,
+    #[serde(skip)]
+    pub file: PathBuf,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BusSection {
+    /// Where every node connects (zenoh endpoints).
+    #[serde(default = "default_connect")]
+    pub connect: Vec<String>,
+    /// Base zenoh config (JSON5) for every node, relative to the manifest.
+    #[serde(default)]
+    pub zenoh_config: Option<PathBuf>,
+    /// A router that `react up` serves in-process on one host.
+    #[serde(default)]
+    pub router: Option<RouterSection>,
+}
+
+impl Default for BusSection {
+    fn default() -> Self {
+        Self {
+            connect: default_connect(),
+            zenoh_config: None,
+            router: None,
+        }
+    }
+}
+
+fn default_connect() -> Vec<String> {
+    vec![DEFAULT_ENDPOINT.to_string()]
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouterSection {
+    /// The host whose `react up` runs the router.
+    pub host: String,
+    /// Endpoints the router listens on [default: the bus's `connect` endpoints].
+    #[serde(default)]
+    pub listen: Vec<String>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorSection {
+    /// Time between SIGINT and SIGKILL when stopping a node, ms.
+    #[serde(default = "default_grace_ms")]
+    pub grace_ms: u64,
+}
+
+impl Default for SupervisorSection {
+    fn default() -> Self {
+        Self {
+            grace_ms: default_grace_ms(),
+        }
+    }
+}
+
+fn default_grace_ms() -> u64 {
+    5_000
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostSection {
+    /// Free text shown in `react up --check` (address, role).
+    #[serde(default)]
+    pub description: String,
+}
+
+/// Restart policy of a node.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RestartPolicy {
+    Never,
+    /// Restart after a non-zero exit or a crash, with exponential back-off, up to a limit.
+    OnFailure,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NodeSpec {
+    /// Unique node name (liveliness `react/@alive/<name>`, stats, log prefix).
+    pub name: String,
+    /// A REACT node binary: found next to `react`, then on PATH (or a path, relative
+    /// to the manifest). It receives its name, config and bus settings.
+    #[serde(default)]
+    pub bin: Option<String>,
+    /// Any other program, as argv; it receives the same settings as environment variables.
+    #[serde(default)]
+    pub command: Option<Vec<String>>,
+    /// Extra arguments.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Host this node runs on [default: the only host].
+    #[serde(default)]
+    pub host: Option<String>,
+    #[serde(default = "default_restart")]
+    pub restart: RestartPolicy,
+    /// Restarts allowed by `on-failure` before the node counts as failed.
+    #[serde(default = "default_max_restarts")]
+    pub max_restarts: u32,
+    /// First back-off, doubled after each restart (capped at 30 s), ms.
+    #[serde(default = "default_backoff_ms")]
+    pub backoff_ms: u64,
+    /// A required node that fails (after its restarts) stops the graph with an error.
+    #[serde(default = "yes")]
+    pub required: bool,
+    #[serde(default)]
+    pub env: BTreeMap<String, String>,
+    /// Node configuration, written to a TOML file passed as `--node-config`.
+    #[serde(default)]
+    pub config: Option<toml::Table>,
+    /// Or a config file, relative to the manifest.
+    #[serde(default)]
+    pub config_file: Option<PathBuf>,
+}
+
+fn default_restart() -> RestartPolicy {
+    RestartPolicy::Never
+}
+fn default_max_restarts() -> u32 {
+    5
+}
+fn default_backoff_ms() -> u64 {
+    500
+}
+fn yes() -> bool {
+    true
+}
+
+/// A node resolved for launching.
+#[derive(Debug, Clone)]
+pub struct LaunchSpec {
+    pub name: String,
+    pub program: PathBuf,
+    pub args: Vec<String>,
+    pub spec: NodeSpec,
+    pub config_file: Option<PathBuf>,
+}
+
+impl Manifest {
+    /// Reads and validates a manifest (everything but binaries, see [`Manifest::plan`]).
+    pub fn load(path: &Path) -> Result<Manifest, ManifestError> {
+        let err = |field: &str, problem: String| ManifestError {
+            file: path.to_path_buf(),
+            field: field.into(),
+            problem,
+        };
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| err("(file)", format!("cannot read: {e}")))?;
+        let mut m: Manifest = toml::from_str(&text).map_err(|e| {
+            // toml's message carries line, column and the offending key.
+            err("(syntax)", e.to_string().trim_end().to_string())
+        })?;
+        m.file = path.to_path_buf();
+        m.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        m.validate()?;
+        Ok(m)
+    }
+
+    fn err(&self, field: impl Into<String>, problem: impl Into<String>) -> ManifestError {
+        ManifestError {
+            file: self.file.clone(),
+            field: field.into(),
+            problem: problem.into(),
+        }
+    }
+
+    fn validate(&self) -> Result<(), ManifestError> {
+        if self.bus.connect.is_empty() {
+            return Err(self.err(
+                "bus.connect",
+                "must list at least one endpoint, e.g. [\"tcp/127.0.0.1:7447\"]",
+            ));
+        }
+        for (i, ep) in self.bus.connect.iter().enumerate() {
+            validate_endpoint("", ep)
+                .map_err(|e| self.err(format!("bus.connect[{i}]"), strip_field(&e.to_string())))?;
+        }
+        if let Some(r) = &self.bus.router {
+            for (i, ep) in r.listen.iter().enumerate() {
+                validate_endpoint("", ep).map_err(|e| {
+                    self.err(
+                        format!("bus.router.listen[{i}]"),
+                        strip_field(&e.to_string()),
+                    )
+                })?;
+            }
+            if !self.hosts.is_empty() && !self.hosts.contains_key(&r.host) {
+                return Err(self.err(
+                    "bus.router.host",
+                    format!(
+                        "unknown host {:?}, expected one of {:?}",
+                        r.host,
+                        self.host_names()
+                    ),
+                ));
+            }
+        }
+        if let Some(z) = &self.bus.zenoh_config {
+            let p = self.dir.join(z);
+            if !p.is_file() {
+                return Err(self.err("bus.zenoh_config", format!("no such file {}", p.display())));
+            }
+        }
+        if self.supervisor.grace_ms == 0 || self.supervisor.grace_ms > 600_000 {
+            return Err(self.err(
+                "supervisor.grace_ms",
+                format!("expected 1 to 600000 ms, got {}", self.supervisor.grace_ms),
+            ));
+        }
+        let mut seen: HashMap<&str, usize> = HashMap::new();
+        for (i, n) in self.nodes.iter().enumerate() {
+            let field = |f: &str| format!("node[{i}].{f}");
+            NodeName::new(n.name.clone()).map_err(|e| self.err(field("name"), e.to_string()))?;
+            if let Some(first) = seen.insert(&n.name, i) {
+                return Err(self.err(
+                    field("name"),
+                    format!("duplicate node name {:?} (also node[{first}])", n.name),
+                ));
+            }
+            match (&n.bin, &n.command) {
+                (Some(_), Some(_)) => {
+                    return Err(self.err(field("bin"), "give either `bin` or `command`, not both"))
+                }
+                (None, None) => {
+                    return Err(self.err(
+                        field("bin"),
+                        "expected `bin = \"react-<node>\"` or `command = [\"program\", ...]`",
+                    ))
+                }
+                (Some(b), None) if b.trim().is_empty() => {
+                    return Err(self.err(field("bin"), "must not be empty"))
+                }
+                (None, Some(c)) if c.is_empty() || c[0].trim().is_empty() => {
+                    return Err(self.err(
+                        field("command"),
+                        "expected a non-empty argv, e.g. [\"python3\", \"tap.py\"]",
+                    ))
+                }
+                _ => {}
+            }
+            if n.config.is_some() && n.config_file.is_some() {
+                return Err(self.err(
+                    field("config"),
+                    "give either `config` or `config_file`, not both",
+                ));
+            }
+            if let Some(cf) = &n.config_file {
+                let p = self.dir.join(cf);
+                if !p.is_file() {
+                    return Err(self.err(
+                        field("config_file"),
+                        format!("no such file {}", p.display()),
+                    ));
+                }
+            }
+            if n.backoff_ms == 0 || n.backoff_ms > 60_000 {
+                return Err(self.err(
+                    field("backoff_ms"),
+                    format!("expected 1 to 60000 ms, got {}", n.backoff_ms),
+                ));
+            }
+            match &n.host {
+                Some(h) if !self.hosts.is_empty() && !self.hosts.contains_key(h) => {
+                    return Err(self.err(
+                        field("host"),
+                        format!(
+                            "unknown host {h:?}, expected one of {:?}",
+                            self.host_names()
+                        ),
+                    ));
+                }
+                None if self.hosts.len() > 1 => {
+                    return Err(self.err(
+                        field("host"),
+                        format!(
+                            "the manifest has several hosts; expected one of {:?}",
+                            self.host_names()
+                        ),
+                    ));
+                }
+                _ => {}
+            }
+            for k in n.env.keys() {
+                if k.is_empty() || k.contains('=') {
+                    return Err(self.err(field("env"), format!("invalid variable name {k:?}")));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn host_names(&self) -> Vec<&str> {
+        self.hosts.keys().map(String::as_str).collect()
+    }
+
+    /// The host `react up` acts for: `--host`, else the only one, else this machine's
+    /// hostname if the manifest names it.
+    pub fn select_host(&self, requested: Option<&str>) -> Result<Option<String>, ManifestError> {
+        if let Some(h) = requested {
+            if self.hosts.is_empty() || self.hosts.contains_key(h) {
+                return Ok(Some(h.to_string()));
+            }
+            return Err(self.err(
+                "--host",
+                format!(
+                    "unknown host {h:?}, expected one of {:?}",
+                    self.host_names()
+                ),
+            ));
+        }
+        match self.hosts.len() {
+            0 => Ok(None),
+            1 => Ok(self.hosts.keys().next().cloned()),
+            _ => {
+                let me = nix::unistd::gethostname()
+                    .ok()
+                    .and_then(|h| h.into_string().ok())
+                    .unwrap_or_default();
+                if self.hosts.contains_key(&me) {
+                    Ok(Some(me))
+                } else {
+                    Err(self.err("--host", format!("several hosts and none is this machine ({me:?}): pass --host, one of {:?}", self.host_names())))
+                }
+            }
+        }
+    }
+
+    /// Whether node `n` runs on `host` (`None`: a single-host manifest).
+    pub fn runs_on(&self, n: &NodeSpec, host: Option<&str>) -> bool {
+        match (host, &n.host) {
+            (None, _) => true,
+            (Some(_), None) => true,
+            (Some(h), Some(nh)) => h == nh,
+        }
+    }
+
+    /// Whether `host` serves the in-process router.
+    pub fn serves_router(&self, host: Option<&str>) -> bool {
+        match (&self.bus.router, host) {
+            (None, _) => false,
+            (Some(_), None) => true,
+            (Some(r), Some(h)) => r.host == h,
+        }
+    }
+
+    /// Router listen endpoints (default: the connect endpoints).
+    pub fn router_listen(&self) -> Vec<String> {
+        match &self.bus.router {
+            Some(r) if !r.listen.is_empty() => r.listen.clone(),
+            _ => self.bus.connect.clone(),
+        }
+    }
+
+    /// Replaces every endpoint (connect and router listen) with `endpoint` (tests and
+    /// several graphs on one machine).
+    pub fn override_endpoint(&mut self, endpoint: &str) -> Result<(), ManifestError> {
+        validate_endpoint("", endpoint)
+            .map_err(|e| self.err("--endpoint", strip_field(&e.to_string())))?;
+        self.bus.connect = vec![endpoint.to_string()];
+        if let Some(r) = &mut self.bus.router {
+            r.listen = vec![endpoint.to_string()];
+        }
+        Ok(())
+    }
+
+    /// Resolves this host's nodes: programs found, config files located. `react_dir` is
+    /// where the `react` binary lives (node binaries are built next to it).
+    pub fn plan(
+        &self,
+        host: Option<&str>,
+        react_dir: &Path,
+    ) -> Result<Vec<LaunchSpec>, ManifestError> {
+        let mut out = Vec::new();
+        for (i, n) in self.nodes.iter().enumerate() {
+            if !self.runs_on(n, host) {
+                continue;
+            }
+            let (program, mut args) = match (&n.bin, &n.command) {
+                (Some(bin), _) => {
+                    let program = resolve_bin(bin, &self.dir, react_dir).ok_or_else(|| {
+                        self.err(
+                            format!("node[{i}].bin"),
+                            format!(
+                                "no executable {bin:?} next to react ({}) or on PATH; build it with `cargo build --workspace --bins`",
+                                react_dir.display()
+                            ),
+                        )
+                    })?;
+                    (program, Vec::new())
+                }
+                (None, Some(argv)) => {
+                    let program = resolve_bin(&argv[0], &self.dir, react_dir).ok_or_else(|| {
+                        self.err(
+                            format!("node[{i}].command[0]"),
+                            format!("no executable {:?} on PATH", argv[0]),
+                        )
+                    })?;
+                    (program, argv[1..].to_vec())
+                }
+                (None, None) => unreachable!("validated"),
+            };
+            args.extend(n.args.iter().cloned());
+            out.push(LaunchSpec {
+                name: n.name.clone(),
+                program,
+                args,
+                spec: n.clone(),
+                config_file: n.config_file.as_ref().map(|f| self.dir.join(f)),
+            });
+        }
+        Ok(out)
+    }
+
+    /// The zenoh config file for nodes, resolved.
+    pub fn zenoh_config_path(&self) -> Option<PathBuf> {
+        self.bus.zenoh_config.as_ref().map(|z| self.dir.join(z))
+    }
+}
+
+fn strip_field(s: &str) -> String {
+    // validate_endpoint's message is "bus config: <field>: <problem>"; keep the problem.
+    s.trim_start_matches("bus config: ")
+        .trim_start_matches(": ")
+        .to_string()
+}
+
+fn is_executable(p: &Path) -> bool {
+    use std::os::unix::fs::PermissionsExt;
+    p.metadata()
+        .map(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
+        .unwrap_or(false)
+}
+
+/// A path (relative to the manifest), else next to `react`, else on PATH.
+fn resolve_bin(name: &str, manifest_dir: &Path, react_dir: &Path) -> Option<PathBuf> {
+    if name.contains('/') {
+        let p = manifest_dir.join(name);
+        return is_executable(&p).then_some(p);
+    }
+    let beside = react_dir.join(name);
+    if is_executable(&beside) {
+        return Some(beside);
+    }
+    std::env::var_os("PATH")
+        .into_iter()
+        .flat_map(|paths| std::env::split_paths(&paths).collect::<Vec<_>>())
+        .map(|dir| dir.join(name))
+        .find(|p| is_executable(p))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load_str(text: &str) -> Result<Manifest, ManifestError> {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("m.toml");
+        std::fs::write(&p, text).expect("write");
+        Manifest::load(&p)
+    }
+
+    #[test]
+    fn minimal_manifest_gets_defaults() {
+        let m = load_str("[[node]]\nname = \"a\"\ncommand = [\"sh\", \"-c\", \"true\"]\n")
+            .expect("valid");
+        assert_eq!(m.bus.connect, vec!["tcp/127.0.0.1:7447"]);
+        assert_eq!(m.nodes[0].restart, RestartPolicy::Never);
+        assert!(m.nodes[0].required);
+        assert_eq!(m.supervisor.grace_ms, 5000);
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let cases = [
+            ("[[node]]\nname = \"a\"\ncommand = [\"sh\"]\nrestat = \"never\"\n", "restat"),
+            ("[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n", "node[1].name: duplicate node name \"a\" (also node[0])"),
+            ("[bus]\nconnect = [\"127.0.0.1:7447\"]\n", "bus.connect[0]"),
+            ("[bus]\nconnect = [\"udp/127.0.0.1:7447\"]\n", "bus.connect[0]"),
+            ("[[node]]\nname = \"a\"\n", "node[0].bin: expected"),
+            ("[[node]]\nname = \"a/b\"\ncommand = [\"sh\"]\n", "node[0].name"),
+            ("[[node]]\nname = \"a\"\ncommand = [\"sh\"]\nrestart = \"always\"\n", "unknown variant `always`"),
+            ("[hosts.x]\n[hosts.y]\n[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n", "node[0].host"),
+            ("[hosts.x]\n[[node]]\nname = \"a\"\ncommand = [\"sh\"]\nhost = \"z\"\n", "unknown host \"z\""),
+            ("[supervisor]\ngrace_ms = 0\n", "supervisor.grace_ms"),
+        ];
+        for (text, want) in cases {
+            let e = load_str(text).expect_err(text).to_string();
+            assert!(e.contains(want), "{text:?}: {e}");
+            assert!(e.contains("m.toml"), "names the file: {e}");
+        }
+    }
+
+    #[test]
+    fn missing_binary_is_reported_before_start() {
+        let m =
+            load_str("[[node]]\nname = \"sim\"\nbin = \"react-no-such-node\"\n").expect("valid");
+        let e = m
+            .plan(None, Path::new("/nonexistent"))
+            .expect_err("missing")
+            .to_string();
+        assert!(
+            e.contains("node[0].bin") && e.contains("react-no-such-node"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn hosts_split_the_graph() {
+        let m = load_str(
+            "[bus]\nconnect = [\"tcp/127.0.0.1:7447\"]\nrouter = { host = \"a\" }\n[hosts.a]\n[hosts.b]\n\
+             [[node]]\nname = \"x\"\ncommand = [\"sh\"]\nhost = \"a\"\n[[node]]\nname = \"y\"\ncommand = [\"sh\"]\nhost = \"b\"\n",
+        )
+        .expect("valid");
+        let a = m.plan(Some("a"), Path::new("/")).expect("plan");
+        let b = m.plan(Some("b"), Path::new("/")).expect("plan");
+        assert_eq!(a.iter().map(|l| l.name.as_str()).collect::<Vec<_>>(), ["x"]);
+        assert_eq!(b.iter().map(|l| l.name.as_str()).collect::<Vec<_>>(), ["y"]);
+        assert!(m.serves_router(Some("a")) && !m.serves_router(Some("b")));
+        assert!(m.select_host(Some("c")).is_err());
+    }
+}

@@ -1,0 +1,382 @@
+//! `react up`: start this host's share of a manifest as child processes, supervise them
+//! (restart policies, prefixed logs), stop them cleanly (SIGINT, grace, SIGKILL).
+
+use std::path::{Path, PathBuf};
+use std::process::{ExitCode, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use nix::sys::signal::{killpg, Signal};
+use nix::unistd::Pid;
+use react_runtime::{Bus, BusArgs, Mode, Shutdown};
+use tokio::io::{AsyncBufReadExt, AsyncRead, BufReader};
+use tokio::process::{Child, Command};
+use tokio::task::JoinSet;
+use tracing::{error, info, warn};
+
+use crate::manifest::{LaunchSpec, Manifest, RestartPolicy};
+
+/// Longest back-off between restarts.
+const MAX_BACKOFF: Duration = Duration::from_secs(30);
+
+#[derive(Debug, Clone)]
+pub struct UpOptions {
+    pub manifest: PathBuf,
+    pub host: Option<String>,
+    /// Replaces every endpoint of the manifest (tests, several graphs on one machine).
+    pub endpoint: Option<String>,
+    /// Validate and print the plan, start nothing.
+    pub check: bool,
+}
+
+/// How a supervised node ended.
+#[derive(Debug)]
+enum Outcome {
+    /// Exited with status 0 by itself.
+    Exited,
+    /// Stopped by the supervisor during shutdown.
+    Stopped,
+    /// Failed for good (after its restarts).
+    Failed(String),
+}
+
+/// Runs `react up`. Manifest errors are returned before anything starts.
+pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
+    let mut m = Manifest::load(&opts.manifest)?;
+    if let Some(ep) = &opts.endpoint {
+        m.override_endpoint(ep)?;
+    }
+    let host = m.select_host(opts.host.as_deref())?;
+    let react_dir = std::env::current_exe()
+        .ok()
+        .and_then(|p| p.parent().map(Path::to_path_buf))
+        .unwrap_or_else(|| PathBuf::from("."));
+    let plan = m.plan(host.as_deref(), &react_dir)?;
+    let serves_router = m.serves_router(host.as_deref());
+    if opts.check {
+        print_plan(&m, host.as_deref(), &plan, serves_router);
+        return Ok(ExitCode::SUCCESS);
+    }
+
+    let state = tempfile::Builder::new()
+        .prefix("react-up-")
+        .tempdir()
+        .context("creating the state directory")?;
+    let mut launches = Vec::with_capacity(plan.len());
+    for l in plan {
+        let config_file = match (&l.spec.config, &l.config_file) {
+            (Some(table), _) => {
+                let path = state.path().join(format!("{}.toml", l.name));
+                let text = toml::to_string(table)
+                    .with_context(|| format!("node {}: serialising [node.config]", l.name))?;
+                std::fs::write(&path, text)
+                    .with_context(|| format!("writing {}", path.display()))?;
+                Some(path)
+            }
+            (None, f) => f.clone(),
+        };
+        launches.push(LaunchSpec { config_file, ..l });
+    }
+
+    // Signals: the first stops the graph gracefully, a second kills it.
+    let shutdown = Shutdown::new();
+    let kill_now = Shutdown::new();
+    {
+        use tokio::signal::unix::{signal, SignalKind};
+        let mut int = signal(SignalKind::interrupt()).context("installing SIGINT handler")?;
+        let mut term = signal(SignalKind::terminate()).context("installing SIGTERM handler")?;
+        let (s, k) = (shutdown.clone(), kill_now.clone());
+        tokio::spawn(async move {
+            tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
+            info!("stopping the graph (Ctrl-C again to kill)");
+            s.trigger();
+            tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
+            warn!("killing the graph");
+            k.trigger();
+        });
+    }
+
+    let router = if serves_router {
+        let listen = m.router_listen();
+        let args = BusArgs {
+            mode: Some(Mode::Router),
+            listen: listen.clone(),
+            ..BusArgs::default()
+        };
+        let bus = Bus::open(&args).await.with_context(|| {
+            format!(
+                "serving the bus on {} (is another `react up` using it?)",
+                listen.join(", ")
+            )
+        })?;
+        info!(endpoints = %listen.join(", "), "bus router up");
+        Some(bus)
+    } else {
+        None
+    };
+
+    let mut env = vec![("REACT_CONNECT".to_string(), m.bus.connect.join(","))];
+    if let Some(z) = m.zenoh_config_path() {
+        env.push(("REACT_ZENOH_CONFIG".to_string(), z.display().to_string()));
+    }
+    let grace = Duration::from_millis(m.supervisor.grace_ms);
+    let width = launches.iter().map(|l| l.name.len()).max().unwrap_or(0);
+    info!(manifest = %m.file.display(), graph = %m.name, host = host.as_deref().unwrap_or("(single host)"), nodes = launches.len(), "starting graph");
+
+    let mut tasks = JoinSet::new();
+    for l in launches {
+        let ctx = NodeCtx {
+            env: env.clone(),
+            shutdown: shutdown.clone(),
+            kill_now: kill_now.clone(),
+            grace,
+            width,
+        };
+        tasks.spawn(async move {
+            let required = l.spec.required;
+            let name = l.name.clone();
+            (name, required, supervise(l, ctx).await)
+        });
+    }
+
+    let mut failed_required = Vec::new();
+    while let Some(joined) = tasks.join_next().await {
+        let Ok((name, required, outcome)) = joined else {
+            continue;
+        };
+        match outcome {
+            Outcome::Failed(why) if required => {
+                error!(node = %name, "required node failed: {why}; stopping the graph");
+                failed_required.push(name);
+                shutdown.trigger();
+            }
+            Outcome::Failed(why) => warn!(node = %name, "optional node failed: {why}"),
+            Outcome::Exited => info!(node = %name, "node finished"),
+            Outcome::Stopped => {}
+        }
+    }
+    // A host that serves the bus keeps serving it after its own nodes are done (other
+    // hosts' nodes and tools depend on it) until Ctrl-C or a required failure.
+    if router.is_some() && failed_required.is_empty() && !shutdown.is_triggered() {
+        info!("all local nodes ended; still serving the bus (Ctrl-C to stop)");
+        shutdown.wait().await;
+    }
+    if let Some(r) = router {
+        if let Err(e) = r.close(Duration::from_secs(2)).await {
+            warn!("closing the router: {e}");
+        }
+    }
+    drop(state);
+    if failed_required.is_empty() {
+        info!("graph stopped");
+        Ok(ExitCode::SUCCESS)
+    } else {
+        error!("graph failed: {}", failed_required.join(", "));
+        Ok(ExitCode::FAILURE)
+    }
+}
+
+fn print_plan(m: &Manifest, host: Option<&str>, plan: &[LaunchSpec], router: bool) {
+    let label = if m.name.is_empty() {
+        String::new()
+    } else {
+        format!(" ({})", m.name)
+    };
+    println!("manifest {}{label} is valid", m.file.display());
+    let about = host
+        .and_then(|h| m.hosts.get(h))
+        .map(|h| h.description.as_str())
+        .filter(|d| !d.is_empty());
+    match about {
+        Some(d) => println!("host: {} - {d}", host.unwrap_or_default()),
+        None => println!("host: {}", host.unwrap_or("(single host)")),
+    }
+    println!("bus: connect {}", m.bus.connect.join(", "));
+    if router {
+        println!("router: served here on {}", m.router_listen().join(", "));
+    }
+    for l in plan {
+        let policy = match l.spec.restart {
+            RestartPolicy::Never => "never".to_string(),
+            RestartPolicy::OnFailure => format!(
+                "on-failure (max {}, back-off {} ms)",
+                l.spec.max_restarts, l.spec.backoff_ms
+            ),
+        };
+        println!(
+            "node {}: {} {}  restart={}  required={}",
+            l.name,
+            l.program.display(),
+            l.args.join(" "),
+            policy,
+            l.spec.required
+        );
+    }
+}
+
+struct NodeCtx {
+    env: Vec<(String, String)>,
+    shutdown: Shutdown,
+    kill_now: Shutdown,
+    grace: Duration,
+    width: usize,
+}
+
+async fn supervise(l: LaunchSpec, ctx: NodeCtx) -> Outcome {
+    let mut restarts = 0u32;
+    let mut backoff = Duration::from_millis(l.spec.backoff_ms);
+    loop {
+        if ctx.shutdown.is_triggered() {
+            return Outcome::Stopped;
+        }
+        let (mut child, forwarders) = match spawn(&l, &ctx) {
+            Ok(c) => c,
+            Err(e) => return Outcome::Failed(format!("cannot start {}: {e}", l.program.display())),
+        };
+        let pid = child.id();
+        info!(node = %l.name, pid, "started");
+        let status = tokio::select! {
+            s = child.wait() => s,
+            _ = ctx.shutdown.wait() => {
+                stop(&l.name, &mut child, &ctx).await;
+                finish_forwarding(forwarders).await;
+                return Outcome::Stopped;
+            }
+        };
+        finish_forwarding(forwarders).await;
+        if ctx.shutdown.is_triggered() {
+            return Outcome::Stopped;
+        }
+        let why = match status {
+            Ok(s) if s.success() => return Outcome::Exited,
+            Ok(s) => describe_status(s),
+            Err(e) => format!("cannot wait for it: {e}"),
+        };
+        if l.spec.restart == RestartPolicy::OnFailure && restarts < l.spec.max_restarts {
+            restarts += 1;
+            warn!(node = %l.name, "{why}; restart {restarts}/{} in {backoff:?}", l.spec.max_restarts);
+            tokio::select! {
+                _ = tokio::time::sleep(backoff) => {}
+                _ = ctx.shutdown.wait() => return Outcome::Stopped,
+            }
+            backoff = (backoff * 2).min(MAX_BACKOFF);
+            continue;
+        }
+        let limit = if l.spec.restart == RestartPolicy::OnFailure {
+            format!(" (after {restarts} restarts)")
+        } else {
+            String::new()
+        };
+        return Outcome::Failed(format!("{why}{limit}"));
+    }
+}
+
+fn describe_status(s: std::process::ExitStatus) -> String {
+    use std::os::unix::process::ExitStatusExt;
+    match (s.code(), s.signal()) {
+        (Some(c), _) => format!("exited with status {c}"),
+        (None, Some(sig)) => format!(
+            "killed by signal {}",
+            Signal::try_from(sig).map(|s| s.as_str()).unwrap_or("?")
+        ),
+        _ => "ended".into(),
+    }
+}
+
+type Forwarders = Vec<tokio::task::JoinHandle<()>>;
+
+fn spawn(l: &LaunchSpec, ctx: &NodeCtx) -> std::io::Result<(Child, Forwarders)> {
+    let mut cmd = Command::new(&l.program);
+    cmd.args(&l.args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        // Own process group: a terminal Ctrl-C reaches only the supervisor, which then
+        // stops children in order; signals to the group also reach grandchildren.
+        .process_group(0)
+        .kill_on_drop(true)
+        .env("REACT_NODE_NAME", &l.name);
+    for (k, v) in &ctx.env {
+        cmd.env(k, v);
+    }
+    if let Some(cf) = &l.config_file {
+        cmd.env("REACT_NODE_CONFIG", cf);
+    }
+    for (k, v) in &l.spec.env {
+        cmd.env(k, v);
+    }
+    set_parent_death_signal(&mut cmd);
+    let mut child = cmd.spawn()?;
+    let mut forwarders = Vec::new();
+    if let Some(out) = child.stdout.take() {
+        forwarders.push(tokio::spawn(forward(out, l.name.clone(), ctx.width, false)));
+    }
+    if let Some(err) = child.stderr.take() {
+        forwarders.push(tokio::spawn(forward(err, l.name.clone(), ctx.width, true)));
+    }
+    Ok((child, forwarders))
+}
+
+/// Children get SIGTERM if the supervisor dies (even by SIGKILL), so no orphaned node
+/// keeps driving flaps.
+#[allow(unsafe_code)]
+fn set_parent_death_signal(cmd: &mut Command) {
+    // SAFETY: the closure runs between fork and exec and only calls prctl(2), which is
+    // async-signal-safe; it allocates nothing and touches no locks.
+    unsafe {
+        cmd.pre_exec(|| {
+            nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(std::io::Error::from)
+        });
+    }
+}
+
+async fn forward(stream: impl AsyncRead + Unpin, name: String, width: usize, is_err: bool) {
+    use std::io::Write;
+    let mut reader = BufReader::new(stream);
+    let mut line = Vec::new();
+    loop {
+        line.clear();
+        match reader.read_until(b'\n', &mut line).await {
+            Ok(0) | Err(_) => break,
+            Ok(_) => {
+                let text = String::from_utf8_lossy(&line);
+                let text = text.trim_end_matches(['\n', '\r']);
+                let formatted = format!("{name:>width$} | {text}\n");
+                // Output errors (closed terminal) must not stop supervision.
+                let _ = if is_err {
+                    std::io::stderr().lock().write_all(formatted.as_bytes())
+                } else {
+                    std::io::stdout().lock().write_all(formatted.as_bytes())
+                };
+            }
+        }
+    }
+}
+
+async fn finish_forwarding(forwarders: Forwarders) {
+    // A grandchild may hold the pipe open; do not wait for it forever.
+    for f in forwarders {
+        let _ = tokio::time::timeout(Duration::from_secs(1), f).await;
+    }
+}
+
+/// SIGINT to the node's process group, up to `grace` to exit, then SIGKILL.
+async fn stop(name: &str, child: &mut Child, ctx: &NodeCtx) {
+    let Some(pid) = child.id() else { return };
+    let group = Pid::from_raw(pid as i32);
+    let t0 = Instant::now();
+    if let Err(e) = killpg(group, Signal::SIGINT) {
+        warn!(node = name, "cannot signal: {e}");
+    }
+    let exited = tokio::select! {
+        r = tokio::time::timeout(ctx.grace, child.wait()) => r.is_ok(),
+        _ = ctx.kill_now.wait() => false,
+    };
+    if exited {
+        info!(node = name, "stopped in {} ms", t0.elapsed().as_millis());
+        return;
+    }
+    warn!(node = name, "did not stop within {:?}: SIGKILL", ctx.grace);
+    let _ = killpg(group, Signal::SIGKILL);
+    let _ = child.wait().await;
+}
