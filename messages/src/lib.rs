@@ -16,6 +16,7 @@ mod codec;
 mod control;
 mod learner;
 mod piv;
+pub mod pxi;
 pub mod reward;
 pub mod rig;
 mod sensor;

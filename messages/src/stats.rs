@@ -28,6 +28,9 @@ pub struct NodeStats {
     /// Messages lost because a subscriber queue was full.
     #[serde(default)]
     pub dropped: u64,
+    /// Messages that decoded but were refused (stale or wrong seq, out of protocol).
+    #[serde(default)]
+    pub rejected: u64,
     /// Ticks whose deadline the node missed.
     pub deadline_misses: u64,
     /// Receive latency of decoded messages: publisher's `t_ns` → subscriber callback.

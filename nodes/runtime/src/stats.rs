@@ -61,6 +61,7 @@ pub struct StatsRecorder {
     published: AtomicU64,
     decode_errors: AtomicU64,
     dropped: AtomicU64,
+    rejected: AtomicU64,
     deadline_misses: AtomicU64,
     latency: LatencyWindow,
     step: LatencyWindow,
@@ -75,6 +76,7 @@ impl StatsRecorder {
             published: AtomicU64::new(0),
             decode_errors: AtomicU64::new(0),
             dropped: AtomicU64::new(0),
+            rejected: AtomicU64::new(0),
             deadline_misses: AtomicU64::new(0),
             latency: LatencyWindow::default(),
             step: LatencyWindow::default(),
@@ -95,6 +97,12 @@ impl StatsRecorder {
     }
     pub fn dropped(&self) {
         self.dropped.fetch_add(1, Ordering::Relaxed);
+    }
+    pub fn rejected(&self) {
+        self.rejected.fetch_add(1, Ordering::Relaxed);
+    }
+    pub fn rejected_count(&self) -> u64 {
+        self.rejected.load(Ordering::Relaxed)
     }
     pub fn deadline_miss(&self) {
         self.deadline_misses.fetch_add(1, Ordering::Relaxed);
@@ -129,6 +137,7 @@ impl StatsRecorder {
             published,
             decode_errors,
             dropped,
+            rejected: self.rejected.load(Ordering::Relaxed),
             deadline_misses,
             latency: self.latency.take(),
             step: self.step.take(),
