@@ -433,6 +433,26 @@ impl<M: Message> Publisher<M> {
         Ok(())
     }
 
+    /// Whether any subscriber currently matches this publisher's key.
+    pub async fn has_subscribers(&self) -> Result<bool> {
+        match &self.inner {
+            PublisherInner::Zenoh(p) => p
+                .matching_status()
+                .await
+                .map(|m| m.matching())
+                .map_err(|e| RuntimeError::zenoh(format!("matching status of {}", self.key), e)),
+            PublisherInner::Memory(m, key) => Ok(m.has_subscribers(key)),
+        }
+    }
+
+    /// [`Publisher::has_subscribers`] from a non-async context.
+    pub fn has_subscribers_blocking(&self) -> bool {
+        match &self.inner {
+            PublisherInner::Zenoh(p) => p.matching_status().wait().map(|m| m.matching()).unwrap_or(false),
+            PublisherInner::Memory(m, key) => m.has_subscribers(key),
+        }
+    }
+
     /// Publishes from a non-async context (zenoh's `put` is non-blocking for express data
     /// unless the queue is congested).
     pub fn put_blocking(&self, msg: &M) -> Result<()> {

@@ -99,6 +99,11 @@ impl MemoryBus {
         }
     }
 
+    pub(crate) fn has_subscribers(&self, key: &str) -> bool {
+        let Ok(ke) = KeyExpr::try_from(key) else { return false };
+        self.lock().subs.iter().any(|s| s.keyexpr.intersects(&ke))
+    }
+
     pub(crate) fn set_alive(&self, key: &str, alive: bool) {
         let mut s = self.lock();
         if alive {

@@ -290,6 +290,18 @@ impl TickLoop {
         let mut tick_index: u64 = 0;
         let mut ticks_done: u64 = 0;
 
+        // Lockstep starts when someone listens: a frame nobody receives would only
+        // become a missed tick.
+        if self.clock == Clock::Lockstep && self.pxi.is_none() {
+            let mut waited = Duration::ZERO;
+            while !self.sensors.has_subscribers_blocking() && !self.shutdown.is_triggered() {
+                if waited == Duration::from_secs(5) {
+                    info!("lockstep: waiting for a subscriber of the sensor frames");
+                }
+                std::thread::sleep(Duration::from_millis(10));
+                waited += Duration::from_millis(10);
+            }
+        }
         // The first frame is measured with the flaps at rest.
         self.produce(applied, &mut frame)?;
         loop {
