@@ -3,6 +3,8 @@
 //!
 //! Plain `f64` slices in, plain numbers out. No bus, no tensors.
 
+pub mod plot;
+
 use rustfft::{num_complex::Complex, FftPlanner};
 
 /// One-sided power spectral density by Welch's method (Hann window, 50 % overlap,

@@ -448,7 +448,11 @@ impl<M: Message> Publisher<M> {
     /// [`Publisher::has_subscribers`] from a non-async context.
     pub fn has_subscribers_blocking(&self) -> bool {
         match &self.inner {
-            PublisherInner::Zenoh(p) => p.matching_status().wait().map(|m| m.matching()).unwrap_or(false),
+            PublisherInner::Zenoh(p) => p
+                .matching_status()
+                .wait()
+                .map(|m| m.matching())
+                .unwrap_or(false),
             PublisherInner::Memory(m, key) => m.has_subscribers(key),
         }
     }

@@ -100,7 +100,9 @@ impl MemoryBus {
     }
 
     pub(crate) fn has_subscribers(&self, key: &str) -> bool {
-        let Ok(ke) = KeyExpr::try_from(key) else { return false };
+        let Ok(ke) = KeyExpr::try_from(key) else {
+            return false;
+        };
         self.lock().subs.iter().any(|s| s.keyexpr.intersects(&ke))
     }
 

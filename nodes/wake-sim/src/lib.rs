@@ -13,6 +13,7 @@ pub use model::{FlowSetting, ModalState, WakeModel, TICK_S};
 pub use params::{ParamError, WakeParams};
 pub mod bench;
 pub mod calibrate;
+pub mod figure;
 pub mod node;
 pub mod piv;
 pub mod probe;

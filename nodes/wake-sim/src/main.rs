@@ -44,6 +44,18 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Draw the README figure: CoP_z time series, PSD vs St and PDF at two speeds.
+    Plot {
+        #[arg(long, default_value = "docs/wake-sim-copz.png")]
+        out: String,
+        #[arg(long, value_delimiter = ',', default_value = "6,36")]
+        u: Vec<f64>,
+        /// Simulated seconds per speed (the spectra use all of it).
+        #[arg(long, default_value_t = 1200.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// (internal) the zero controller of the closed-loop bench.
     #[command(hide = true)]
     BenchResponder {
@@ -112,6 +124,21 @@ fn main() -> ExitCode {
             react_runtime::init_tracing("wake-sim-bench");
             block_on(bench::bench(ticks, closed_loop_ticks))
         }
+        Some(Cmd::Plot {
+            out,
+            u,
+            seconds,
+            seed,
+        }) => match react_wake_sim::figure::plot(&out, &u, seconds, seed) {
+            Ok(()) => {
+                println!("wrote {out}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("react-wake-sim plot: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
         Some(Cmd::BenchResponder { rig, connect }) => {
             block_on(async move { bench::responder(&rig, &connect).await })
         }

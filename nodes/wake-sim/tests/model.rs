@@ -105,3 +105,15 @@ fn every_simulator_target_holds_at_6_15_and_36_mps() {
         .collect();
     assert!(failed.is_empty(), "failed targets:\n{}", failed.join("\n"));
 }
+
+#[test]
+fn the_readme_figure_renders() {
+    let dir = std::env::temp_dir().join(format!("react-fig-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("fig.png");
+    react_wake_sim::figure::plot(out.to_str().unwrap(), &[6.0, 36.0], 120.0, 1).unwrap();
+    let bytes = std::fs::read(&out).unwrap();
+    assert_eq!(&bytes[1..4], b"PNG");
+    assert!(bytes.len() > 20_000, "a real figure: {} bytes", bytes.len());
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -1,0 +1,89 @@
+//! `react-wake-sim plot`: the README's picture of the model: CoP_z time series at two
+//! speeds, their PSD against St (collapse) and their PDF (bimodality).
+
+use react_analysis::plot::{panels_png, Panel, Series};
+use react_analysis::{density, moving_mean, welch_psd};
+
+use crate::model::FlowSetting;
+use crate::params::WakeParams;
+use crate::probe::Probe;
+use crate::run::run;
+
+pub fn plot(out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Result<()> {
+    let params = WakeParams::default();
+    let w = 0.216;
+    let mut panels = Vec::new();
+    let mut psd = Vec::new();
+    let mut pdf = Vec::new();
+    for &u in speeds {
+        let r = run(
+            &params,
+            FlowSetting {
+                u_inf_mps: u,
+                ..Default::default()
+            },
+            seed,
+            2_000,
+            (seconds * 100.0) as u64,
+            Probe::Neutral,
+        );
+        let shown = r.cop_z.len().min(6_000);
+        let smooth = moving_mean(&r.cop_z, ((20.0 * 15.0 / u).round() as usize).max(1));
+        panels.push(Panel {
+            title: format!("CoP_z at U = {u} m/s (Re = {:.0})", u * w / 1.5e-5),
+            x_label: "t (s)".into(),
+            y_label: "CoP_z".into(),
+            series: vec![
+                Series {
+                    label: "100 Hz".into(),
+                    points: (0..shown).map(|i| (i as f64 * 0.01, r.cop_z[i])).collect(),
+                },
+                Series {
+                    label: "13.9 W/U moving mean".into(),
+                    points: (0..shown).map(|i| (i as f64 * 0.01, smooth[i])).collect(),
+                },
+            ],
+            log_x: false,
+            log_y: false,
+        });
+        let nperseg = ((4096.0 * 15.0 / u) as usize).max(256);
+        if let Some((f, p)) = welch_psd(&r.cop_z, 100.0, nperseg) {
+            psd.push(Series {
+                label: format!("{u} m/s"),
+                points: f
+                    .iter()
+                    .zip(&p)
+                    .skip(1)
+                    .map(|(f, p)| (f * w / u, p * u / w))
+                    .collect(),
+            });
+        }
+        let d = density(&r.cop_z, -0.12, 0.12, 60);
+        pdf.push(Series {
+            label: format!("{u} m/s"),
+            points: d
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (-0.12 + (i as f64 + 0.5) * 0.004, *v))
+                .collect(),
+        });
+    }
+    panels.push(Panel {
+        title: "PSD of CoP_z against St = fW/U".into(),
+        x_label: "St".into(),
+        y_label: "PSD (per unit St)".into(),
+        series: psd,
+        log_x: true,
+        log_y: true,
+    });
+    panels.push(Panel {
+        title: "PDF of CoP_z".into(),
+        x_label: "CoP_z".into(),
+        y_label: "density".into(),
+        series: pdf,
+        log_x: false,
+        log_y: false,
+    });
+    panels_png(out, 1400, 900, 2, &panels)?;
+    Ok(())
+}
