@@ -28,7 +28,8 @@ lint:
 # Benchmarks print JSON lines.
 bench:
 	@$(ENV) && $(CARGO) build --release --workspace --bins && \
-	  ./target/release/react bench bus --json
+	  ./target/release/react bench bus --json && \
+	  ./target/release/react-wake-sim bench --json
 
 # The main job: the simulated tunnel (see README).
 run:

@@ -19,6 +19,8 @@ const END: u64 = u64::MAX;
 
 #[derive(Debug, Clone)]
 pub struct BenchBusOptions {
+    /// zenoh's low-latency transport on both ends.
+    pub low_latency: bool,
     pub count: u64,
     pub rate_hz: f64,
     pub throughput_count: u64,
@@ -35,9 +37,7 @@ fn frame() -> SensorFrame {
 }
 
 fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
 pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
@@ -46,24 +46,13 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
     }
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let rig = RigName::new(format!("bench{}", std::process::id()))?;
-    let bus = Bus::open(&BusArgs {
-        mode: Some(Mode::Peer),
-        listen: vec![endpoint.clone()],
-        ..BusArgs::default()
-    })
-    .await?;
+    let bus =
+        Bus::open(&BusArgs { mode: Some(Mode::Peer), listen: vec![endpoint.clone()], ..BusArgs::default() }).await?;
     let publisher = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
 
     let exe = std::env::current_exe().context("locating the react binary")?;
     let mut child = tokio::process::Command::new(exe)
-        .args([
-            "bench",
-            "bus-sink",
-            "--rig",
-            rig.as_str(),
-            "--connect",
-            &endpoint,
-        ])
+        .args(["bench", "bus-sink", "--rig", rig.as_str(), "--connect", &endpoint])
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .kill_on_drop(true)
@@ -74,11 +63,7 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
     // once the token is visible, the subscription is too.
     let sink = format!("bench-sink-{rig}");
     let t0 = Instant::now();
-    while !bus
-        .alive_nodes(Duration::from_millis(200))
-        .await?
-        .contains(&sink)
-    {
+    while !bus.alive_nodes(Duration::from_millis(200)).await?.contains(&sink) {
         if t0.elapsed() > Duration::from_secs(20) {
             bail!("the sink process did not join the bus within 20 s");
         }
@@ -113,8 +98,7 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
         .context("the sink did not report within 60 s")??;
     let _ = child.wait().await;
     bus.close(Duration::from_secs(2)).await.ok();
-    let sink: serde_json::Value =
-        serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
+    let sink: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
 
     let lat = &sink["latency"];
     println!(
@@ -122,6 +106,7 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
         json!({
             "bench": "bus_hop_latency",
             "transport": "zenoh 1.10 tcp loopback, two processes, peer to peer",
+            "zenoh_transport": if opts.low_latency { "lowlatency" } else { "default (express, QoS)" },
             "message": "SensorFrame", "bytes": size,
             "rate_hz": opts.rate_hz, "sent": opts.count, "received": lat["count"],
             "p50_us": lat["p50_us"], "p90_us": lat["p90_us"], "p99_us": lat["p99_us"], "max_us": lat["max_us"],
@@ -133,6 +118,7 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
         "{}",
         json!({
             "bench": "bus_throughput",
+            "zenoh_transport": if opts.low_latency { "lowlatency" } else { "default (express, QoS)" },
             "message": "SensorFrame", "bytes": size,
             "sent": opts.throughput_count, "received": thr["count"],
             "publish_msgs_per_s": opts.throughput_count as f64 / pub_secs.max(1e-9),
@@ -144,18 +130,11 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
 }
 
 /// The receiving side, run as a separate process by `bench_bus`.
-pub async fn bench_sink(rig: &str, endpoint: &str) -> anyhow::Result<()> {
+pub async fn bench_sink(rig: &str, endpoint: &str, low_latency: bool) -> anyhow::Result<()> {
     let rig = RigName::new(rig)?;
-    let bus = Bus::open(&BusArgs::connect_to(endpoint, Mode::Peer)).await?;
-    let mut sub = bus
-        .subscribe_raw(
-            &topics::sensors(&rig),
-            SubscribeOptions { capacity: 1 << 20 },
-        )
-        .await?;
-    let _token = bus
-        .declare_alive(&NodeName::new(format!("bench-sink-{rig}"))?)
-        .await?;
+    let bus = Bus::open(&BusArgs { low_latency, ..BusArgs::connect_to(endpoint, Mode::Peer) }).await?;
+    let mut sub = bus.subscribe_raw(&topics::sensors(&rig), SubscribeOptions { capacity: 1 << 20 }).await?;
+    let _token = bus.declare_alive(&NodeName::new(format!("bench-sink-{rig}"))?).await?;
     let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
     let (mut n_thr, mut first, mut last) = (0u64, 0u64, 0u64);
     let deadline = tokio::time::Instant::now() + Duration::from_secs(600);

@@ -108,6 +108,10 @@ pub enum BenchCmd {
         /// Accepted for symmetry with other benches: output is always JSON lines.
         #[arg(long)]
         json: bool,
+        /// Measure only zenoh's default transport (by default both it and the
+        /// low-latency transport are measured, one after the other).
+        #[arg(long)]
+        default_only: bool,
     },
     /// (internal) the receiving process of `bench bus`.
     #[command(hide = true)]
@@ -116,6 +120,8 @@ pub enum BenchCmd {
         rig: String,
         #[arg(long)]
         connect: String,
+        #[arg(long)]
+        low_latency: bool,
     },
 }
 
@@ -127,90 +133,37 @@ fn seconds(s: f64, what: &str) -> anyhow::Result<Duration> {
 /// Runs a parsed command.
 pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
-        Cmd::Up {
-            manifest,
-            host,
-            endpoint,
-            check,
-        } => {
-            supervisor::up(supervisor::UpOptions {
-                manifest,
-                host,
-                endpoint,
-                check,
-            })
-            .await
+        Cmd::Up { manifest, host, endpoint, check } => {
+            supervisor::up(supervisor::UpOptions { manifest, host, endpoint, check }).await
         }
-        Cmd::Tap {
-            keyexpr,
-            json,
-            count,
-            timeout,
-            bus,
-        } => {
+        Cmd::Tap { keyexpr, json, count, timeout, bus } => {
             let timeout = timeout.map(|t| seconds(t, "--timeout")).transpose()?;
             let shutdown = Shutdown::new();
             shutdown.listen_for_signals()?;
             let b = inspect::open_tool_bus(&bus).await?;
-            let complete = inspect::tap(
-                &b,
-                inspect::TapOptions {
-                    keyexpr,
-                    json,
-                    count,
-                    timeout,
-                },
-                shutdown,
-            )
-            .await;
+            let complete = inspect::tap(&b, inspect::TapOptions { keyexpr, json, count, timeout }, shutdown).await;
             b.close(Duration::from_secs(2)).await.ok();
-            Ok(if complete? {
-                ExitCode::SUCCESS
-            } else {
-                ExitCode::from(3)
-            })
+            Ok(if complete? { ExitCode::SUCCESS } else { ExitCode::from(3) })
         }
-        Cmd::Topics {
-            keyexpr,
-            seconds: s,
-            json,
-            bus,
-        } => {
+        Cmd::Topics { keyexpr, seconds: s, json, bus } => {
             let b = inspect::open_tool_bus(&bus).await?;
             inspect::topics_report(&b, &keyexpr, seconds(s, "--seconds")?, json).await?;
             b.close(Duration::from_secs(2)).await.ok();
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Nodes {
-            seconds: s,
-            json,
-            bus,
-        } => {
+        Cmd::Nodes { seconds: s, json, bus } => {
             let b = inspect::open_tool_bus(&bus).await?;
             inspect::nodes_report(&b, seconds(s, "--seconds")?, json).await?;
             b.close(Duration::from_secs(2)).await.ok();
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Pub {
-            key,
-            message,
-            type_name,
-            count,
-            rate,
-            bus,
-        } => {
+        Cmd::Pub { key, message, type_name, count, rate, bus } => {
             let shutdown = Shutdown::new();
             shutdown.listen_for_signals()?;
             let b = inspect::open_tool_bus(&bus).await?;
             let r = inspect::publish(
                 &b,
-                inspect::PubOptions {
-                    key,
-                    type_name,
-                    json: message,
-                    count,
-                    rate_hz: rate,
-                },
+                inspect::PubOptions { key, type_name, json: message, count, rate_hz: rate },
                 shutdown,
             )
             .await;
@@ -218,22 +171,18 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             r.map(|_| ExitCode::SUCCESS)
         }
         Cmd::Bench { which } => match which {
-            BenchCmd::Bus {
-                count,
-                rate,
-                throughput_count,
-                json: _,
-            } => {
-                bench_bus::bench_bus(bench_bus::BenchBusOptions {
-                    count,
-                    rate_hz: rate,
-                    throughput_count,
-                })
-                .await?;
+            BenchCmd::Bus { count, rate, throughput_count, json: _, default_only } => {
+                for low_latency in [false, true] {
+                    if low_latency && default_only {
+                        break;
+                    }
+                    let opts = bench_bus::BenchBusOptions { low_latency, count, rate_hz: rate, throughput_count };
+                    bench_bus::bench_bus(opts).await?;
+                }
                 Ok(ExitCode::SUCCESS)
             }
-            BenchCmd::BusSink { rig, connect } => {
-                bench_bus::bench_sink(&rig, &connect).await?;
+            BenchCmd::BusSink { rig, connect, low_latency } => {
+                bench_bus::bench_sink(&rig, &connect, low_latency).await?;
                 Ok(ExitCode::SUCCESS)
             }
         },

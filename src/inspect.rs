@@ -18,14 +18,9 @@ pub async fn open_tool_bus(args: &BusArgs) -> anyhow::Result<Bus> {
     if args.mode.is_none() && args.zenoh_config.is_none() {
         args.mode = Some(Mode::Client);
     }
-    let shown = if args.connect.is_empty() {
-        react_runtime::DEFAULT_ENDPOINT.to_string()
-    } else {
-        args.connect.join(", ")
-    };
-    Bus::open(&args)
-        .await
-        .with_context(|| format!("cannot join the bus at {shown} (is `react up` running?)"))
+    let shown =
+        if args.connect.is_empty() { react_runtime::DEFAULT_ENDPOINT.to_string() } else { args.connect.join(", ") };
+    Bus::open(&args).await.with_context(|| format!("cannot join the bus at {shown} (is `react up` running?)"))
 }
 
 /// One sample rendered for printing.
@@ -56,9 +51,7 @@ pub struct TapOptions {
 /// `react tap`: prints every sample on `keyexpr`, decoded by its topic's type. Returns
 /// false when `--timeout` ran out before `--count` samples arrived.
 pub async fn tap(bus: &Bus, opts: TapOptions, shutdown: Shutdown) -> anyhow::Result<bool> {
-    let mut sub = bus
-        .subscribe_raw(&opts.keyexpr, SubscribeOptions { capacity: 65_536 })
-        .await?;
+    let mut sub = bus.subscribe_raw(&opts.keyexpr, SubscribeOptions { capacity: 65_536 }).await?;
     let deadline = opts.timeout.map(|t| tokio::time::Instant::now() + t);
     let mut printed = 0u64;
     let stdout = std::io::stdout();
@@ -77,16 +70,8 @@ pub async fn tap(bus: &Bus, opts: TapOptions, shutdown: Shutdown) -> anyhow::Res
         let line = if opts.json {
             v.to_string()
         } else {
-            let body = v
-                .get("msg")
-                .or_else(|| v.get("error"))
-                .map(|m| m.to_string())
-                .unwrap_or_default();
-            let tag = if v.get("error").is_some() {
-                "DECODE ERROR"
-            } else {
-                v["type"].as_str().unwrap_or("?")
-            };
+            let body = v.get("msg").or_else(|| v.get("error")).map(|m| m.to_string()).unwrap_or_default();
+            let tag = if v.get("error").is_some() { "DECODE ERROR" } else { v["type"].as_str().unwrap_or("?") };
             format!("{} [{}] {}", sample.key, tag, body)
         };
         let mut out = stdout.lock();
@@ -106,15 +91,8 @@ struct KeyRate {
 }
 
 /// `react topics`: live keys with message rate and mean size over a window.
-pub async fn topics_report(
-    bus: &Bus,
-    keyexpr: &str,
-    window: Duration,
-    as_json: bool,
-) -> anyhow::Result<()> {
-    let mut sub = bus
-        .subscribe_raw(keyexpr, SubscribeOptions { capacity: 1 << 18 })
-        .await?;
+pub async fn topics_report(bus: &Bus, keyexpr: &str, window: Duration, as_json: bool) -> anyhow::Result<()> {
+    let mut sub = bus.subscribe_raw(keyexpr, SubscribeOptions { capacity: 1 << 18 }).await?;
     let mut rates: BTreeMap<String, KeyRate> = BTreeMap::new();
     let t0 = Instant::now();
     let deadline = tokio::time::Instant::now() + window;
@@ -138,9 +116,7 @@ pub async fn topics_report(
         )?;
     }
     for (key, r) in &rates {
-        let type_name = MessageKind::of_key(key)
-            .map(MessageKind::name)
-            .unwrap_or("unknown");
+        let type_name = MessageKind::of_key(key).map(MessageKind::name).unwrap_or("unknown");
         let hz = r.count as f64 / secs;
         let mean = r.bytes as f64 / r.count as f64;
         let kibs = r.bytes as f64 / secs / 1024.0;
@@ -151,11 +127,7 @@ pub async fn topics_report(
                 json!({"key": key, "type": type_name, "count": r.count, "rate_hz": hz, "mean_bytes": mean, "kib_per_s": kibs, "decode_errors": r.errors, "window_s": secs})
             )?;
         } else {
-            writeln!(
-                out,
-                "{key:<40} {type_name:<14} {hz:>9.1} {mean:>10.0} {kibs:>11.1} {:>7}",
-                r.errors
-            )?;
+            writeln!(out, "{key:<40} {type_name:<14} {hz:>9.1} {mean:>10.0} {kibs:>11.1} {:>7}", r.errors)?;
         }
     }
     if rates.is_empty() && !as_json {
@@ -182,15 +154,7 @@ pub async fn nodes_report(bus: &Bus, window: Duration, as_json: bool) -> anyhow:
         writeln!(
             out,
             "{:<20} {:>9} {:>9} {:>9} {:>7} {:>7} {:>7} {:>9} {:>9}",
-            "NODE",
-            "UPTIME_S",
-            "RECEIVED",
-            "PUBLISHED",
-            "DEC_ERR",
-            "DROPPED",
-            "MISSES",
-            "LAT_P50",
-            "LAT_P99"
+            "NODE", "UPTIME_S", "RECEIVED", "PUBLISHED", "DEC_ERR", "DROPPED", "MISSES", "LAT_P50", "LAT_P99"
         )?;
     }
     for name in &alive {
@@ -235,16 +199,12 @@ pub struct PubOptions {
 pub async fn publish(bus: &Bus, opts: PubOptions, shutdown: Shutdown) -> anyhow::Result<()> {
     let kind = match &opts.type_name {
         Some(t) => MessageKind::from_name(t).with_context(|| {
-            format!(
-                "unknown --type {t:?}; expected one of {:?}",
-                MessageKind::ALL.map(MessageKind::name)
-            )
+            format!("unknown --type {t:?}; expected one of {:?}", MessageKind::ALL.map(MessageKind::name))
         })?,
         None => MessageKind::of_key(&opts.key)
             .with_context(|| format!("{} is not a topic of the system; give --type", opts.key))?,
     };
-    let template: serde_json::Value =
-        serde_json::from_str(&opts.json).context("the message is not valid JSON")?;
+    let template: serde_json::Value = serde_json::from_str(&opts.json).context("the message is not valid JSON")?;
     let stamp = template.get("t_ns").is_none();
     // Check the message once before publishing anything.
     let mut probe = template.clone();

@@ -56,11 +56,7 @@ pub struct BusSection {
 
 impl Default for BusSection {
     fn default() -> Self {
-        Self {
-            connect: default_connect(),
-            zenoh_config: None,
-            router: None,
-        }
+        Self { connect: default_connect(), zenoh_config: None, router: None }
     }
 }
 
@@ -88,9 +84,7 @@ pub struct SupervisorSection {
 
 impl Default for SupervisorSection {
     fn default() -> Self {
-        Self {
-            grace_ms: default_grace_ms(),
-        }
+        Self { grace_ms: default_grace_ms() }
     }
 }
 
@@ -180,13 +174,9 @@ pub struct LaunchSpec {
 impl Manifest {
     /// Reads and validates a manifest (everything but binaries, see [`Manifest::plan`]).
     pub fn load(path: &Path) -> Result<Manifest, ManifestError> {
-        let err = |field: &str, problem: String| ManifestError {
-            file: path.to_path_buf(),
-            field: field.into(),
-            problem,
-        };
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| err("(file)", format!("cannot read: {e}")))?;
+        let err =
+            |field: &str, problem: String| ManifestError { file: path.to_path_buf(), field: field.into(), problem };
+        let text = std::fs::read_to_string(path).map_err(|e| err("(file)", format!("cannot read: {e}")))?;
         let mut m: Manifest = toml::from_str(&text).map_err(|e| {
             // toml's message carries line, column and the offending key.
             err("(syntax)", e.to_string().trim_end().to_string())
@@ -198,19 +188,12 @@ impl Manifest {
     }
 
     fn err(&self, field: impl Into<String>, problem: impl Into<String>) -> ManifestError {
-        ManifestError {
-            file: self.file.clone(),
-            field: field.into(),
-            problem: problem.into(),
-        }
+        ManifestError { file: self.file.clone(), field: field.into(), problem: problem.into() }
     }
 
     fn validate(&self) -> Result<(), ManifestError> {
         if self.bus.connect.is_empty() {
-            return Err(self.err(
-                "bus.connect",
-                "must list at least one endpoint, e.g. [\"tcp/127.0.0.1:7447\"]",
-            ));
+            return Err(self.err("bus.connect", "must list at least one endpoint, e.g. [\"tcp/127.0.0.1:7447\"]"));
         }
         for (i, ep) in self.bus.connect.iter().enumerate() {
             validate_endpoint("", ep)
@@ -218,21 +201,13 @@ impl Manifest {
         }
         if let Some(r) = &self.bus.router {
             for (i, ep) in r.listen.iter().enumerate() {
-                validate_endpoint("", ep).map_err(|e| {
-                    self.err(
-                        format!("bus.router.listen[{i}]"),
-                        strip_field(&e.to_string()),
-                    )
-                })?;
+                validate_endpoint("", ep)
+                    .map_err(|e| self.err(format!("bus.router.listen[{i}]"), strip_field(&e.to_string())))?;
             }
             if !self.hosts.is_empty() && !self.hosts.contains_key(&r.host) {
                 return Err(self.err(
                     "bus.router.host",
-                    format!(
-                        "unknown host {:?}, expected one of {:?}",
-                        r.host,
-                        self.host_names()
-                    ),
+                    format!("unknown host {:?}, expected one of {:?}", r.host, self.host_names()),
                 ));
             }
         }
@@ -243,80 +218,52 @@ impl Manifest {
             }
         }
         if self.supervisor.grace_ms == 0 || self.supervisor.grace_ms > 600_000 {
-            return Err(self.err(
-                "supervisor.grace_ms",
-                format!("expected 1 to 600000 ms, got {}", self.supervisor.grace_ms),
-            ));
+            return Err(
+                self.err("supervisor.grace_ms", format!("expected 1 to 600000 ms, got {}", self.supervisor.grace_ms))
+            );
         }
         let mut seen: HashMap<&str, usize> = HashMap::new();
         for (i, n) in self.nodes.iter().enumerate() {
             let field = |f: &str| format!("node[{i}].{f}");
             NodeName::new(n.name.clone()).map_err(|e| self.err(field("name"), e.to_string()))?;
             if let Some(first) = seen.insert(&n.name, i) {
-                return Err(self.err(
-                    field("name"),
-                    format!("duplicate node name {:?} (also node[{first}])", n.name),
-                ));
+                return Err(self.err(field("name"), format!("duplicate node name {:?} (also node[{first}])", n.name)));
             }
             match (&n.bin, &n.command) {
-                (Some(_), Some(_)) => {
-                    return Err(self.err(field("bin"), "give either `bin` or `command`, not both"))
-                }
+                (Some(_), Some(_)) => return Err(self.err(field("bin"), "give either `bin` or `command`, not both")),
                 (None, None) => {
-                    return Err(self.err(
-                        field("bin"),
-                        "expected `bin = \"react-<node>\"` or `command = [\"program\", ...]`",
-                    ))
+                    return Err(
+                        self.err(field("bin"), "expected `bin = \"react-<node>\"` or `command = [\"program\", ...]`")
+                    )
                 }
-                (Some(b), None) if b.trim().is_empty() => {
-                    return Err(self.err(field("bin"), "must not be empty"))
-                }
+                (Some(b), None) if b.trim().is_empty() => return Err(self.err(field("bin"), "must not be empty")),
                 (None, Some(c)) if c.is_empty() || c[0].trim().is_empty() => {
-                    return Err(self.err(
-                        field("command"),
-                        "expected a non-empty argv, e.g. [\"python3\", \"tap.py\"]",
-                    ))
+                    return Err(self.err(field("command"), "expected a non-empty argv, e.g. [\"python3\", \"tap.py\"]"))
                 }
                 _ => {}
             }
             if n.config.is_some() && n.config_file.is_some() {
-                return Err(self.err(
-                    field("config"),
-                    "give either `config` or `config_file`, not both",
-                ));
+                return Err(self.err(field("config"), "give either `config` or `config_file`, not both"));
             }
             if let Some(cf) = &n.config_file {
                 let p = self.dir.join(cf);
                 if !p.is_file() {
-                    return Err(self.err(
-                        field("config_file"),
-                        format!("no such file {}", p.display()),
-                    ));
+                    return Err(self.err(field("config_file"), format!("no such file {}", p.display())));
                 }
             }
             if n.backoff_ms == 0 || n.backoff_ms > 60_000 {
-                return Err(self.err(
-                    field("backoff_ms"),
-                    format!("expected 1 to 60000 ms, got {}", n.backoff_ms),
-                ));
+                return Err(self.err(field("backoff_ms"), format!("expected 1 to 60000 ms, got {}", n.backoff_ms)));
             }
             match &n.host {
                 Some(h) if !self.hosts.is_empty() && !self.hosts.contains_key(h) => {
-                    return Err(self.err(
-                        field("host"),
-                        format!(
-                            "unknown host {h:?}, expected one of {:?}",
-                            self.host_names()
-                        ),
-                    ));
+                    return Err(
+                        self.err(field("host"), format!("unknown host {h:?}, expected one of {:?}", self.host_names()))
+                    );
                 }
                 None if self.hosts.len() > 1 => {
                     return Err(self.err(
                         field("host"),
-                        format!(
-                            "the manifest has several hosts; expected one of {:?}",
-                            self.host_names()
-                        ),
+                        format!("the manifest has several hosts; expected one of {:?}", self.host_names()),
                     ));
                 }
                 _ => {}
@@ -341,26 +288,23 @@ impl Manifest {
             if self.hosts.is_empty() || self.hosts.contains_key(h) {
                 return Ok(Some(h.to_string()));
             }
-            return Err(self.err(
-                "--host",
-                format!(
-                    "unknown host {h:?}, expected one of {:?}",
-                    self.host_names()
-                ),
-            ));
+            return Err(self.err("--host", format!("unknown host {h:?}, expected one of {:?}", self.host_names())));
         }
         match self.hosts.len() {
             0 => Ok(None),
             1 => Ok(self.hosts.keys().next().cloned()),
             _ => {
-                let me = nix::unistd::gethostname()
-                    .ok()
-                    .and_then(|h| h.into_string().ok())
-                    .unwrap_or_default();
+                let me = nix::unistd::gethostname().ok().and_then(|h| h.into_string().ok()).unwrap_or_default();
                 if self.hosts.contains_key(&me) {
                     Ok(Some(me))
                 } else {
-                    Err(self.err("--host", format!("several hosts and none is this machine ({me:?}): pass --host, one of {:?}", self.host_names())))
+                    Err(self.err(
+                        "--host",
+                        format!(
+                            "several hosts and none is this machine ({me:?}): pass --host, one of {:?}",
+                            self.host_names()
+                        ),
+                    ))
                 }
             }
         }
@@ -395,8 +339,7 @@ impl Manifest {
     /// Replaces every endpoint (connect and router listen) with `endpoint` (tests and
     /// several graphs on one machine).
     pub fn override_endpoint(&mut self, endpoint: &str) -> Result<(), ManifestError> {
-        validate_endpoint("", endpoint)
-            .map_err(|e| self.err("--endpoint", strip_field(&e.to_string())))?;
+        validate_endpoint("", endpoint).map_err(|e| self.err("--endpoint", strip_field(&e.to_string())))?;
         self.bus.connect = vec![endpoint.to_string()];
         if let Some(r) = &mut self.bus.router {
             r.listen = vec![endpoint.to_string()];
@@ -406,11 +349,7 @@ impl Manifest {
 
     /// Resolves this host's nodes: programs found, config files located. `react_dir` is
     /// where the `react` binary lives (node binaries are built next to it).
-    pub fn plan(
-        &self,
-        host: Option<&str>,
-        react_dir: &Path,
-    ) -> Result<Vec<LaunchSpec>, ManifestError> {
+    pub fn plan(&self, host: Option<&str>, react_dir: &Path) -> Result<Vec<LaunchSpec>, ManifestError> {
         let mut out = Vec::new();
         for (i, n) in self.nodes.iter().enumerate() {
             if !self.runs_on(n, host) {
@@ -431,10 +370,7 @@ impl Manifest {
                 }
                 (None, Some(argv)) => {
                     let program = resolve_bin(&argv[0], &self.dir, react_dir).ok_or_else(|| {
-                        self.err(
-                            format!("node[{i}].command[0]"),
-                            format!("no executable {:?} on PATH", argv[0]),
-                        )
+                        self.err(format!("node[{i}].command[0]"), format!("no executable {:?} on PATH", argv[0]))
                     })?;
                     (program, argv[1..].to_vec())
                 }
@@ -460,16 +396,12 @@ impl Manifest {
 
 fn strip_field(s: &str) -> String {
     // validate_endpoint's message is "bus config: <field>: <problem>"; keep the problem.
-    s.trim_start_matches("bus config: ")
-        .trim_start_matches(": ")
-        .to_string()
+    s.trim_start_matches("bus config: ").trim_start_matches(": ").to_string()
 }
 
 fn is_executable(p: &Path) -> bool {
     use std::os::unix::fs::PermissionsExt;
-    p.metadata()
-        .map(|m| m.is_file() && m.permissions().mode() & 0o111 != 0)
-        .unwrap_or(false)
+    p.metadata().map(|m| m.is_file() && m.permissions().mode() & 0o111 != 0).unwrap_or(false)
 }
 
 /// A path (relative to the manifest), else next to `react`, else on PATH.
@@ -502,8 +434,7 @@ mod tests {
 
     #[test]
     fn minimal_manifest_gets_defaults() {
-        let m = load_str("[[node]]\nname = \"a\"\ncommand = [\"sh\", \"-c\", \"true\"]\n")
-            .expect("valid");
+        let m = load_str("[[node]]\nname = \"a\"\ncommand = [\"sh\", \"-c\", \"true\"]\n").expect("valid");
         assert_eq!(m.bus.connect, vec!["tcp/127.0.0.1:7447"]);
         assert_eq!(m.nodes[0].restart, RestartPolicy::Never);
         assert!(m.nodes[0].required);
@@ -514,7 +445,10 @@ mod tests {
     fn errors_name_the_field() {
         let cases = [
             ("[[node]]\nname = \"a\"\ncommand = [\"sh\"]\nrestat = \"never\"\n", "restat"),
-            ("[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n", "node[1].name: duplicate node name \"a\" (also node[0])"),
+            (
+                "[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n",
+                "node[1].name: duplicate node name \"a\" (also node[0])",
+            ),
             ("[bus]\nconnect = [\"127.0.0.1:7447\"]\n", "bus.connect[0]"),
             ("[bus]\nconnect = [\"udp/127.0.0.1:7447\"]\n", "bus.connect[0]"),
             ("[[node]]\nname = \"a\"\n", "node[0].bin: expected"),
@@ -533,16 +467,9 @@ mod tests {
 
     #[test]
     fn missing_binary_is_reported_before_start() {
-        let m =
-            load_str("[[node]]\nname = \"sim\"\nbin = \"react-no-such-node\"\n").expect("valid");
-        let e = m
-            .plan(None, Path::new("/nonexistent"))
-            .expect_err("missing")
-            .to_string();
-        assert!(
-            e.contains("node[0].bin") && e.contains("react-no-such-node"),
-            "{e}"
-        );
+        let m = load_str("[[node]]\nname = \"sim\"\nbin = \"react-no-such-node\"\n").expect("valid");
+        let e = m.plan(None, Path::new("/nonexistent")).expect_err("missing").to_string();
+        assert!(e.contains("node[0].bin") && e.contains("react-no-such-node"), "{e}");
     }
 
     #[test]

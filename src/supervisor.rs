@@ -58,19 +58,15 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
 
-    let state = tempfile::Builder::new()
-        .prefix("react-up-")
-        .tempdir()
-        .context("creating the state directory")?;
+    let state = tempfile::Builder::new().prefix("react-up-").tempdir().context("creating the state directory")?;
     let mut launches = Vec::with_capacity(plan.len());
     for l in plan {
         let config_file = match (&l.spec.config, &l.config_file) {
             (Some(table), _) => {
                 let path = state.path().join(format!("{}.toml", l.name));
-                let text = toml::to_string(table)
-                    .with_context(|| format!("node {}: serialising [node.config]", l.name))?;
-                std::fs::write(&path, text)
-                    .with_context(|| format!("writing {}", path.display()))?;
+                let text =
+                    toml::to_string(table).with_context(|| format!("node {}: serialising [node.config]", l.name))?;
+                std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
                 Some(path)
             }
             (None, f) => f.clone(),
@@ -98,17 +94,10 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
 
     let router = if serves_router {
         let listen = m.router_listen();
-        let args = BusArgs {
-            mode: Some(Mode::Router),
-            listen: listen.clone(),
-            ..BusArgs::default()
-        };
-        let bus = Bus::open(&args).await.with_context(|| {
-            format!(
-                "serving the bus on {} (is another `react up` using it?)",
-                listen.join(", ")
-            )
-        })?;
+        let args = BusArgs { mode: Some(Mode::Router), listen: listen.clone(), ..BusArgs::default() };
+        let bus = Bus::open(&args)
+            .await
+            .with_context(|| format!("serving the bus on {} (is another `react up` using it?)", listen.join(", ")))?;
         info!(endpoints = %listen.join(", "), "bus router up");
         Some(bus)
     } else {
@@ -125,13 +114,7 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
 
     let mut tasks = JoinSet::new();
     for l in launches {
-        let ctx = NodeCtx {
-            env: env.clone(),
-            shutdown: shutdown.clone(),
-            kill_now: kill_now.clone(),
-            grace,
-            width,
-        };
+        let ctx = NodeCtx { env: env.clone(), shutdown: shutdown.clone(), kill_now: kill_now.clone(), grace, width };
         tasks.spawn(async move {
             let required = l.spec.required;
             let name = l.name.clone();
@@ -177,16 +160,9 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
 }
 
 fn print_plan(m: &Manifest, host: Option<&str>, plan: &[LaunchSpec], router: bool) {
-    let label = if m.name.is_empty() {
-        String::new()
-    } else {
-        format!(" ({})", m.name)
-    };
+    let label = if m.name.is_empty() { String::new() } else { format!(" ({})", m.name) };
     println!("manifest {}{label} is valid", m.file.display());
-    let about = host
-        .and_then(|h| m.hosts.get(h))
-        .map(|h| h.description.as_str())
-        .filter(|d| !d.is_empty());
+    let about = host.and_then(|h| m.hosts.get(h)).map(|h| h.description.as_str()).filter(|d| !d.is_empty());
     match about {
         Some(d) => println!("host: {} - {d}", host.unwrap_or_default()),
         None => println!("host: {}", host.unwrap_or("(single host)")),
@@ -198,10 +174,9 @@ fn print_plan(m: &Manifest, host: Option<&str>, plan: &[LaunchSpec], router: boo
     for l in plan {
         let policy = match l.spec.restart {
             RestartPolicy::Never => "never".to_string(),
-            RestartPolicy::OnFailure => format!(
-                "on-failure (max {}, back-off {} ms)",
-                l.spec.max_restarts, l.spec.backoff_ms
-            ),
+            RestartPolicy::OnFailure => {
+                format!("on-failure (max {}, back-off {} ms)", l.spec.max_restarts, l.spec.backoff_ms)
+            }
         };
         println!(
             "node {}: {} {}  restart={}  required={}",
@@ -275,10 +250,7 @@ fn describe_status(s: std::process::ExitStatus) -> String {
     use std::os::unix::process::ExitStatusExt;
     match (s.code(), s.signal()) {
         (Some(c), _) => format!("exited with status {c}"),
-        (None, Some(sig)) => format!(
-            "killed by signal {}",
-            Signal::try_from(sig).map(|s| s.as_str()).unwrap_or("?")
-        ),
+        (None, Some(sig)) => format!("killed by signal {}", Signal::try_from(sig).map(|s| s.as_str()).unwrap_or("?")),
         _ => "ended".into(),
     }
 }
@@ -324,9 +296,7 @@ fn set_parent_death_signal(cmd: &mut Command) {
     // SAFETY: the closure runs between fork and exec and only calls prctl(2), which is
     // async-signal-safe; it allocates nothing and touches no locks.
     unsafe {
-        cmd.pre_exec(|| {
-            nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(std::io::Error::from)
-        });
+        cmd.pre_exec(|| nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(std::io::Error::from));
     }
 }
 

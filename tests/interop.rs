@@ -16,25 +16,11 @@ async fn python_decodes_frames_commands_and_setpoints_by_field_name() {
     let ep = free_endpoint();
     let rig = RigName::new("py0").unwrap();
     // A router like `react up` serves; Python joins it as a client.
-    let bus = Bus::open(&BusArgs {
-        mode: Some(Mode::Router),
-        listen: vec![ep.clone()],
-        ..Default::default()
-    })
-    .await
-    .unwrap();
-    let sensors = bus
-        .publisher::<SensorFrame>(&topics::sensors(&rig))
-        .await
-        .unwrap();
-    let cmd = bus
-        .publisher::<FlapCommand>(&topics::cmd(&rig))
-        .await
-        .unwrap();
-    let setpoint = bus
-        .publisher::<FlapSetpoint>(&topics::setpoint(&rig))
-        .await
-        .unwrap();
+    let bus =
+        Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.clone()], ..Default::default() }).await.unwrap();
+    let sensors = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
+    let cmd = bus.publisher::<FlapCommand>(&topics::cmd(&rig)).await.unwrap();
+    let setpoint = bus.publisher::<FlapSetpoint>(&topics::setpoint(&rig)).await.unwrap();
 
     let mut frame = SensorFrame::zeroed(41, now_ns(), 15.0, 1.225, 1.5e-5);
     for (k, p) in frame.pressure_pa.iter_mut().enumerate() {
@@ -62,10 +48,7 @@ async fn python_decodes_frames_commands_and_setpoints_by_field_name() {
     };
 
     let mut py = Proc::spawn(
-        Command::new(python())
-            .arg(repo_root().join("tests/python/interop_sub.py"))
-            .arg(&ep)
-            .arg(rig.as_str()),
+        Command::new(python()).arg(repo_root().join("tests/python/interop_sub.py")).arg(&ep).arg(rig.as_str()),
     );
     py.wait_for_line("\"ready\"", Duration::from_secs(30));
     // Publish until Python has all three (its subscription propagates asynchronously).
@@ -86,10 +69,7 @@ async fn python_decodes_frames_commands_and_setpoints_by_field_name() {
         .filter(|v: &serde_json::Value| v.get("type").is_some())
         .collect();
     let get = |t: &str| {
-        decoded
-            .iter()
-            .find(|v| v["type"] == t)
-            .unwrap_or_else(|| panic!("{t} not decoded:\n{}", py.output()))["msg"]
+        decoded.iter().find(|v| v["type"] == t).unwrap_or_else(|| panic!("{t} not decoded:\n{}", py.output()))["msg"]
             .clone()
     };
 

@@ -12,41 +12,21 @@ use support::*;
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn nodes_and_topics_report_a_live_node() {
     let ep = free_endpoint();
-    let router = Bus::open(&BusArgs {
-        mode: Some(Mode::Router),
-        listen: vec![ep.clone()],
-        ..Default::default()
-    })
-    .await
-    .unwrap();
-    let node_bus = Bus::open(&BusArgs::connect_to(ep.clone(), Mode::Peer))
-        .await
-        .unwrap();
-    let node = Node::join(NodeName::new("probe-node").unwrap(), &node_bus)
-        .await
-        .unwrap();
+    let router =
+        Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.clone()], ..Default::default() }).await.unwrap();
+    let node_bus = Bus::open(&BusArgs::connect_to(ep.clone(), Mode::Peer)).await.unwrap();
+    let node = Node::join(NodeName::new("probe-node").unwrap(), &node_bus).await.unwrap();
     tokio::time::sleep(Duration::from_millis(1200)).await;
 
     let ep1 = ep.clone();
     let run = move |args: &[&str]| {
-        let out = Command::new(react_bin())
-            .args(args)
-            .args(["--connect", &ep1])
-            .output()
-            .unwrap();
-        assert!(
-            out.status.success(),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let out = Command::new(react_bin()).args(args).args(["--connect", &ep1]).output().unwrap();
+        assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
         String::from_utf8_lossy(&out.stdout).into_owned()
     };
     let ep2 = ep.clone();
     let nodes = tokio::task::spawn_blocking(move || {
-        let out = Command::new(react_bin())
-            .args(["nodes", "--json", "--connect", &ep2])
-            .output()
-            .unwrap();
+        let out = Command::new(react_bin()).args(["nodes", "--json", "--connect", &ep2]).output().unwrap();
         String::from_utf8_lossy(&out.stdout).into_owned()
     })
     .await
@@ -58,15 +38,9 @@ async fn nodes_and_topics_report_a_live_node() {
         .unwrap_or_else(|| panic!("probe-node not listed: {nodes}"));
     assert_eq!(entry["alive"], true);
     assert_eq!(entry["stats"]["node"], "probe-node");
-    assert!(
-        entry["stats"]["published"].as_u64().unwrap() >= 1,
-        "{entry}"
-    );
+    assert!(entry["stats"]["published"].as_u64().unwrap() >= 1, "{entry}");
 
-    let topics =
-        tokio::task::spawn_blocking(move || run(&["topics", "--json", "--seconds", "2.5"]))
-            .await
-            .unwrap();
+    let topics = tokio::task::spawn_blocking(move || run(&["topics", "--json", "--seconds", "2.5"])).await.unwrap();
     let stats: serde_json::Value = topics
         .lines()
         .filter_map(|l| serde_json::from_str(l).ok())

@@ -13,12 +13,7 @@ const T: Duration = Duration::from_secs(30);
 
 fn up(manifest: &std::path::Path, endpoint: &str) -> Proc {
     Proc::spawn(
-        Command::new(react_bin())
-            .arg("up")
-            .arg(manifest)
-            .arg("--endpoint")
-            .arg(endpoint)
-            .env("RUST_LOG", "info"),
+        Command::new(react_bin()).arg("up").arg(manifest).arg("--endpoint").arg(endpoint).env("RUST_LOG", "info"),
     )
 }
 
@@ -57,24 +52,10 @@ command = ["sh", "-c", "echo $$ > {pid}; trap 'echo worker got SIGINT; exit 0' I
 
     // A tool reads what the node publishes, through the router, as JSON lines.
     let out = Command::new(react_bin())
-        .args([
-            "tap",
-            "react/t0/**",
-            "--json",
-            "--count",
-            "3",
-            "--timeout",
-            "20",
-            "--connect",
-            &ep,
-        ])
+        .args(["tap", "react/t0/**", "--json", "--count", "3", "--timeout", "20", "--connect", &ep])
         .output()
         .unwrap();
-    assert!(
-        out.status.success(),
-        "tap failed: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "tap failed: {}", String::from_utf8_lossy(&out.stderr));
     let lines: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
         .lines()
         .map(|l| serde_json::from_str(l).expect("one JSON object per line"))
@@ -89,20 +70,13 @@ command = ["sh", "-c", "echo $$ > {pid}; trap 'echo worker got SIGINT; exit 0' I
         assert!(v["size"].as_u64().unwrap() > 0);
     }
 
-    let worker_pid: i32 = std::fs::read_to_string(&pidfile)
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap();
+    let worker_pid: i32 = std::fs::read_to_string(&pidfile).unwrap().trim().parse().unwrap();
     assert!(alive(worker_pid));
     let t0 = Instant::now();
     graph.signal(Signal::SIGINT);
     let status = graph.wait_exit(T);
     assert!(status.success(), "clean stop exits 0:\n{}", graph.output());
-    assert!(
-        t0.elapsed() < Duration::from_secs(3),
-        "well-behaved nodes stop well within the grace period"
-    );
+    assert!(t0.elapsed() < Duration::from_secs(3), "well-behaved nodes stop well within the grace period");
     assert!(
         graph.output().contains("worker | worker got SIGINT"),
         "logs are forwarded with the node prefix:\n{}",
@@ -131,27 +105,13 @@ backoff_ms = 50
     );
     let mut graph = up(&manifest, &free_endpoint());
     let status = graph.wait_exit(T);
-    assert_eq!(
-        status.code(),
-        Some(1),
-        "a required node that fails exits non-zero:\n{}",
-        graph.output()
-    );
+    assert_eq!(status.code(), Some(1), "a required node that fails exits non-zero:\n{}", graph.output());
     let runs = std::fs::read_to_string(&marker).unwrap().lines().count();
     assert_eq!(runs, 3, "first run plus two restarts");
     let out = graph.output();
-    assert!(
-        out.contains("restart 1/2") && out.contains("restart 2/2"),
-        "{out}"
-    );
-    assert!(
-        out.contains("exited with status 3 (after 2 restarts)"),
-        "{out}"
-    );
-    assert!(
-        out.contains("flaky | crashing"),
-        "stderr forwarded with prefix: {out}"
-    );
+    assert!(out.contains("restart 1/2") && out.contains("restart 2/2"), "{out}");
+    assert!(out.contains("exited with status 3 (after 2 restarts)"), "{out}");
+    assert!(out.contains("flaky | crashing"), "stderr forwarded with prefix: {out}");
 }
 
 #[test]
@@ -172,10 +132,7 @@ command = ["sh", "-c", "trap 'exit 0' INT; while :; do sleep 0.05; done"]
     );
     let mut graph = up(&manifest, &free_endpoint());
     graph.wait_for_line("optional node failed: exited with status 4", T);
-    assert!(
-        graph.child.try_wait().unwrap().is_none(),
-        "graph still running"
-    );
+    assert!(graph.child.try_wait().unwrap().is_none(), "graph still running");
     graph.signal(Signal::SIGINT);
     assert!(graph.wait_exit(T).success());
 }
@@ -204,20 +161,13 @@ command = ["sh", "-c", "echo $$ > {p}; trap '' INT; while :; do sleep 0.05; done
     while !pidfile.exists() && Instant::now() < deadline {
         std::thread::sleep(Duration::from_millis(20));
     }
-    let pid: i32 = std::fs::read_to_string(&pidfile)
-        .unwrap()
-        .trim()
-        .parse()
-        .unwrap();
+    let pid: i32 = std::fs::read_to_string(&pidfile).unwrap().trim().parse().unwrap();
     let t0 = Instant::now();
     graph.signal(Signal::SIGINT);
     let status = graph.wait_exit(T);
     let took = t0.elapsed();
     assert!(status.success());
-    assert!(
-        took >= Duration::from_millis(600),
-        "waited for the grace period ({took:?})"
-    );
+    assert!(took >= Duration::from_millis(600), "waited for the grace period ({took:?})");
     assert!(took < Duration::from_secs(5), "then killed ({took:?})");
     assert!(graph.output().contains("SIGKILL"), "{}", graph.output());
     assert!(!alive(pid), "stubborn node is gone");
@@ -229,29 +179,16 @@ fn manifest_errors_are_reported_before_anything_starts() {
     let marker = dir.path().join("started");
     let cases = [
         ("restat = \"never\"", "unknown field `restat`"),
-        (
-            "[[node]]\nname = \"a\"\ncommand = [\"sh\"]",
-            "node[1].name: duplicate node name \"a\"",
-        ),
+        ("[[node]]\nname = \"a\"\ncommand = [\"sh\"]", "node[1].name: duplicate node name \"a\""),
         ("bin = \"react-does-not-exist\"", "react-does-not-exist"),
     ];
     for (extra, want) in cases {
-        let text = format!(
-            "[[node]]\nname = \"a\"\ncommand = [\"sh\", \"-c\", \"touch {}\"]\n{extra}\n",
-            marker.display()
-        );
+        let text =
+            format!("[[node]]\nname = \"a\"\ncommand = [\"sh\", \"-c\", \"touch {}\"]\n{extra}\n", marker.display());
         // The `bin` case replaces the command.
-        let text = if extra.starts_with("bin") {
-            format!("[[node]]\nname = \"a\"\n{extra}\n")
-        } else {
-            text
-        };
+        let text = if extra.starts_with("bin") { format!("[[node]]\nname = \"a\"\n{extra}\n") } else { text };
         let manifest = write_manifest(dir.path(), &text);
-        let out = Command::new(react_bin())
-            .arg("up")
-            .arg(&manifest)
-            .output()
-            .unwrap();
+        let out = Command::new(react_bin()).arg("up").arg(&manifest).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{extra}: {err}");
         assert!(err.contains(want), "{extra}: {err}");
@@ -259,16 +196,9 @@ fn manifest_errors_are_reported_before_anything_starts() {
         assert!(!marker.exists(), "nothing started for {extra}");
     }
     let bad_ep = write_manifest(dir.path(), "[bus]\nconnect = [\"tcp:127.0.0.1\"]\n");
-    let out = Command::new(react_bin())
-        .arg("up")
-        .arg(&bad_ep)
-        .output()
-        .unwrap();
+    let out = Command::new(react_bin()).arg("up").arg(&bad_ep).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains("bus.connect[0]") && err.contains("tcp:127.0.0.1"),
-        "{err}"
-    );
+    assert!(err.contains("bus.connect[0]") && err.contains("tcp:127.0.0.1"), "{err}");
 }
 
 #[test]
@@ -281,17 +211,9 @@ fn check_prints_the_plan_of_each_shipped_manifest() {
         let text = std::fs::read_to_string(&path).unwrap();
         let hosts: Vec<String> = text
             .lines()
-            .filter_map(|l| {
-                l.strip_prefix("[hosts.")
-                    .and_then(|r| r.strip_suffix(']'))
-                    .map(str::to_string)
-            })
+            .filter_map(|l| l.strip_prefix("[hosts.").and_then(|r| r.strip_suffix(']')).map(str::to_string))
             .collect();
-        let hosts = if hosts.len() > 1 {
-            hosts
-        } else {
-            vec![String::new()]
-        };
+        let hosts = if hosts.len() > 1 { hosts } else { vec![String::new()] };
         for host in hosts {
             let mut cmd = Command::new(react_bin());
             cmd.arg("up").arg(&path).arg("--check");
@@ -299,12 +221,7 @@ fn check_prints_the_plan_of_each_shipped_manifest() {
                 cmd.args(["--host", &host]);
             }
             let out = cmd.output().unwrap();
-            assert!(
-                out.status.success(),
-                "{} --host {host}: {}",
-                path.display(),
-                String::from_utf8_lossy(&out.stderr)
-            );
+            assert!(out.status.success(), "{} --host {host}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
             assert!(String::from_utf8_lossy(&out.stdout).contains("is valid"));
         }
     }

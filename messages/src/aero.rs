@@ -29,11 +29,7 @@ pub fn pressure_coefficient(p_pa: f32, q_pa: f32) -> Option<f32> {
 
 /// Cp of all 64 taps, written into `out` (no allocation: used on the 100 Hz path).
 /// Returns false, leaving `out` untouched, when q is unusable or a tap is not finite.
-pub fn pressure_coefficients_into(
-    p_pa: &[f32; N_TAPS],
-    q_pa: f32,
-    out: &mut [f32; N_TAPS],
-) -> bool {
+pub fn pressure_coefficients_into(p_pa: &[f32; N_TAPS], q_pa: f32, out: &mut [f32; N_TAPS]) -> bool {
     let Some(q) = usable_q(q_pa) else {
         return false;
     };

@@ -38,27 +38,17 @@ pub struct EncodeError {
 
 /// Encodes a message as a MessagePack map with named fields.
 pub fn encode<M: Message>(msg: &M) -> Result<Vec<u8>, EncodeError> {
-    rmp_serde::to_vec_named(msg).map_err(|source| EncodeError {
-        type_name: M::TYPE_NAME,
-        source,
-    })
+    rmp_serde::to_vec_named(msg).map_err(|source| EncodeError { type_name: M::TYPE_NAME, source })
 }
 
 /// Decodes and validates a message. Never panics, whatever the bytes.
 pub fn decode<M: Message>(bytes: &[u8]) -> Result<M, DecodeError> {
-    let err = |problem: String| DecodeError {
-        type_name: M::TYPE_NAME,
-        len: bytes.len(),
-        problem,
-    };
+    let err = |problem: String| DecodeError { type_name: M::TYPE_NAME, len: bytes.len(), problem };
     let mut de = rmp_serde::Deserializer::new(std::io::Cursor::new(bytes));
     let msg = M::deserialize(&mut de).map_err(|e| err(e.to_string()))?;
     let used = de.position() as usize;
     if used != bytes.len() {
-        return Err(err(format!(
-            "{} trailing bytes after the message",
-            bytes.len() - used
-        )));
+        return Err(err(format!("{} trailing bytes after the message", bytes.len() - used)));
     }
     msg.validate().map_err(err)?;
     Ok(msg)

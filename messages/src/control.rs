@@ -127,9 +127,7 @@ impl Message for SimControlRequest {
 
     fn validate(&self) -> Result<(), String> {
         match self.u_inf_mps {
-            Some(u) if !(u.is_finite() && u > 0.0) => {
-                Err(format!("u_inf_mps must be finite and > 0, got {u}"))
-            }
+            Some(u) if !(u.is_finite() && u > 0.0) => Err(format!("u_inf_mps must be finite and > 0, got {u}")),
             _ => Ok(()),
         }
     }

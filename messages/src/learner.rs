@@ -33,10 +33,7 @@ impl Message for PolicyRelease {
     fn validate(&self) -> Result<(), String> {
         let hex = self.sha256.len() == 64 && self.sha256.bytes().all(|b| b.is_ascii_hexdigit());
         if !hex {
-            return Err(format!(
-                "sha256 must be 64 hex digits, got {:?}",
-                self.sha256
-            ));
+            return Err(format!("sha256 must be 64 hex digits, got {:?}", self.sha256));
         }
         if self.checkpoint_key.is_empty() {
             return Err("checkpoint_key must not be empty".into());

@@ -24,9 +24,7 @@ mod stats;
 pub mod topics;
 
 pub use codec::{decode, encode, DecodeError, EncodeError, Message};
-pub use control::{
-    ControlMode, EStop, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply, SimControlRequest,
-};
+pub use control::{ControlMode, EStop, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply, SimControlRequest};
 pub use learner::PolicyRelease;
 pub use piv::{PivFrame, PivTrigger};
 pub use sensor::{FlapCommand, FlapSetpoint, SensorFrame, SetpointReason, N_FLAPS, N_TAPS};
@@ -38,8 +36,5 @@ pub use topics::{NodeName, RigName};
 /// All processes of one machine share this clock, so a subscriber can compute the
 /// publish-to-receive latency of a message stamped by another process.
 pub fn now_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }

@@ -23,10 +23,7 @@ impl Message for PivTrigger {
 
     fn validate(&self) -> Result<(), String> {
         if !(self.rate_hz.is_finite() && self.rate_hz > 0.0) {
-            return Err(format!(
-                "rate_hz must be finite and > 0, got {}",
-                self.rate_hz
-            ));
+            return Err(format!("rate_hz must be finite and > 0, got {}", self.rate_hz));
         }
         Ok(())
     }
@@ -67,10 +64,7 @@ impl Message for PivFrame {
         ];
         for (field, got, want) in checks {
             if got != want {
-                return Err(format!(
-                    "{field} has {got} values, expected {want} (nx={}, nz={})",
-                    self.nx, self.nz
-                ));
+                return Err(format!("{field} has {got} values, expected {want} (nx={}, nz={})", self.nx, self.nz));
             }
         }
         Ok(())

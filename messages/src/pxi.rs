@@ -46,10 +46,7 @@ pub fn encode_observation(channels: &[f64; OBS_DOUBLES], out: &mut [u8; OBS_BYTE
 pub fn decode_action(bytes: &[u8]) -> Result<[f64; ACTION_DOUBLES], PxiError> {
     let v = decode_doubles::<ACTION_DOUBLES>(bytes)?;
     if let Some((index, value)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
-        return Err(PxiError::NotFinite {
-            index,
-            value: *value,
-        });
+        return Err(PxiError::NotFinite { index, value: *value });
     }
     Ok(v)
 }
@@ -64,10 +61,7 @@ pub fn encode_action(outputs: &[f64; ACTION_DOUBLES]) -> [u8; ACTION_BYTES] {
 
 fn decode_doubles<const N: usize>(bytes: &[u8]) -> Result<[f64; N], PxiError> {
     if bytes.len() != N * 8 {
-        return Err(PxiError::Size {
-            got: bytes.len(),
-            expected: N * 8,
-        });
+        return Err(PxiError::Size { got: bytes.len(), expected: N * 8 });
     }
     let mut v = [0.0; N];
     for (x, chunk) in v.iter_mut().zip(bytes.chunks_exact(8)) {
@@ -90,10 +84,7 @@ pub struct OutputMap {
 
 impl Default for OutputMap {
     fn default() -> Self {
-        Self {
-            scale: [2.5, 2.5, 0.0, 0.0],
-            offset: [-2.5, -2.5, 0.0, 0.0],
-        }
+        Self { scale: [2.5, 2.5, 0.0, 0.0], offset: [-2.5, -2.5, 0.0, 0.0] }
     }
 }
 
@@ -132,13 +123,7 @@ mod tests {
         encode_observation(&ch, &mut buf);
         assert_eq!(&buf[..8], &(-13.5f64).to_be_bytes());
         assert_eq!(decode_observation(&buf).unwrap(), ch);
-        assert_eq!(
-            decode_observation(&buf[..719]),
-            Err(PxiError::Size {
-                got: 719,
-                expected: 720
-            })
-        );
+        assert_eq!(decode_observation(&buf[..719]), Err(PxiError::Size { got: 719, expected: 720 }));
     }
 
     #[test]
@@ -150,9 +135,6 @@ mod tests {
         let bytes = encode_action(&out);
         assert_eq!(decode_action(&bytes).unwrap(), out);
         let bad = encode_action(&[f64::NAN, 0.0, 0.0, 0.0]);
-        assert!(matches!(
-            decode_action(&bad),
-            Err(PxiError::NotFinite { index: 0, .. })
-        ));
+        assert!(matches!(decode_action(&bad), Err(PxiError::NotFinite { index: 0, .. })));
     }
 }

@@ -34,12 +34,7 @@ pub struct MovingMean {
 
 impl MovingMean {
     pub fn new(window: usize) -> Self {
-        Self {
-            buf: vec![0.0; window.max(1)],
-            next: 0,
-            filled: 0,
-            sum: 0.0,
-        }
+        Self { buf: vec![0.0; window.max(1)], next: 0, filled: 0, sum: 0.0 }
     }
 
     pub fn push(&mut self, v: f64) -> f64 {
@@ -107,12 +102,7 @@ pub struct RewardInput {
 
 impl RewardInput {
     pub fn from_frame(f: &crate::SensorFrame) -> Self {
-        Self {
-            drag_n: f.drag_n,
-            flap_power_w: f.total_flap_power_w(),
-            u_inf_mps: f.u_inf_mps,
-            rho_kgm3: f.rho_kgm3,
-        }
+        Self { drag_n: f.drag_n, flap_power_w: f.total_flap_power_w(), u_inf_mps: f.u_inf_mps, rho_kgm3: f.rho_kgm3 }
     }
 }
 
@@ -184,12 +174,7 @@ mod tests {
     use crate::rig::RigGeometry;
 
     fn input(drag_n: f32, flap_power_w: f32) -> RewardInput {
-        RewardInput {
-            drag_n,
-            flap_power_w,
-            u_inf_mps: 15.0,
-            rho_kgm3: 1.225,
-        }
+        RewardInput { drag_n, flap_power_w, u_inf_mps: 15.0, rho_kgm3: 1.225 }
     }
 
     #[test]
@@ -218,13 +203,7 @@ mod tests {
         // Dimensional r = (1.357 − 1.30)·15 − 0.12 W, divided by P_ref = q·U·A.
         let expected = ((1.357 - 1.30) * 15.0 - 0.12) / (q * 15.0 * area);
         assert!((last - expected).abs() < 1e-5, "{last} vs {expected}");
-        assert_eq!(
-            r.push(RewardInput {
-                u_inf_mps: 0.0,
-                ..input(1.3, 0.1)
-            }),
-            None
-        );
+        assert_eq!(r.push(RewardInput { u_inf_mps: 0.0, ..input(1.3, 0.1) }), None);
     }
 
     #[test]

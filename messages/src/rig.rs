@@ -87,10 +87,7 @@ impl RigGeometry {
 
     /// Fills in defaults (an empty tap list becomes the 8 × 8 grid) and checks the rest.
     pub fn validated(mut self) -> Result<Self, GeometryError> {
-        let err = |field: &str, problem: String| GeometryError {
-            field: field.into(),
-            problem,
-        };
+        let err = |field: &str, problem: String| GeometryError { field: field.into(), problem };
         for (field, v) in [
             ("body_length_m", self.body_length_m),
             ("width_m", self.width_m),
@@ -102,33 +99,21 @@ impl RigGeometry {
             }
         }
         if !(self.ground_clearance_m.is_finite() && self.ground_clearance_m >= 0.0) {
-            return Err(err(
-                "ground_clearance_m",
-                format!("must be >= 0, got {}", self.ground_clearance_m),
-            ));
+            return Err(err("ground_clearance_m", format!("must be >= 0, got {}", self.ground_clearance_m)));
         }
         if self.taps.is_empty() {
             self.taps = uniform_grid(self.width_m, self.height_m, 8, 8);
         }
         if self.taps.len() != N_TAPS {
-            return Err(err(
-                "taps",
-                format!("must list {N_TAPS} taps, got {}", self.taps.len()),
-            ));
+            return Err(err("taps", format!("must list {N_TAPS} taps, got {}", self.taps.len())));
         }
         let (hw, hh) = (self.width_m / 2.0 * 1.0001, self.height_m / 2.0 * 1.0001);
         for (k, t) in self.taps.iter().enumerate() {
             if !(t.z_m.is_finite() && t.z_m.abs() <= hw && t.h_m.is_finite() && t.h_m.abs() <= hh) {
-                return Err(err(
-                    &format!("taps[{k}]"),
-                    format!("({}, {}) m is outside the base", t.z_m, t.h_m),
-                ));
+                return Err(err(&format!("taps[{k}]"), format!("({}, {}) m is outside the base", t.z_m, t.h_m)));
             }
             if !(t.weight.is_finite() && t.weight > 0.0) {
-                return Err(err(
-                    &format!("taps[{k}].weight"),
-                    format!("must be > 0, got {}", t.weight),
-                ));
+                return Err(err(&format!("taps[{k}].weight"), format!("must be > 0, got {}", t.weight)));
             }
         }
         Ok(self)
@@ -146,10 +131,7 @@ pub struct Air {
 impl Default for Air {
     /// Sea-level air; ν = 1.5e-5 m²/s gives the paper's Re = 86 400 at 6 m/s on W.
     fn default() -> Self {
-        Self {
-            rho_kgm3: 1.225,
-            nu_m2s: 1.5e-5,
-        }
+        Self { rho_kgm3: 1.225, nu_m2s: 1.5e-5 }
     }
 }
 
@@ -171,20 +153,14 @@ mod tests {
 
     #[test]
     fn bad_geometry_names_the_field() {
-        let g = RigGeometry {
-            width_m: -1.0,
-            ..Default::default()
-        };
+        let g = RigGeometry { width_m: -1.0, ..Default::default() };
         let e = g.validated().expect_err("negative width");
         assert_eq!(e.field, "width_m");
         let mut g = RigGeometry::default();
         g.taps[5].z_m = 1.0;
         let e = g.validated().expect_err("tap outside");
         assert_eq!(e.field, "taps[5]");
-        let g = RigGeometry {
-            taps: uniform_grid(0.216, 0.16, 4, 4),
-            ..Default::default()
-        };
+        let g = RigGeometry { taps: uniform_grid(0.216, 0.16, 4, 4), ..Default::default() };
         assert_eq!(g.validated().expect_err("16 taps").field, "taps");
     }
 

@@ -76,22 +76,13 @@ impl Message for SensorFrame {
         // Pressures and drag may be NaN on the wire (a broken tap is the consumer's call),
         // but the flow conditions scale every coefficient and must be physical.
         if !(self.u_inf_mps.is_finite() && self.u_inf_mps >= 0.0) {
-            return Err(format!(
-                "u_inf_mps must be finite and >= 0, got {}",
-                self.u_inf_mps
-            ));
+            return Err(format!("u_inf_mps must be finite and >= 0, got {}", self.u_inf_mps));
         }
         if !(self.rho_kgm3.is_finite() && self.rho_kgm3 > 0.0) {
-            return Err(format!(
-                "rho_kgm3 must be finite and > 0, got {}",
-                self.rho_kgm3
-            ));
+            return Err(format!("rho_kgm3 must be finite and > 0, got {}", self.rho_kgm3));
         }
         if !(self.nu_m2s.is_finite() && self.nu_m2s > 0.0) {
-            return Err(format!(
-                "nu_m2s must be finite and > 0, got {}",
-                self.nu_m2s
-            ));
+            return Err(format!("nu_m2s must be finite and > 0, got {}", self.nu_m2s));
         }
         Ok(())
     }
@@ -172,9 +163,7 @@ impl Message for FlapSetpoint {
         // A setpoint is what reaches the flaps: NaN or out-of-range is never legitimate.
         for (i, a) in self.action.iter().enumerate() {
             if !a.is_finite() || a.abs() > 1.0 {
-                return Err(format!(
-                    "action[{i}] must be finite and in [-1, 1], got {a}"
-                ));
+                return Err(format!("action[{i}] must be finite and in [-1, 1], got {a}"));
             }
         }
         for (i, a) in self.angle_rad.iter().enumerate() {

@@ -10,8 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{decode, DecodeError, Message};
 use crate::{
-    ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, NodeStats, PivFrame, PivTrigger,
-    PolicyRelease, SensorFrame, SimControlReply, SimControlRequest,
+    ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, NodeStats, PivFrame, PivTrigger, PolicyRelease,
+    SensorFrame, SimControlReply, SimControlRequest,
 };
 
 /// First chunk of every key of the system.
@@ -27,11 +27,7 @@ pub struct NameError {
 }
 
 fn check_chunk(what: &'static str, name: &str) -> Result<(), NameError> {
-    let err = |problem| NameError {
-        what,
-        name: name.to_string(),
-        problem,
-    };
+    let err = |problem| NameError { what, name: name.to_string(), problem };
     if name.is_empty() {
         return Err(err("must not be empty"));
     }
@@ -41,13 +37,9 @@ fn check_chunk(what: &'static str, name: &str) -> Result<(), NameError> {
     if name.starts_with('@') {
         return Err(err("must not start with '@' (reserved by zenoh)"));
     }
-    let ok = name
-        .chars()
-        .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.');
+    let ok = name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_' || c == '.');
     if !ok {
-        return Err(err(
-            "may contain only ASCII letters, digits, '-', '_' and '.'",
-        ));
+        return Err(err("may contain only ASCII letters, digits, '-', '_' and '.'"));
     }
     Ok(())
 }
@@ -169,9 +161,7 @@ pub fn everything() -> String {
 /// The node name of a liveliness or stats key (`react/@alive/<node>`, `react/stats/<node>`).
 pub fn node_of_key(key: &str) -> Option<&str> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
-    let name = rest
-        .strip_prefix("@alive/")
-        .or_else(|| rest.strip_prefix("stats/"))?;
+    let name = rest.strip_prefix("@alive/").or_else(|| rest.strip_prefix("stats/"))?;
     (!name.is_empty() && !name.contains('/')).then_some(name)
 }
 
@@ -228,9 +218,7 @@ impl MessageKind {
 
     /// Looks a type up by name (case-insensitive).
     pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|k| k.name().eq_ignore_ascii_case(name))
+        Self::ALL.into_iter().find(|k| k.name().eq_ignore_ascii_case(name))
     }
 
     /// The type published on `key`, if the key is one of the system's topics.
@@ -282,10 +270,8 @@ impl MessageKind {
     /// against the type exactly as a decoder would check the bytes.
     pub fn encode_from_json(self, value: serde_json::Value) -> Result<Vec<u8>, String> {
         fn typed<M: Message>(value: serde_json::Value) -> Result<Vec<u8>, String> {
-            let msg: M = serde_json::from_value(value)
-                .map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
-            msg.validate()
-                .map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
+            let msg: M = serde_json::from_value(value).map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
+            msg.validate().map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
             crate::encode(&msg).map_err(|e| e.to_string())
         }
         match self {
@@ -389,9 +375,6 @@ mod tests {
         for k in MessageKind::ALL {
             assert_eq!(MessageKind::from_name(k.name()), Some(k));
         }
-        assert_eq!(
-            MessageKind::from_name("sensorframe"),
-            Some(MessageKind::SensorFrame)
-        );
+        assert_eq!(MessageKind::from_name("sensorframe"), Some(MessageKind::SensorFrame));
     }
 }

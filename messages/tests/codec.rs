@@ -5,13 +5,7 @@ use react_messages::topics::MessageKind;
 use react_messages::*;
 
 fn frame(seq: u64) -> SensorFrame {
-    let mut f = SensorFrame::zeroed(
-        seq,
-        1_700_000_000_000_000_000u64.wrapping_add(seq),
-        15.0,
-        1.225,
-        1.5e-5,
-    );
+    let mut f = SensorFrame::zeroed(seq, 1_700_000_000_000_000_000u64.wrapping_add(seq), 15.0, 1.225, 1.5e-5);
     for (k, p) in f.pressure_pa.iter_mut().enumerate() {
         *p = -13.7 + k as f32 * 0.01;
     }
@@ -73,14 +67,7 @@ fn payloads_are_maps_with_the_contract_field_names() {
     }
     assert_eq!(v["pressure_pa"].as_array().unwrap().len(), 64);
     let v: serde_json::Value = rmp_serde::from_slice(&encode(&command()).unwrap()).unwrap();
-    for field in [
-        "seq",
-        "t_ns",
-        "action",
-        "controller",
-        "policy_version",
-        "compute_us",
-    ] {
+    for field in ["seq", "t_ns", "action", "controller", "policy_version", "compute_us"] {
         assert!(v.get(field).is_some(), "FlapCommand lacks {field}");
     }
     let v: serde_json::Value = rmp_serde::from_slice(&encode(&setpoint()).unwrap()).unwrap();
@@ -98,10 +85,7 @@ fn decode_errors_name_the_type_and_the_problem() {
     let bytes = rmp_serde::to_vec_named(&v).unwrap();
     let e = decode::<SensorFrame>(&bytes).unwrap_err();
     assert_eq!(e.type_name, "SensorFrame");
-    assert!(
-        e.to_string().contains("SensorFrame") && e.to_string().contains("64"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("SensorFrame") && e.to_string().contains("64"), "{e}");
 
     // A command where a setpoint was expected.
     let e = decode::<FlapSetpoint>(&encode(&command()).unwrap()).unwrap_err();
@@ -143,13 +127,7 @@ fn every_kind_round_trips_through_json() {
         (MessageKind::FlapSetpoint, encode(&setpoint()).unwrap()),
         (
             MessageKind::EStop,
-            encode(&EStop {
-                t_ns: 1,
-                engage: true,
-                source: "test".into(),
-                reason: "r".into(),
-            })
-            .unwrap(),
+            encode(&EStop { t_ns: 1, engage: true, source: "test".into(), reason: "r".into() }).unwrap(),
         ),
         (
             MessageKind::PivFrame,
@@ -173,9 +151,7 @@ fn every_kind_round_trips_through_json() {
         let again = kind.encode_from_json(json).unwrap();
         assert_eq!(again, bytes, "{kind:?}");
     }
-    let bad = MessageKind::FlapCommand
-        .encode_from_json(serde_json::json!({"seq": 1}))
-        .unwrap_err();
+    let bad = MessageKind::FlapCommand.encode_from_json(serde_json::json!({"seq": 1})).unwrap_err();
     assert!(bad.contains("FlapCommand"), "{bad}");
 }
 

@@ -10,11 +10,7 @@ use std::time::{Duration, Instant};
 
 /// A free loopback TCP port (bound then released).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 pub fn free_endpoint() -> String {
@@ -30,11 +26,7 @@ pub fn react_bin() -> PathBuf {
 /// `make test` does).
 pub fn workspace_bin(name: &str) -> PathBuf {
     let p = react_bin().parent().unwrap().join(name);
-    assert!(
-        p.is_file(),
-        "{} not built: run `cargo build --workspace --bins` (make test does)",
-        p.display()
-    );
+    assert!(p.is_file(), "{} not built: run `cargo build --workspace --bins` (make test does)", p.display());
     p
 }
 
@@ -43,18 +35,10 @@ pub fn python() -> PathBuf {
     if let Some(p) = std::env::var_os("REACT_PYTHON") {
         return PathBuf::from(p);
     }
-    let home = std::env::var_os("HOME")
-        .map(PathBuf::from)
-        .unwrap_or_default();
-    let cache = std::env::var_os("REACT_CACHE_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| home.join(".cache/react-rs"));
+    let home = std::env::var_os("HOME").map(PathBuf::from).unwrap_or_default();
+    let cache = std::env::var_os("REACT_CACHE_DIR").map(PathBuf::from).unwrap_or_else(|| home.join(".cache/react-rs"));
     let p = cache.join("venv-torch-2.13.0/bin/python");
-    assert!(
-        p.is_file(),
-        "{} missing: run scripts/setup.sh (make test does)",
-        p.display()
-    );
+    assert!(p.is_file(), "{} missing: run scripts/setup.sh (make test does)", p.display());
     p
 }
 
@@ -72,12 +56,7 @@ pub struct Proc {
 
 impl Proc {
     pub fn spawn(cmd: &mut Command) -> Proc {
-        let mut child = cmd
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut child = cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
         let (tx, rx) = mpsc::channel();
         for stream in [
             Box::new(child.stdout.take().unwrap()) as Box<dyn std::io::Read + Send>,
@@ -92,11 +71,7 @@ impl Proc {
                 }
             });
         }
-        Proc {
-            child,
-            lines: rx,
-            seen: Vec::new(),
-        }
+        Proc { child, lines: rx, seen: Vec::new() }
     }
 
     pub fn pid(&self) -> i32 {
@@ -118,10 +93,7 @@ impl Proc {
                         return line;
                     }
                 }
-                Err(_) => panic!(
-                    "no line containing {needle:?} within {timeout:?}; output:\n{}",
-                    self.seen.join("\n")
-                ),
+                Err(_) => panic!("no line containing {needle:?} within {timeout:?}; output:\n{}", self.seen.join("\n")),
             }
         }
     }
@@ -133,19 +105,13 @@ impl Proc {
             if let Some(status) = self.child.try_wait().unwrap() {
                 // Give the reader threads a moment to drain.
                 let drain_until = Instant::now() + Duration::from_millis(300);
-                while let Ok(line) = self
-                    .lines
-                    .recv_timeout(drain_until.saturating_duration_since(Instant::now()))
-                {
+                while let Ok(line) = self.lines.recv_timeout(drain_until.saturating_duration_since(Instant::now())) {
                     self.seen.push(line);
                 }
                 return status;
             }
             if Instant::now() > deadline {
-                panic!(
-                    "process did not exit within {timeout:?}; output:\n{}",
-                    self.seen.join("\n")
-                );
+                panic!("process did not exit within {timeout:?}; output:\n{}", self.seen.join("\n"));
             }
             std::thread::sleep(Duration::from_millis(20));
         }

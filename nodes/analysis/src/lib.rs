@@ -14,9 +14,8 @@ pub fn welch_psd(x: &[f64], fs: f64, nperseg: usize) -> Option<(Vec<f64>, Vec<f6
     if nperseg < 8 || x.len() < nperseg || fs <= 0.0 {
         return None;
     }
-    let window: Vec<f64> = (0..nperseg)
-        .map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / nperseg as f64).cos())
-        .collect();
+    let window: Vec<f64> =
+        (0..nperseg).map(|i| 0.5 - 0.5 * (2.0 * std::f64::consts::PI * i as f64 / nperseg as f64).cos()).collect();
     let wss: f64 = window.iter().map(|w| w * w).sum();
     let fft = FftPlanner::new().plan_fft_forward(nperseg);
     let nfreq = nperseg / 2 + 1;
@@ -43,11 +42,7 @@ pub fn welch_psd(x: &[f64], fs: f64, nperseg: usize) -> Option<(Vec<f64>, Vec<f6
         .iter()
         .enumerate()
         .map(|(k, a)| {
-            let one_sided = if k == 0 || (nperseg % 2 == 0 && k == nfreq - 1) {
-                1.0
-            } else {
-                2.0
-            };
+            let one_sided = if k == 0 || (nperseg % 2 == 0 && k == nfreq - 1) { 1.0 } else { 2.0 };
             a * scale * one_sided
         })
         .collect();
@@ -123,12 +118,7 @@ pub fn switches(x: &[f64], threshold: f64) -> Vec<usize> {
 
 /// Frequency of the largest PSD value within `[f_lo, f_hi]`.
 pub fn peak_frequency(freqs: &[f64], psd: &[f64], f_lo: f64, f_hi: f64) -> Option<f64> {
-    freqs
-        .iter()
-        .zip(psd)
-        .filter(|(f, _)| **f >= f_lo && **f <= f_hi)
-        .max_by(|a, b| a.1.total_cmp(b.1))
-        .map(|(f, _)| *f)
+    freqs.iter().zip(psd).filter(|(f, _)| **f >= f_lo && **f <= f_hi).max_by(|a, b| a.1.total_cmp(b.1)).map(|(f, _)| *f)
 }
 
 /// Mean of `psd` over log-spaced bands `edges[i]..edges[i+1]` (NaN for an empty band).
@@ -136,12 +126,8 @@ pub fn band_means(freqs: &[f64], psd: &[f64], edges: &[f64]) -> Vec<f64> {
     edges
         .windows(2)
         .map(|e| {
-            let vals: Vec<f64> = freqs
-                .iter()
-                .zip(psd)
-                .filter(|(f, _)| **f >= e[0] && **f < e[1])
-                .map(|(_, p)| *p)
-                .collect();
+            let vals: Vec<f64> =
+                freqs.iter().zip(psd).filter(|(f, _)| **f >= e[0] && **f < e[1]).map(|(_, p)| *p).collect();
             if vals.is_empty() {
                 f64::NAN
             } else {
@@ -158,9 +144,7 @@ mod tests {
     #[test]
     fn welch_finds_a_sine_and_preserves_power() {
         let fs = 100.0;
-        let x: Vec<f64> = (0..20_000)
-            .map(|i| (2.0 * std::f64::consts::PI * 7.0 * i as f64 / fs).sin())
-            .collect();
+        let x: Vec<f64> = (0..20_000).map(|i| (2.0 * std::f64::consts::PI * 7.0 * i as f64 / fs).sin()).collect();
         let (f, p) = welch_psd(&x, fs, 1024).expect("long enough");
         let peak = peak_frequency(&f, &p, 1.0, 40.0).expect("peak");
         assert!((peak - 7.0).abs() < 0.1, "{peak}");
@@ -173,10 +157,7 @@ mod tests {
 
     #[test]
     fn moving_mean_and_switches() {
-        assert_eq!(
-            moving_mean(&[1.0, 3.0, 5.0, 7.0], 2),
-            vec![1.0, 2.0, 4.0, 6.0]
-        );
+        assert_eq!(moving_mean(&[1.0, 3.0, 5.0, 7.0], 2), vec![1.0, 2.0, 4.0, 6.0]);
         let x = [-1.0, -0.9, 0.1, 0.9, 1.0, 0.2, -0.95, -1.0, 0.3];
         assert_eq!(switches(&x, 0.5), vec![3, 6]);
         let d = density(&[0.1, 0.2, 0.6], 0.0, 1.0, 2);

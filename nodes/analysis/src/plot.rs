@@ -35,21 +35,15 @@ pub struct Panel {
     pub log_y: bool,
 }
 
-const COLOURS: [RGBColor; 4] = [
-    RGBColor(31, 119, 180),
-    RGBColor(214, 39, 40),
-    RGBColor(44, 160, 44),
-    RGBColor(148, 103, 189),
-];
+const COLOURS: [RGBColor; 4] =
+    [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44), RGBColor(148, 103, 189)];
 
 fn bounds(p: &Panel) -> ((f64, f64), (f64, f64)) {
     let pts = p
         .series
         .iter()
         .flat_map(|s| s.points.iter())
-        .filter(|(x, y)| {
-            x.is_finite() && y.is_finite() && (!p.log_x || *x > 0.0) && (!p.log_y || *y > 0.0)
-        });
+        .filter(|(x, y)| x.is_finite() && y.is_finite() && (!p.log_x || *x > 0.0) && (!p.log_y || *y > 0.0));
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for (x, y) in pts {
         x0 = x0.min(*x);
@@ -71,18 +65,9 @@ fn bounds(p: &Panel) -> ((f64, f64), (f64, f64)) {
 }
 
 /// Draws panels in a grid of `cols` columns into a PNG of `width × height` pixels.
-pub fn panels_png(
-    path: &str,
-    width: u32,
-    height: u32,
-    cols: usize,
-    panels: &[Panel],
-) -> Result<(), PlotError> {
+pub fn panels_png(path: &str, width: u32, height: u32, cols: usize, panels: &[Panel]) -> Result<(), PlotError> {
     register_font();
-    let err = |e: String| PlotError {
-        path: path.to_string(),
-        message: e,
-    };
+    let err = |e: String| PlotError { path: path.to_string(), message: e };
     let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
     let rows = panels.len().div_ceil(cols.max(1));
@@ -90,11 +75,7 @@ pub fn panels_png(
     for (panel, area) in panels.iter().zip(areas.iter()) {
         let ((x0, x1), (y0, y1)) = bounds(panel);
         let mut builder = ChartBuilder::on(area);
-        builder
-            .caption(&panel.title, ("sans-serif", 18))
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(64);
+        builder.caption(&panel.title, ("sans-serif", 18)).margin(12).x_label_area_size(40).y_label_area_size(64);
         macro_rules! draw {
             ($chart:expr) => {{
                 let mut chart = $chart.map_err(|e| err(e.to_string()))?;
@@ -117,9 +98,7 @@ pub fn panels_png(
                         .draw_series(LineSeries::new(pts, c.stroke_width(1)))
                         .map_err(|e| err(e.to_string()))?
                         .label(s.label.as_str())
-                        .legend(move |(x, y)| {
-                            PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2))
-                        });
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
                 }
                 chart
                     .configure_series_labels()

@@ -44,12 +44,7 @@ pub struct BusArgs {
     pub mode: Option<Mode>,
     /// Endpoints to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)
     /// [default: from the config file, else tcp/127.0.0.1:7447].
-    #[arg(
-        long,
-        value_name = "ENDPOINT",
-        env = "REACT_CONNECT",
-        value_delimiter = ','
-    )]
+    #[arg(long, value_name = "ENDPOINT", env = "REACT_CONNECT", value_delimiter = ',')]
     pub connect: Vec<String>,
     /// Endpoints to listen on (repeatable) [default: tcp/127.0.0.1:0 for peers].
     #[arg(long, value_name = "ENDPOINT", value_delimiter = ',')]
@@ -58,6 +53,10 @@ pub struct BusArgs {
     /// other graphs' sessions).
     #[arg(long)]
     pub multicast_scouting: bool,
+    /// zenoh's low-latency unicast transport (no batching, no QoS priorities). Both ends
+    /// of a link must set it; it trades priority separation for a shorter hop.
+    #[arg(long, env = "REACT_LOW_LATENCY")]
+    pub low_latency: bool,
     /// Accepted for compatibility with zenoh's examples; multicast is off unless enabled.
     #[arg(long, hide = true)]
     pub no_multicast_scouting: bool,
@@ -65,17 +64,11 @@ pub struct BusArgs {
 
 /// Checks an endpoint string (`proto/address:port`) is one this build can use.
 pub fn validate_endpoint(field: &str, ep: &str) -> Result<(), RuntimeError> {
-    let (proto, addr) = ep.split_once('/').ok_or_else(|| {
-        RuntimeError::config(
-            field,
-            format!("{ep:?} is not an endpoint like tcp/127.0.0.1:7447"),
-        )
-    })?;
+    let (proto, addr) = ep
+        .split_once('/')
+        .ok_or_else(|| RuntimeError::config(field, format!("{ep:?} is not an endpoint like tcp/127.0.0.1:7447")))?;
     if proto.is_empty() || addr.is_empty() {
-        return Err(RuntimeError::config(
-            field,
-            format!("{ep:?} is not an endpoint like tcp/127.0.0.1:7447"),
-        ));
+        return Err(RuntimeError::config(field, format!("{ep:?} is not an endpoint like tcp/127.0.0.1:7447")));
     }
     let supported = ["tcp"];
     let known_but_off = ["tls", "quic", "udp", "ws", "unixsock-stream"];
@@ -93,11 +86,7 @@ pub fn validate_endpoint(field: &str, ep: &str) -> Result<(), RuntimeError> {
 impl BusArgs {
     /// Arguments that connect to `endpoint` in `mode`, multicast off.
     pub fn connect_to(endpoint: impl Into<String>, mode: Mode) -> Self {
-        Self {
-            connect: vec![endpoint.into()],
-            mode: Some(mode),
-            ..Self::default()
-        }
+        Self { connect: vec![endpoint.into()], mode: Some(mode), ..Self::default() }
     }
 
     /// Builds the zenoh configuration: the file if given, then the flags. Without a file,
@@ -105,20 +94,15 @@ impl BusArgs {
     /// connects to the loopback router.
     pub fn to_zenoh_config(&self) -> Result<zenoh::Config, RuntimeError> {
         let mut config = match &self.zenoh_config {
-            Some(path) => zenoh::Config::from_file(path).map_err(|e| {
-                RuntimeError::config("--zenoh-config", format!("{}: {e}", path.display()))
-            })?,
+            Some(path) => zenoh::Config::from_file(path)
+                .map_err(|e| RuntimeError::config("--zenoh-config", format!("{}: {e}", path.display())))?,
             None => zenoh::Config::default(),
         };
         let from_file = self.zenoh_config.is_some();
         let mut set = |key: &str, value: serde_json::Value| {
-            config
-                .insert_json5(key, &value.to_string())
-                .map_err(|e| RuntimeError::config(key, e.to_string()))
+            config.insert_json5(key, &value.to_string()).map_err(|e| RuntimeError::config(key, e.to_string()))
         };
-        let mode = self
-            .mode
-            .or(if from_file { None } else { Some(Mode::Peer) });
+        let mode = self.mode.or(if from_file { None } else { Some(Mode::Peer) });
         if let Some(mode) = mode {
             set("mode", json!(mode.as_str()))?;
         }
@@ -139,9 +123,11 @@ impl BusArgs {
             set("listen/endpoints", json!(["tcp/127.0.0.1:0"]))?;
         }
         set("scouting/multicast/enabled", json!(self.multicast_scouting))?;
-        if self.connect.is_empty()
-            && (mode == Some(Mode::Router) || (!from_file && !self.listen.is_empty()))
-        {
+        if self.low_latency {
+            set("transport/unicast/lowlatency", json!(true))?;
+            set("transport/unicast/qos/enabled", json!(false))?;
+        }
+        if self.connect.is_empty() && (mode == Some(Mode::Router) || (!from_file && !self.listen.is_empty())) {
             // A session that only listens has nobody to wait for at open.
             set("open/return_conditions/connect_scouted", json!(false))?;
         }
@@ -177,29 +163,17 @@ mod tests {
 
     #[test]
     fn bad_endpoints_are_named() {
-        let a = BusArgs {
-            connect: vec!["127.0.0.1:7447".into()],
-            ..Default::default()
-        };
+        let a = BusArgs { connect: vec!["127.0.0.1:7447".into()], ..Default::default() };
         let e = a.to_zenoh_config().expect_err("no protocol");
         assert!(e.to_string().contains("--connect"), "{e}");
-        let a = BusArgs {
-            listen: vec!["quic/127.0.0.1:1".into()],
-            ..Default::default()
-        };
+        let a = BusArgs { listen: vec!["quic/127.0.0.1:1".into()], ..Default::default() };
         let e = a.to_zenoh_config().expect_err("quic not built");
-        assert!(
-            e.to_string().contains("--listen") && e.to_string().contains("quic"),
-            "{e}"
-        );
+        assert!(e.to_string().contains("--listen") && e.to_string().contains("quic"), "{e}");
     }
 
     #[test]
     fn missing_config_file_is_named() {
-        let a = BusArgs {
-            zenoh_config: Some("/nonexistent/z.json5".into()),
-            ..Default::default()
-        };
+        let a = BusArgs { zenoh_config: Some("/nonexistent/z.json5".into()), ..Default::default() };
         let e = a.to_zenoh_config().expect_err("missing");
         assert!(e.to_string().contains("/nonexistent/z.json5"), "{e}");
     }

@@ -65,10 +65,7 @@ impl std::fmt::Debug for Bus {
             Backend::Zenoh(_) => "zenoh",
             Backend::Memory(_) => "memory",
         };
-        f.debug_struct("Bus")
-            .field("backend", &kind)
-            .field("node", &self.stats.node())
-            .finish()
+        f.debug_struct("Bus").field("backend", &kind).field("node", &self.stats.node()).finish()
     }
 }
 
@@ -79,38 +76,26 @@ enum Backend {
 }
 
 fn key_expr(key: &str) -> Result<KeyExpr<'static>> {
-    KeyExpr::try_from(key.to_string())
-        .map_err(|e| RuntimeError::config("key expression", format!("{key:?}: {e}")))
+    KeyExpr::try_from(key.to_string()).map_err(|e| RuntimeError::config("key expression", format!("{key:?}: {e}")))
 }
 
 impl Bus {
     /// Opens a zenoh session as `args` say.
     pub async fn open(args: &BusArgs) -> Result<Bus> {
         let config = args.to_zenoh_config()?;
-        let session = zenoh::open(config)
-            .await
-            .map_err(|e| RuntimeError::zenoh("opening session", e))?;
-        Ok(Bus {
-            backend: Backend::Zenoh(session),
-            stats: Arc::new(StatsRecorder::new("unnamed")),
-        })
+        let session = zenoh::open(config).await.map_err(|e| RuntimeError::zenoh("opening session", e))?;
+        Ok(Bus { backend: Backend::Zenoh(session), stats: Arc::new(StatsRecorder::new("unnamed")) })
     }
 
     /// A fresh in-memory bus (one per test); clone it or use [`Bus::for_node`] to give
     /// several nodes their own handles.
     pub fn memory() -> Bus {
-        Bus {
-            backend: Backend::Memory(MemoryBus::default()),
-            stats: Arc::new(StatsRecorder::new("unnamed")),
-        }
+        Bus { backend: Backend::Memory(MemoryBus::default()), stats: Arc::new(StatsRecorder::new("unnamed")) }
     }
 
     /// The same bus with another node's counters.
     pub fn for_node(&self, stats: Arc<StatsRecorder>) -> Bus {
-        Bus {
-            backend: self.backend.clone(),
-            stats,
-        }
+        Bus { backend: self.backend.clone(), stats }
     }
 
     /// This handle's counters.
@@ -137,40 +122,21 @@ impl Bus {
             }
             Backend::Memory(m) => PublisherInner::Memory(m.clone(), key.to_string()),
         };
-        Ok(Publisher {
-            key: key.to_string(),
-            inner,
-            stats: self.stats.clone(),
-            _type: PhantomData,
-        })
+        Ok(Publisher { key: key.to_string(), inner, stats: self.stats.clone(), _type: PhantomData })
     }
 
     /// A typed subscriber on a key expression (wildcards allowed).
     pub async fn subscribe<M: Message>(&self, keyexpr: &str) -> Result<Subscriber<M>> {
-        self.subscribe_with(keyexpr, SubscribeOptions::default())
-            .await
+        self.subscribe_with(keyexpr, SubscribeOptions::default()).await
     }
 
-    pub async fn subscribe_with<M: Message>(
-        &self,
-        keyexpr: &str,
-        opts: SubscribeOptions,
-    ) -> Result<Subscriber<M>> {
+    pub async fn subscribe_with<M: Message>(&self, keyexpr: &str, opts: SubscribeOptions) -> Result<Subscriber<M>> {
         let raw = self.subscribe_raw(keyexpr, opts).await?;
-        Ok(Subscriber {
-            raw,
-            stats: self.stats.clone(),
-            decode_log: RateLimited::per_second(),
-            _type: PhantomData,
-        })
+        Ok(Subscriber { raw, stats: self.stats.clone(), decode_log: RateLimited::per_second(), _type: PhantomData })
     }
 
     /// A subscriber that hands over payloads undecoded (logger, `react tap`).
-    pub async fn subscribe_raw(
-        &self,
-        keyexpr: &str,
-        opts: SubscribeOptions,
-    ) -> Result<RawSubscriber> {
+    pub async fn subscribe_raw(&self, keyexpr: &str, opts: SubscribeOptions) -> Result<RawSubscriber> {
         let ke = key_expr(keyexpr)?;
         let (tx, rx) = mpsc::channel(opts.capacity.max(1));
         let guard = match &self.backend {
@@ -183,22 +149,20 @@ impl Bus {
                         if sample.kind() != zenoh::sample::SampleKind::Put {
                             return;
                         }
+                        // Stamp first: the latency is publish → callback, not our copies.
+                        let recv_ns = now_ns();
                         let raw = RawSample {
                             key: sample.key_expr().as_str().to_owned(),
                             payload: sample.payload().to_bytes().into_owned(),
-                            recv_ns: now_ns(),
+                            recv_ns,
                         };
                         deliver(&tx, raw, &stats, &log);
                     })
                     .await
-                    .map_err(|e| {
-                        RuntimeError::zenoh(format!("declaring subscriber on {keyexpr}"), e)
-                    })?;
+                    .map_err(|e| RuntimeError::zenoh(format!("declaring subscriber on {keyexpr}"), e))?;
                 SubscriptionGuard::Zenoh(sub)
             }
-            Backend::Memory(m) => {
-                SubscriptionGuard::Memory(m.subscribe(ke, tx, self.stats.clone()))
-            }
+            Backend::Memory(m) => SubscriptionGuard::Memory(m.subscribe(ke, tx, self.stats.clone())),
         };
         Ok(RawSubscriber { rx, _guard: guard })
     }
@@ -230,15 +194,11 @@ impl Bus {
                     .declare_token(key_expr(&key)?)
                     .await
                     .map_err(|e| RuntimeError::zenoh(format!("declaring liveliness {key}"), e))?;
-                Ok(AliveToken {
-                    inner: Some(AliveInner::Zenoh(token)),
-                })
+                Ok(AliveToken { inner: Some(AliveInner::Zenoh(token)) })
             }
             Backend::Memory(m) => {
                 m.set_alive(&key, true);
-                Ok(AliveToken {
-                    inner: Some(AliveInner::Memory(m.clone(), key)),
-                })
+                Ok(AliveToken { inner: Some(AliveInner::Memory(m.clone(), key)) })
             }
         }
     }
@@ -264,11 +224,9 @@ impl Bus {
                 }
                 names
             }
-            Backend::Memory(m) => m
-                .alive_keys()
-                .iter()
-                .filter_map(|k| topics::node_of_key(k).map(str::to_string))
-                .collect(),
+            Backend::Memory(m) => {
+                m.alive_keys().iter().filter_map(|k| topics::node_of_key(k).map(str::to_string)).collect()
+            }
         };
         names.sort();
         names.dedup();
@@ -290,12 +248,7 @@ impl Bus {
     }
 
     /// Sends a query and collects every reply that arrives within `timeout`.
-    pub async fn query(
-        &self,
-        key: &str,
-        payload: Option<Vec<u8>>,
-        timeout: Duration,
-    ) -> Result<Vec<Reply>> {
+    pub async fn query(&self, key: &str, payload: Option<Vec<u8>>, timeout: Duration) -> Result<Vec<Reply>> {
         let ke = key_expr(key)?;
         match &self.backend {
             Backend::Zenoh(s) => {
@@ -303,9 +256,7 @@ impl Bus {
                 if let Some(p) = payload {
                     get = get.payload(p);
                 }
-                let replies = get
-                    .await
-                    .map_err(|e| RuntimeError::zenoh(format!("query {key}"), e))?;
+                let replies = get.await.map_err(|e| RuntimeError::zenoh(format!("query {key}"), e))?;
                 let mut out = Vec::new();
                 while let Ok(reply) = replies.recv_async().await {
                     out.push(match reply.into_result() {
@@ -315,9 +266,7 @@ impl Bus {
                         },
                         Err(e) => Reply {
                             key: key.to_string(),
-                            result: Err(
-                                String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()
-                            ),
+                            result: Err(String::from_utf8_lossy(&e.payload().to_bytes()).into_owned()),
                         },
                     });
                 }
@@ -335,13 +284,7 @@ impl Bus {
         timeout: Duration,
     ) -> Result<Vec<std::result::Result<Rep, String>>> {
         let replies = self.query(key, Some(encode(request)?), timeout).await?;
-        Ok(replies
-            .into_iter()
-            .map(|r| {
-                r.result
-                    .and_then(|b| decode::<Rep>(&b).map_err(|e| e.to_string()))
-            })
-            .collect())
+        Ok(replies.into_iter().map(|r| r.result.and_then(|b| decode::<Rep>(&b).map_err(|e| e.to_string()))).collect())
     }
 
     /// Closes the session, waiting at most `timeout` (zenoh's close can block on peers).
@@ -349,10 +292,7 @@ impl Bus {
         match &self.backend {
             Backend::Zenoh(s) => match tokio::time::timeout(timeout, s.close()).await {
                 Ok(r) => r.map_err(|e| RuntimeError::zenoh("closing session", e)),
-                Err(_) => Err(RuntimeError::Timeout(
-                    timeout,
-                    "the zenoh session to close".into(),
-                )),
+                Err(_) => Err(RuntimeError::Timeout(timeout, "the zenoh session to close".into())),
             },
             Backend::Memory(m) => {
                 m.close();
@@ -371,12 +311,7 @@ impl Bus {
 }
 
 /// Hands a sample from a transport callback to the subscriber's queue without blocking.
-pub(crate) fn deliver(
-    tx: &mpsc::Sender<RawSample>,
-    raw: RawSample,
-    stats: &StatsRecorder,
-    log: &RateLimited,
-) {
+pub(crate) fn deliver(tx: &mpsc::Sender<RawSample>, raw: RawSample, stats: &StatsRecorder, log: &RateLimited) {
     match tx.try_send(raw) {
         Ok(()) => {}
         Err(mpsc::error::TrySendError::Full(raw)) => {
@@ -423,10 +358,9 @@ impl<M: Message> Publisher<M> {
     /// Publishes bytes that are already an encoded `M` (benchmarks, relays).
     pub async fn put_encoded(&self, bytes: Vec<u8>) -> Result<()> {
         match &self.inner {
-            PublisherInner::Zenoh(p) => p
-                .put(bytes)
-                .await
-                .map_err(|e| RuntimeError::zenoh(format!("put on {}", self.key), e))?,
+            PublisherInner::Zenoh(p) => {
+                p.put(bytes).await.map_err(|e| RuntimeError::zenoh(format!("put on {}", self.key), e))?
+            }
             PublisherInner::Memory(m, key) => m.publish(key, bytes),
         }
         self.stats.published();
@@ -448,11 +382,7 @@ impl<M: Message> Publisher<M> {
     /// [`Publisher::has_subscribers`] from a non-async context.
     pub fn has_subscribers_blocking(&self) -> bool {
         match &self.inner {
-            PublisherInner::Zenoh(p) => p
-                .matching_status()
-                .wait()
-                .map(|m| m.matching())
-                .unwrap_or(false),
+            PublisherInner::Zenoh(p) => p.matching_status().wait().map(|m| m.matching()).unwrap_or(false),
             PublisherInner::Memory(m, key) => m.has_subscribers(key),
         }
     }
@@ -462,10 +392,9 @@ impl<M: Message> Publisher<M> {
     pub fn put_blocking(&self, msg: &M) -> Result<()> {
         let bytes = encode(msg)?;
         match &self.inner {
-            PublisherInner::Zenoh(p) => p
-                .put(bytes)
-                .wait()
-                .map_err(|e| RuntimeError::zenoh(format!("put on {}", self.key), e))?,
+            PublisherInner::Zenoh(p) => {
+                p.put(bytes).wait().map_err(|e| RuntimeError::zenoh(format!("put on {}", self.key), e))?
+            }
             PublisherInner::Memory(m, key) => m.publish(key, bytes),
         }
         self.stats.published();
@@ -543,15 +472,9 @@ impl<M: Message> Subscriber<M> {
             Ok(msg) => {
                 self.stats.received();
                 if let Some(stamp) = msg.stamp_ns() {
-                    self.stats
-                        .record_latency_ns(raw.recv_ns.saturating_sub(stamp));
+                    self.stats.record_latency_ns(raw.recv_ns.saturating_sub(stamp));
                 }
-                Some(Received {
-                    key: raw.key,
-                    msg,
-                    recv_ns: raw.recv_ns,
-                    size: raw.payload.len(),
-                })
+                Some(Received { key: raw.key, msg, recv_ns: raw.recv_ns, size: raw.payload.len() })
             }
             Err(e) => {
                 self.stats.decode_error();
@@ -584,10 +507,9 @@ impl AliveToken {
     /// Undeclares the token now (otherwise on drop).
     pub async fn undeclare(mut self) -> Result<()> {
         match self.inner.take() {
-            Some(AliveInner::Zenoh(t)) => t
-                .undeclare()
-                .await
-                .map_err(|e| RuntimeError::zenoh("undeclaring liveliness", e)),
+            Some(AliveInner::Zenoh(t)) => {
+                t.undeclare().await.map_err(|e| RuntimeError::zenoh("undeclaring liveliness", e))
+            }
             Some(AliveInner::Memory(m, key)) => {
                 m.set_alive(&key, false);
                 Ok(())
@@ -655,9 +577,7 @@ pub struct IncomingQuery {
 
 impl std::fmt::Debug for IncomingQuery {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("IncomingQuery")
-            .field("key", &self.key)
-            .finish_non_exhaustive()
+        f.debug_struct("IncomingQuery").field("key", &self.key).finish_non_exhaustive()
     }
 }
 
@@ -677,23 +597,17 @@ impl IncomingQuery {
 
     /// Decodes the payload as `M` (an absent payload is an error).
     pub fn decode<M: Message>(&self) -> std::result::Result<M, String> {
-        let bytes = self
-            .payload()
-            .ok_or_else(|| format!("query carries no {} payload", M::TYPE_NAME))?;
+        let bytes = self.payload().ok_or_else(|| format!("query carries no {} payload", M::TYPE_NAME))?;
         decode::<M>(bytes).map_err(|e| e.to_string())
     }
 
     pub async fn reply(self, payload: Vec<u8>) -> Result<()> {
         match self.responder {
-            Responder::Zenoh(q) => q
-                .reply(q.key_expr().clone(), payload)
-                .await
-                .map_err(|e| RuntimeError::zenoh("replying to query", e)),
+            Responder::Zenoh(q) => {
+                q.reply(q.key_expr().clone(), payload).await.map_err(|e| RuntimeError::zenoh("replying to query", e))
+            }
             Responder::Memory(r) => {
-                r.send(Reply {
-                    key: self.key,
-                    result: Ok(payload),
-                });
+                r.send(Reply { key: self.key, result: Ok(payload) });
                 Ok(())
             }
         }
@@ -706,15 +620,11 @@ impl IncomingQuery {
 
     pub async fn reply_err(self, message: &str) -> Result<()> {
         match self.responder {
-            Responder::Zenoh(q) => q
-                .reply_err(message.as_bytes().to_vec())
-                .await
-                .map_err(|e| RuntimeError::zenoh("replying to query", e)),
+            Responder::Zenoh(q) => {
+                q.reply_err(message.as_bytes().to_vec()).await.map_err(|e| RuntimeError::zenoh("replying to query", e))
+            }
             Responder::Memory(r) => {
-                r.send(Reply {
-                    key: self.key,
-                    result: Err(message.to_string()),
-                });
+                r.send(Reply { key: self.key, result: Err(message.to_string()) });
                 Ok(())
             }
         }

@@ -8,20 +8,13 @@ use serde::de::DeserializeOwned;
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read config {path}: {source}")]
-    Read {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Read { path: PathBuf, source: std::io::Error },
     /// toml's message names the key and shows the line.
     #[error("invalid config {path}: {message}")]
     Parse { path: PathBuf, message: String },
     /// A value that parses but is not usable (from the node's own validation).
     #[error("invalid config {path}: {field}: {problem}")]
-    Invalid {
-        path: PathBuf,
-        field: String,
-        problem: String,
-    },
+    Invalid { path: PathBuf, field: String, problem: String },
 }
 
 /// A field that fails a node's own validation.
@@ -34,10 +27,7 @@ pub struct FieldError {
 
 impl FieldError {
     pub fn new(field: impl Into<String>, problem: impl Into<String>) -> Self {
-        Self {
-            field: field.into(),
-            problem: problem.into(),
-        }
+        Self { field: field.into(), problem: problem.into() }
     }
 }
 
@@ -52,27 +42,17 @@ pub trait NodeConfig: DeserializeOwned + Default + Send + 'static {
 /// validates it. Unknown fields are errors when `C` says `#[serde(deny_unknown_fields)]`
 /// (node configs do), so a typo never silently falls back to a default.
 pub fn load_config<C: NodeConfig>(path: Option<&Path>) -> Result<C, ConfigError> {
-    let shown = path
-        .map(Path::to_path_buf)
-        .unwrap_or_else(|| PathBuf::from("<defaults>"));
+    let shown = path.map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("<defaults>"));
     let config: C = match path {
         None => C::default(),
         Some(path) => {
-            let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-                path: path.to_path_buf(),
-                source,
-            })?;
-            toml::from_str(&text).map_err(|e| ConfigError::Parse {
-                path: path.to_path_buf(),
-                message: e.to_string(),
-            })?
+            let text = std::fs::read_to_string(path)
+                .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+            toml::from_str(&text)
+                .map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?
         }
     };
-    config.validate().map_err(|e| ConfigError::Invalid {
-        path: shown,
-        field: e.field,
-        problem: e.problem,
-    })?;
+    config.validate().map_err(|e| ConfigError::Invalid { path: shown, field: e.field, problem: e.problem })?;
     Ok(config)
 }
 
@@ -124,20 +104,13 @@ mod tests {
         let f = write("rate_hz = -1.0\n");
         let e = load_config::<Demo>(Some(&f.0)).expect_err("invalid");
         let s = e.to_string();
-        assert!(
-            s.contains("rate_hz") && s.contains(&f.0.display().to_string()),
-            "{s}"
-        );
+        assert!(s.contains("rate_hz") && s.contains(&f.0.display().to_string()), "{s}");
         drop(f);
         let f = write("rate_hzz = 1.0\n");
-        let s = load_config::<Demo>(Some(&f.0))
-            .expect_err("unknown")
-            .to_string();
+        let s = load_config::<Demo>(Some(&f.0)).expect_err("unknown").to_string();
         assert!(s.contains("rate_hzz"), "{s}");
         drop(f);
-        let s = load_config::<Demo>(Some(Path::new("/nonexistent.toml")))
-            .expect_err("missing")
-            .to_string();
+        let s = load_config::<Demo>(Some(Path::new("/nonexistent.toml"))).expect_err("missing").to_string();
         assert!(s.contains("/nonexistent.toml"), "{s}");
         assert_eq!(load_config::<Demo>(None).expect("defaults").rate_hz, 0.0);
     }

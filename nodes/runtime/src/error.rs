@@ -20,15 +20,9 @@ pub enum RuntimeError {
 
 impl RuntimeError {
     pub(crate) fn zenoh(context: impl Into<String>, e: impl std::fmt::Display) -> Self {
-        Self::Zenoh {
-            context: context.into(),
-            message: e.to_string(),
-        }
+        Self::Zenoh { context: context.into(), message: e.to_string() }
     }
     pub(crate) fn config(field: impl Into<String>, problem: impl Into<String>) -> Self {
-        Self::Config {
-            field: field.into(),
-            problem: problem.into(),
-        }
+        Self::Config { field: field.into(), problem: problem.into() }
     }
 }

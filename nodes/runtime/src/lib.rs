@@ -25,8 +25,8 @@ mod telemetry;
 
 pub use args::{validate_endpoint, BusArgs, Mode, NodeArgs, DEFAULT_ENDPOINT};
 pub use bus::{
-    AliveToken, Bus, IncomingQuery, Publisher, Queryable, RawSample, RawSubscriber, Received,
-    Reply, SubscribeOptions, Subscriber,
+    AliveToken, Bus, IncomingQuery, Publisher, Queryable, RawSample, RawSubscriber, Received, Reply, SubscribeOptions,
+    Subscriber,
 };
 pub use config::{load_config, ConfigError, FieldError, NodeConfig};
 pub use error::RuntimeError;

@@ -71,17 +71,8 @@ impl MemoryBus {
         let mut s = self.lock();
         s.next_id += 1;
         let id = s.next_id;
-        s.subs.push(Sub {
-            id,
-            keyexpr,
-            tx,
-            stats,
-            log: RateLimited::per_second(),
-        });
-        MemorySubscription {
-            bus: self.clone(),
-            id,
-        }
+        s.subs.push(Sub { id, keyexpr, tx, stats, log: RateLimited::per_second() });
+        MemorySubscription { bus: self.clone(), id }
     }
 
     pub(crate) fn publish(&self, key: &str, payload: Vec<u8>) {
@@ -90,11 +81,7 @@ impl MemoryBus {
         };
         let s = self.lock();
         for sub in s.subs.iter().filter(|sub| sub.keyexpr.intersects(&ke)) {
-            let raw = RawSample {
-                key: key.to_string(),
-                payload: payload.clone(),
-                recv_ns: now_ns(),
-            };
+            let raw = RawSample { key: key.to_string(), payload: payload.clone(), recv_ns: now_ns() };
             deliver(&sub.tx, raw, &sub.stats, &sub.log);
         }
     }
@@ -131,12 +118,7 @@ impl MemoryBus {
         rx
     }
 
-    pub(crate) async fn query(
-        &self,
-        ke: &KeyExpr<'static>,
-        payload: Option<Vec<u8>>,
-        timeout: Duration,
-    ) -> Vec<Reply> {
+    pub(crate) async fn query(&self, ke: &KeyExpr<'static>, payload: Option<Vec<u8>>, timeout: Duration) -> Vec<Reply> {
         let (tx, mut rx) = mpsc::unbounded_channel();
         {
             let mut s = self.lock();

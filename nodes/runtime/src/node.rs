@@ -58,13 +58,7 @@ impl Node {
             let _ = publisher.put(&stats.snapshot()).await;
         });
         info!(node = %name, "joined the bus");
-        Ok(Node {
-            name,
-            bus,
-            token,
-            stats_stop,
-            stats_task,
-        })
+        Ok(Node { name, bus, token, stats_stop, stats_task })
     }
 
     pub fn name(&self) -> &NodeName {
@@ -96,10 +90,7 @@ where
     F: FnOnce(C, Bus, Shutdown) -> Fut,
     Fut: Future<Output = anyhow::Result<()>>,
 {
-    let name_str = args
-        .node_name
-        .clone()
-        .unwrap_or_else(|| default_name.to_string());
+    let name_str = args.node_name.clone().unwrap_or_else(|| default_name.to_string());
     init_tracing(&name_str);
     let name = match NodeName::new(name_str) {
         Ok(n) => n,
@@ -115,11 +106,7 @@ where
             return ExitCode::from(2);
         }
     };
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
+    let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(r) => r,
         Err(e) => {
             error!("cannot start the async runtime: {e}");

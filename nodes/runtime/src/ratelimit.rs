@@ -33,15 +33,7 @@ impl RateLimited {
         let now = self.origin.elapsed().as_nanos() as u64;
         let next = self.next_ns.load(Ordering::Relaxed);
         if now >= next
-            && self
-                .next_ns
-                .compare_exchange(
-                    next,
-                    now + self.interval_ns,
-                    Ordering::Relaxed,
-                    Ordering::Relaxed,
-                )
-                .is_ok()
+            && self.next_ns.compare_exchange(next, now + self.interval_ns, Ordering::Relaxed, Ordering::Relaxed).is_ok()
         {
             return Some(self.suppressed.swap(0, Ordering::Relaxed));
         }

@@ -18,9 +18,7 @@ impl Default for LatencyWindow {
         // Bounds are constants known to be valid for hdrhistogram.
         #[allow(clippy::expect_used)]
         let hist = Histogram::new_with_bounds(1, 60_000_000, 3).expect("constant, valid bounds");
-        Self {
-            hist: Mutex::new(hist),
-        }
+        Self { hist: Mutex::new(hist) }
     }
 }
 

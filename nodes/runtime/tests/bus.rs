@@ -2,9 +2,7 @@
 
 use std::time::Duration;
 
-use react_messages::{
-    encode, topics, FlapCommand, NodeName, RigName, SensorFrame, SimControlReply, SimControlRequest,
-};
+use react_messages::{encode, topics, FlapCommand, NodeName, RigName, SensorFrame, SimControlReply, SimControlRequest};
 use react_runtime::{Bus, BusArgs, Mode, Node, SubscribeOptions};
 
 const WAIT: Duration = Duration::from_secs(10);
@@ -18,36 +16,23 @@ fn rig() -> RigName {
 }
 
 fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
 /// A listening peer and a connecting peer on a fresh loopback port, multicast off.
 async fn zenoh_pair() -> (Bus, Bus) {
     let ep = format!("tcp/127.0.0.1:{}", free_port());
-    let a = Bus::open(&BusArgs {
-        listen: vec![ep.clone()],
-        connect: vec![],
-        mode: Some(Mode::Peer),
-        ..Default::default()
-    })
-    .await
-    .unwrap();
-    let b = Bus::open(&BusArgs::connect_to(ep, Mode::Peer))
-        .await
-        .unwrap();
+    let a =
+        Bus::open(&BusArgs { listen: vec![ep.clone()], connect: vec![], mode: Some(Mode::Peer), ..Default::default() })
+            .await
+            .unwrap();
+    let b = Bus::open(&BusArgs::connect_to(ep, Mode::Peer)).await.unwrap();
     (a, b)
 }
 
 async fn pub_sub_roundtrip(publisher_bus: Bus, subscriber_bus: Bus) {
     let key = topics::sensors(&rig());
-    let mut sub = subscriber_bus
-        .subscribe::<SensorFrame>(&topics::rig_all(&rig()))
-        .await
-        .unwrap();
+    let mut sub = subscriber_bus.subscribe::<SensorFrame>(&topics::rig_all(&rig())).await.unwrap();
     let publisher = publisher_bus.publisher::<SensorFrame>(&key).await.unwrap();
     // zenoh subscriptions propagate asynchronously: publish until the first arrives.
     let first = tokio::time::timeout(WAIT, async {
@@ -70,10 +55,7 @@ async fn pub_sub_roundtrip(publisher_bus: Bus, subscriber_bus: Bus) {
         publisher.put(&frame(base + 1000 + i)).await.unwrap();
     }
     for i in 0..50 {
-        let r = tokio::time::timeout(WAIT, sub.recv())
-            .await
-            .unwrap()
-            .unwrap();
+        let r = tokio::time::timeout(WAIT, sub.recv()).await.unwrap().unwrap();
         assert_eq!(r.msg.seq, base + 1000 + i, "in order, none lost");
     }
 
@@ -95,10 +77,7 @@ async fn pub_sub_roundtrip(publisher_bus: Bus, subscriber_bus: Bus) {
         .await
         .unwrap();
     publisher.put(&frame(999_999)).await.unwrap();
-    let r = tokio::time::timeout(WAIT, sub.recv())
-        .await
-        .unwrap()
-        .unwrap();
+    let r = tokio::time::timeout(WAIT, sub.recv()).await.unwrap().unwrap();
     assert_eq!(r.msg.seq, 999_999);
     let (_, _, decode_errors, _, _) = subscriber_bus.stats().counts();
     assert_eq!(decode_errors, 2);
@@ -122,14 +101,8 @@ async fn zenoh_bus_delivers_in_order_and_counts_bad_payloads() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn full_subscriber_queue_drops_and_counts() {
     let bus = Bus::memory();
-    let mut sub = bus
-        .subscribe_with::<SensorFrame>("react/**", SubscribeOptions { capacity: 4 })
-        .await
-        .unwrap();
-    let p = bus
-        .publisher::<SensorFrame>(&topics::sensors(&rig()))
-        .await
-        .unwrap();
+    let mut sub = bus.subscribe_with::<SensorFrame>("react/**", SubscribeOptions { capacity: 4 }).await.unwrap();
+    let p = bus.publisher::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
     for i in 0..10 {
         p.put(&frame(i)).await.unwrap();
     }
@@ -162,17 +135,10 @@ async fn query_roundtrip(server: Bus, client: Bus) {
             }
         }
     });
-    let req = SimControlRequest {
-        u_inf_mps: Some(20.0),
-        seed: Some(3),
-        ..Default::default()
-    };
+    let req = SimControlRequest { u_inf_mps: Some(20.0), seed: Some(3), ..Default::default() };
     let replies = tokio::time::timeout(WAIT, async {
         loop {
-            let r = client
-                .query_typed::<_, SimControlReply>(&key, &req, Duration::from_secs(2))
-                .await
-                .unwrap();
+            let r = client.query_typed::<_, SimControlReply>(&key, &req, Duration::from_secs(2)).await.unwrap();
             if !r.is_empty() {
                 return r;
             }
@@ -184,10 +150,7 @@ async fn query_roundtrip(server: Bus, client: Bus) {
     let reply = replies[0].as_ref().unwrap();
     assert_eq!((reply.u_inf_mps, reply.seed), (20.0, 3));
     // A malformed request gets an error reply naming the type.
-    let bad = client
-        .query(&key, Some(vec![1, 2, 3]), Duration::from_secs(2))
-        .await
-        .unwrap();
+    let bad = client.query(&key, Some(vec![1, 2, 3]), Duration::from_secs(2)).await.unwrap();
     let err = bad[0].result.as_ref().unwrap_err();
     assert!(err.contains("SimControlRequest"), "{err}");
 }
@@ -204,17 +167,11 @@ async fn queries_work_on_both_backends() {
 
 async fn liveliness_and_stats(host: Bus, observer: Bus) {
     let name = NodeName::new("unit-node").unwrap();
-    let mut stats = observer
-        .subscribe::<react_messages::NodeStats>(&topics::stats_all())
-        .await
-        .unwrap();
+    let mut stats = observer.subscribe::<react_messages::NodeStats>(&topics::stats_all()).await.unwrap();
     let node = Node::join(name.clone(), &host).await.unwrap();
     let seen = tokio::time::timeout(WAIT, async {
         loop {
-            let nodes = observer
-                .alive_nodes(Duration::from_millis(500))
-                .await
-                .unwrap();
+            let nodes = observer.alive_nodes(Duration::from_millis(500)).await.unwrap();
             if nodes.contains(&"unit-node".to_string()) {
                 return;
             }
@@ -222,20 +179,12 @@ async fn liveliness_and_stats(host: Bus, observer: Bus) {
     })
     .await;
     assert!(seen.is_ok(), "liveliness token visible");
-    let s = tokio::time::timeout(WAIT, stats.recv())
-        .await
-        .unwrap()
-        .unwrap();
+    let s = tokio::time::timeout(WAIT, stats.recv()).await.unwrap().unwrap();
     assert_eq!(s.msg.node, "unit-node");
     node.finish(Duration::from_secs(2)).await.ok();
     let gone = tokio::time::timeout(WAIT, async {
         loop {
-            if !observer
-                .alive_nodes(Duration::from_millis(500))
-                .await
-                .unwrap()
-                .contains(&"unit-node".to_string())
-            {
+            if !observer.alive_nodes(Duration::from_millis(500)).await.unwrap().contains(&"unit-node".to_string()) {
                 return;
             }
         }

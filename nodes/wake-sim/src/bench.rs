@@ -18,10 +18,7 @@ pub fn in_process(u: f64, ticks: u64) -> f64 {
     let mut m = WakeModel::new(
         WakeParams::default(),
         Default::default(),
-        FlowSetting {
-            u_inf_mps: u,
-            ..Default::default()
-        },
+        FlowSetting { u_inf_mps: u, ..Default::default() },
         1,
     )
     .expect("defaults");
@@ -39,9 +36,7 @@ pub fn in_process(u: f64, ticks: u64) -> f64 {
 }
 
 fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?
-        .local_addr()?
-        .port())
+    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
 }
 
 /// Closed loop in lockstep: this process runs the simulator node, a child process
@@ -49,31 +44,17 @@ fn free_port() -> anyhow::Result<u16> {
 pub async fn closed_loop(ticks: u64) -> anyhow::Result<f64> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let rig = RigName::new(format!("bench{}", std::process::id()))?;
-    let bus = Bus::open(&BusArgs {
-        mode: Some(Mode::Peer),
-        listen: vec![endpoint.clone()],
-        ..BusArgs::default()
-    })
-    .await?;
+    let bus =
+        Bus::open(&BusArgs { mode: Some(Mode::Peer), listen: vec![endpoint.clone()], ..BusArgs::default() }).await?;
     let exe = std::env::current_exe()?;
     let mut child = tokio::process::Command::new(exe)
-        .args([
-            "bench-responder",
-            "--rig",
-            rig.as_str(),
-            "--connect",
-            &endpoint,
-        ])
+        .args(["bench-responder", "--rig", rig.as_str(), "--connect", &endpoint])
         .kill_on_drop(true)
         .spawn()
         .context("starting the responder")?;
     let responder = format!("responder-{rig}");
     let t0 = Instant::now();
-    while !bus
-        .alive_nodes(Duration::from_millis(200))
-        .await?
-        .contains(&responder)
-    {
+    while !bus.alive_nodes(Duration::from_millis(200)).await?.contains(&responder) {
         if t0.elapsed() > Duration::from_secs(20) {
             bail!("responder did not join within 20 s");
         }
@@ -102,12 +83,8 @@ pub async fn responder(rig: &str, endpoint: &str) -> anyhow::Result<()> {
     let rig = RigName::new(rig)?;
     let bus = Bus::open(&BusArgs::connect_to(endpoint, Mode::Peer)).await?;
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
-    let setpoints = bus
-        .publisher::<FlapSetpoint>(&topics::setpoint(&rig))
-        .await?;
-    let _token = bus
-        .declare_alive(&NodeName::new(format!("responder-{rig}"))?)
-        .await?;
+    let setpoints = bus.publisher::<FlapSetpoint>(&topics::setpoint(&rig)).await?;
+    let _token = bus.declare_alive(&NodeName::new(format!("responder-{rig}"))?).await?;
     while let Ok(Some(f)) = tokio::time::timeout(Duration::from_secs(30), frames.recv()).await {
         let sp = FlapSetpoint {
             seq: f.msg.seq,

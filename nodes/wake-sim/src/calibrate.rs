@@ -1,9 +1,7 @@
 //! `react-wake-sim calibrate`: every acceptance target of SIMULATOR.md, measured on the
 //! in-process model from the observables a tunnel gives (64 taps, load cell, power).
 
-use react_analysis::{
-    band_means, density, mean, moving_mean, peak_frequency, std_dev, switches, welch_psd,
-};
+use react_analysis::{band_means, density, mean, moving_mean, peak_frequency, std_dev, switches, welch_psd};
 use serde::Serialize;
 
 use crate::model::FlowSetting;
@@ -34,12 +32,7 @@ pub struct CalibrateOptions {
 
 impl Default for CalibrateOptions {
     fn default() -> Self {
-        Self {
-            speeds: vec![6.0, 15.0, 36.0],
-            seconds: 1200.0,
-            control_seconds: 600.0,
-            seed: 1,
-        }
+        Self { speeds: vec![6.0, 15.0, 36.0], seconds: 1200.0, control_seconds: 600.0, seed: 1 }
     }
 }
 
@@ -51,13 +44,7 @@ fn ticks(seconds: f64) -> u64 {
 }
 
 fn check(target: &str, u: Option<f64>, value: f64, expected: &str, pass: bool) -> Check {
-    Check {
-        target: target.into(),
-        u_mps: u,
-        value,
-        expected: expected.into(),
-        pass: pass && value.is_finite(),
-    }
+    Check { target: target.into(), u_mps: u, value, expected: expected.into(), pass: pass && value.is_finite() }
 }
 
 /// Smoothed CoP_z and the state level (median |smoothed|). The window is 0.2 s at
@@ -100,36 +87,19 @@ fn delta_base(base: &RunRecord, r: &RunRecord) -> f64 {
 /// Runs every check. Deterministic for `opts.seed`.
 pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
     let mut out = Vec::new();
-    let flow = |u: f64, no_flaps: bool| FlowSetting {
-        u_inf_mps: u,
-        no_flaps,
-        ..Default::default()
-    };
+    let flow = |u: f64, no_flaps: bool| FlowSetting { u_inf_mps: u, no_flaps, ..Default::default() };
     let n = ticks(opts.seconds);
     let warm = 2_000;
-    let runs: Vec<RunRecord> = opts
-        .speeds
-        .iter()
-        .map(|&u| run(params, flow(u, false), opts.seed, warm, n, Probe::Neutral))
-        .collect();
-    let reference = runs
-        .iter()
-        .find(|r| r.u == 15.0)
-        .unwrap_or(&runs[0])
-        .clone();
+    let runs: Vec<RunRecord> =
+        opts.speeds.iter().map(|&u| run(params, flow(u, false), opts.seed, warm, n, Probe::Neutral)).collect();
+    let reference = runs.iter().find(|r| r.u == 15.0).unwrap_or(&runs[0]).clone();
 
     // 1. Switching rate: 0.1–0.2 Hz at 15 m/s, proportional to U.
     let (rate_ref, _) = switching_rate(&reference);
     for r in &runs {
         let (rate, sw) = switching_rate(r);
         if r.u == 15.0 {
-            out.push(check(
-                "switching rate, Hz",
-                Some(r.u),
-                rate,
-                "0.10 to 0.20",
-                (0.1..=0.2).contains(&rate),
-            ));
+            out.push(check("switching rate, Hz", Some(r.u), rate, "0.10 to 0.20", (0.1..=0.2).contains(&rate)));
         }
         let ratio = (rate / r.u) / (rate_ref / reference.u);
         out.push(check(
@@ -141,11 +111,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
         ));
         // Residence times roughly exponential: coefficient of variation near 1.
         let gaps: Vec<f64> = sw.windows(2).map(|w| (w[1] - w[0]) as f64).collect();
-        let cv = if gaps.len() >= 8 {
-            std_dev(&gaps) / mean(&gaps)
-        } else {
-            f64::NAN
-        };
+        let cv = if gaps.len() >= 8 { std_dev(&gaps) / mean(&gaps) } else { f64::NAN };
         out.push(check(
             "residence-time coefficient of variation",
             Some(r.u),
@@ -161,10 +127,8 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
         let span = 3.0 * level;
         let raw = density(&r.cop_z, -span, span, 31);
         let centre = raw[15];
-        let (left, right) = (
-            raw[..15].iter().cloned().fold(0.0, f64::max),
-            raw[16..].iter().cloned().fold(0.0, f64::max),
-        );
+        let (left, right) =
+            (raw[..15].iter().cloned().fold(0.0, f64::max), raw[16..].iter().cloned().fold(0.0, f64::max));
         let dip = centre / left.min(right);
         out.push(check(
             "raw CoP_z PDF: density at 0 / lower maximum",
@@ -188,9 +152,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
     // 3. Spectra: shedding peak in the antisymmetric tap combination; CoP_z PSD collapse in St.
     for r in &runs {
         let st_peak = welch_psd(&r.antisym_cp, FS, 2048)
-            .and_then(|(f, p)| {
-                peak_frequency(&f, &p, 0.05 * r.u / W, (0.2 * r.u / W).min(FS / 2.0))
-            })
+            .and_then(|(f, p)| peak_frequency(&f, &p, 0.05 * r.u / W, (0.2 * r.u / W).min(FS / 2.0)))
             .map(|f| f * W / r.u)
             .unwrap_or(f64::NAN);
         out.push(check(
@@ -201,14 +163,8 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
             (0.086..=0.115).contains(&st_peak),
         ));
     }
-    let edges: Vec<f64> = (0..=10)
-        .map(|i| 0.005 * (40.0f64).powf(i as f64 / 10.0))
-        .collect();
-    let bands = |r: &RunRecord| {
-        cop_psd_st(r)
-            .map(|(st, p)| band_means(&st, &p, &edges))
-            .unwrap_or_default()
-    };
+    let edges: Vec<f64> = (0..=10).map(|i| 0.005 * (40.0f64).powf(i as f64 / 10.0)).collect();
+    let bands = |r: &RunRecord| cop_psd_st(r).map(|(st, p)| band_means(&st, &p, &edges)).unwrap_or_default();
     let ref_bands = bands(&reference);
     for r in runs.iter().filter(|r| r.u != 15.0) {
         let b = bands(r);
@@ -218,11 +174,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
             .filter(|(a, c)| a.is_finite() && c.is_finite() && **a > 0.0 && **c > 0.0)
             .map(|(a, c)| (a / c).log10().abs())
             .collect();
-        let d = if diffs.is_empty() {
-            f64::NAN
-        } else {
-            mean(&diffs)
-        };
+        let d = if diffs.is_empty() { f64::NAN } else { mean(&diffs) };
         out.push(check(
             "CoP_z PSD vs St: mean |log10 ratio| to 15 m/s, St 0.005–0.2",
             Some(r.u),
@@ -238,81 +190,27 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
     let levels = [
         ("drag with flaps, N", reference.mean_drag(), 1.357),
         ("drag without flaps, N", nf.mean_drag(), 1.45),
-        (
-            "mean base pressure with flaps, Pa",
-            reference.mean_base(),
-            -13.72,
-        ),
-        (
-            "mean base pressure without flaps, Pa",
-            nf.mean_base(),
-            -15.97,
-        ),
+        ("mean base pressure with flaps, Pa", reference.mean_base(), -13.72),
+        ("mean base pressure without flaps, Pa", nf.mean_base(), -15.97),
     ];
     for (name, v, t) in levels {
-        out.push(check(
-            name,
-            Some(15.0),
-            v,
-            &format!("{t} ± 2 %"),
-            pct(v, t).abs() < 2.0,
-        ));
+        out.push(check(name, Some(15.0), v, &format!("{t} ± 2 %"), pct(v, t).abs() < 2.0));
     }
 
     // 5. Cp mean and std per tap invariant across speeds.
     for r in runs.iter().filter(|r| r.u != 15.0) {
-        let dm = r
-            .cp_mean
-            .iter()
-            .zip(&reference.cp_mean)
-            .map(|(a, b)| ((a - b) / b).abs())
-            .fold(0.0, f64::max);
-        let ds = r
-            .cp_std
-            .iter()
-            .zip(&reference.cp_std)
-            .map(|(a, b)| ((a - b) / b).abs())
-            .fold(0.0, f64::max);
-        out.push(check(
-            "max over taps |ΔCp mean| / Cp mean vs 15 m/s",
-            Some(r.u),
-            dm,
-            "< 0.03",
-            dm < 0.03,
-        ));
-        out.push(check(
-            "max over taps |ΔCp std| / Cp std vs 15 m/s",
-            Some(r.u),
-            ds,
-            "< 0.06",
-            ds < 0.06,
-        ));
+        let dm = r.cp_mean.iter().zip(&reference.cp_mean).map(|(a, b)| ((a - b) / b).abs()).fold(0.0, f64::max);
+        let ds = r.cp_std.iter().zip(&reference.cp_std).map(|(a, b)| ((a - b) / b).abs()).fold(0.0, f64::max);
+        out.push(check("max over taps |ΔCp mean| / Cp mean vs 15 m/s", Some(r.u), dm, "< 0.03", dm < 0.03));
+        out.push(check("max over taps |ΔCp std| / Cp std vs 15 m/s", Some(r.u), ds, "< 0.06", ds < 0.06));
     }
 
     // 6. Responses at 15 m/s: static antisymmetric deflection biases the state; forcing at
     // the shedding St raises drag; symmetrising lowers it.
     let nc = ticks(opts.control_seconds);
-    let base = run(
-        params,
-        flow(15.0, false),
-        opts.seed + 1,
-        warm,
-        nc,
-        Probe::Neutral,
-    );
-    let tilted = run(
-        params,
-        flow(15.0, false),
-        opts.seed + 1,
-        warm,
-        nc,
-        Probe::Static {
-            sym: 0.0,
-            anti: 0.33,
-        },
-    );
-    let share =
-        tilted.cop_z.iter().filter(|c| **c > 0.0).count() as f64 / tilted.cop_z.len() as f64;
+    let base = run(params, flow(15.0, false), opts.seed + 1, warm, nc, Probe::Neutral);
+    let tilted = run(params, flow(15.0, false), opts.seed + 1, warm, nc, Probe::Static { sym: 0.0, anti: 0.33 });
+    let share = tilted.cop_z.iter().filter(|c| **c > 0.0).count() as f64 / tilted.cop_z.len() as f64;
     out.push(check(
         "share of time with CoP_z > 0 under +5° antisymmetric flaps",
         Some(15.0),
@@ -320,14 +218,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
         "> 0.7",
         share > 0.7,
     ));
-    let forced = run(
-        params,
-        flow(15.0, false),
-        opts.seed + 1,
-        warm,
-        nc,
-        Probe::sine(0.10, 0.33, 15.0, W),
-    );
+    let forced = run(params, flow(15.0, false), opts.seed + 1, warm, nc, Probe::sine(0.10, 0.33, 15.0, W));
     let dd_forced = delta_drag(&base, &forced);
     out.push(check(
         "ΔD % under ±5° forcing at St 0.10 (negative = drag up)",
@@ -341,14 +232,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
     let gains = [0.5, 1.0, 2.0, 4.0];
     let mut p_runs = Vec::new();
     for &k in &gains {
-        p_runs.push(run(
-            params,
-            flow(15.0, false),
-            opts.seed + 1,
-            warm,
-            nc,
-            Probe::feedback(k, 0.0, 15.0, W),
-        ));
+        p_runs.push(run(params, flow(15.0, false), opts.seed + 1, warm, nc, Probe::feedback(k, 0.0, 15.0, W)));
     }
     let dd_p: Vec<f64> = p_runs.iter().map(|r| delta_drag(&base, r)).collect();
     let best_p = dd_p.iter().cloned().fold(f64::MIN, f64::max);
@@ -383,14 +267,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
         "< 0.5 (asymmetry suppressed)",
         y2_drop < 0.5,
     ));
-    let lp = run(
-        params,
-        flow(15.0, false),
-        opts.seed + 1,
-        warm,
-        nc,
-        Probe::feedback(1.0, 0.02, 15.0, W),
-    );
+    let lp = run(params, flow(15.0, false), opts.seed + 1, warm, nc, Probe::feedback(1.0, 0.02, 15.0, W));
     let dd_lp = delta_drag(&base, &lp);
     out.push(check(
         "ΔD % of low-passed proportional (gain 1, St 0.02)",
@@ -418,25 +295,9 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
     ));
 
     // Open-loop replay of the closed loop's actions, from another initial condition.
-    let replay = run(
-        params,
-        flow(15.0, false),
-        opts.seed + 7,
-        warm,
-        nc,
-        Probe::Replay {
-            actions: lp.actions.clone(),
-            next: 0,
-        },
-    );
-    let base_replay = run(
-        params,
-        flow(15.0, false),
-        opts.seed + 7,
-        warm,
-        nc,
-        Probe::Neutral,
-    );
+    let replay =
+        run(params, flow(15.0, false), opts.seed + 7, warm, nc, Probe::Replay { actions: lp.actions.clone(), next: 0 });
+    let base_replay = run(params, flow(15.0, false), opts.seed + 7, warm, nc, Probe::Neutral);
     let dd_replay = delta_drag(&base_replay, &replay);
     out.push(check(
         "ΔD % of open-loop replay of the low-passed controller",
@@ -456,15 +317,9 @@ pub fn print(checks: &[Check], json: bool) {
         }
         return;
     }
-    println!(
-        "{:<4} {:>5}  {:<66} {:>10}  expected",
-        "", "U", "target", "value"
-    );
+    println!("{:<4} {:>5}  {:<66} {:>10}  expected", "", "U", "target", "value");
     for c in checks {
-        let u = c
-            .u_mps
-            .map(|u| format!("{u:.0}"))
-            .unwrap_or_else(|| "-".into());
+        let u = c.u_mps.map(|u| format!("{u:.0}")).unwrap_or_else(|| "-".into());
         println!(
             "{:<4} {:>5}  {:<66} {:>10.4}  {}",
             if c.pass { "PASS" } else { "FAIL" },

@@ -18,10 +18,7 @@ pub fn plot(out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Resul
     for &u in speeds {
         let r = run(
             &params,
-            FlowSetting {
-                u_inf_mps: u,
-                ..Default::default()
-            },
+            FlowSetting { u_inf_mps: u, ..Default::default() },
             seed,
             2_000,
             (seconds * 100.0) as u64,
@@ -34,10 +31,7 @@ pub fn plot(out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Resul
             x_label: "t (s)".into(),
             y_label: "CoP_z".into(),
             series: vec![
-                Series {
-                    label: "100 Hz".into(),
-                    points: (0..shown).map(|i| (i as f64 * 0.01, r.cop_z[i])).collect(),
-                },
+                Series { label: "100 Hz".into(), points: (0..shown).map(|i| (i as f64 * 0.01, r.cop_z[i])).collect() },
                 Series {
                     label: "13.9 W/U moving mean".into(),
                     points: (0..shown).map(|i| (i as f64 * 0.01, smooth[i])).collect(),
@@ -50,22 +44,13 @@ pub fn plot(out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Resul
         if let Some((f, p)) = welch_psd(&r.cop_z, 100.0, nperseg) {
             psd.push(Series {
                 label: format!("{u} m/s"),
-                points: f
-                    .iter()
-                    .zip(&p)
-                    .skip(1)
-                    .map(|(f, p)| (f * w / u, p * u / w))
-                    .collect(),
+                points: f.iter().zip(&p).skip(1).map(|(f, p)| (f * w / u, p * u / w)).collect(),
             });
         }
         let d = density(&r.cop_z, -0.12, 0.12, 60);
         pdf.push(Series {
             label: format!("{u} m/s"),
-            points: d
-                .iter()
-                .enumerate()
-                .map(|(i, v)| (-0.12 + (i as f64 + 0.5) * 0.004, *v))
-                .collect(),
+            points: d.iter().enumerate().map(|(i, v)| (-0.12 + (i as f64 + 0.5) * 0.004, *v)).collect(),
         });
     }
     panels.push(Panel {

@@ -7,11 +7,7 @@ use react_runtime::NodeArgs;
 use react_wake_sim::{bench, calibrate, node};
 
 #[derive(Debug, Parser)]
-#[command(
-    name = "react-wake-sim",
-    version,
-    about = "Wake simulator: the stand-in for the tunnel"
-)]
+#[command(name = "react-wake-sim", version, about = "Wake simulator: the stand-in for the tunnel")]
 struct Cli {
     #[command(subcommand)]
     cmd: Option<Cmd>,
@@ -67,11 +63,7 @@ enum Cmd {
 }
 
 fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(f: F) -> ExitCode {
-    match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(2)
-        .enable_all()
-        .build()
-    {
+    match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(rt) => match rt.block_on(f) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
@@ -90,24 +82,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
         None => react_runtime::run_node("wake-sim", cli.node, node::run),
-        Some(Cmd::Calibrate {
-            u,
-            seconds,
-            seed,
-            json,
-        }) => {
+        Some(Cmd::Calibrate { u, seconds, seed, json }) => {
             if !u.contains(&15.0) {
-                eprintln!(
-                    "react-wake-sim calibrate: --u must include 15 (the paper's reference speed)"
-                );
+                eprintln!("react-wake-sim calibrate: --u must include 15 (the paper's reference speed)");
                 return ExitCode::from(2);
             }
-            let opts = calibrate::CalibrateOptions {
-                speeds: u,
-                seconds,
-                control_seconds: seconds / 2.0,
-                seed,
-            };
+            let opts = calibrate::CalibrateOptions { speeds: u, seconds, control_seconds: seconds / 2.0, seed };
             let checks = calibrate::calibrate(&react_wake_sim::WakeParams::default(), &opts);
             calibrate::print(&checks, json);
             if checks.iter().all(|c| c.pass) {
@@ -116,20 +96,11 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
-        Some(Cmd::Bench {
-            ticks,
-            closed_loop_ticks,
-            json: _,
-        }) => {
+        Some(Cmd::Bench { ticks, closed_loop_ticks, json: _ }) => {
             react_runtime::init_tracing("wake-sim-bench");
             block_on(bench::bench(ticks, closed_loop_ticks))
         }
-        Some(Cmd::Plot {
-            out,
-            u,
-            seconds,
-            seed,
-        }) => match react_wake_sim::figure::plot(&out, &u, seconds, seed) {
+        Some(Cmd::Plot { out, u, seconds, seed }) => match react_wake_sim::figure::plot(&out, &u, seconds, seed) {
             Ok(()) => {
                 println!("wrote {out}");
                 ExitCode::SUCCESS
@@ -139,8 +110,6 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Some(Cmd::BenchResponder { rig, connect }) => {
-            block_on(async move { bench::responder(&rig, &connect).await })
-        }
+        Some(Cmd::BenchResponder { rig, connect }) => block_on(async move { bench::responder(&rig, &connect).await }),
     }
 }

@@ -19,11 +19,7 @@ pub struct FlowSetting {
 
 impl Default for FlowSetting {
     fn default() -> Self {
-        Self {
-            u_inf_mps: 15.0,
-            air: Air::default(),
-            no_flaps: false,
-        }
+        Self { u_inf_mps: 15.0, air: Air::default(), no_flaps: false }
     }
 }
 
@@ -76,23 +72,12 @@ pub struct WakeModel {
 }
 
 impl WakeModel {
-    pub fn new(
-        p: WakeParams,
-        rig: RigGeometry,
-        flow: FlowSetting,
-        seed: u64,
-    ) -> Result<Self, ParamError> {
+    pub fn new(p: WakeParams, rig: RigGeometry, flow: FlowSetting, seed: u64) -> Result<Self, ParamError> {
         p.validate()?;
         if !(flow.u_inf_mps.is_finite() && flow.u_inf_mps > 0.0) {
-            return Err(ParamError {
-                field: "u_inf_mps",
-                problem: format!("must be > 0, got {}", flow.u_inf_mps),
-            });
+            return Err(ParamError { field: "u_inf_mps", problem: format!("must be > 0, got {}", flow.u_inf_mps) });
         }
-        let rig = rig.validated().map_err(|e| ParamError {
-            field: "rig",
-            problem: e.to_string(),
-        })?;
+        let rig = rig.validated().map_err(|e| ParamError { field: "rig", problem: e.to_string() })?;
         let (w, h) = (f64::from(rig.width_m), f64::from(rig.height_m));
         let mut phi_z = [0.0; N_TAPS];
         let mut phi_h = [0.0; N_TAPS];
@@ -136,13 +121,8 @@ impl WakeModel {
     /// The paper's body at 15 m/s with flaps.
     pub fn paper(seed: u64) -> Self {
         #[allow(clippy::expect_used)]
-        Self::new(
-            WakeParams::default(),
-            RigGeometry::default(),
-            FlowSetting::default(),
-            seed,
-        )
-        .expect("defaults are valid")
+        Self::new(WakeParams::default(), RigGeometry::default(), FlowSetting::default(), seed)
+            .expect("defaults are valid")
     }
 
     /// Re-initialises every state from `seed` (random well, random shedding phase).
@@ -150,11 +130,7 @@ impl WakeModel {
         self.seed = seed;
         self.rng = Xoshiro256PlusPlus::seed_from_u64(seed);
         self.seq = 0;
-        let well = if normal(&mut self.rng) >= 0.0 {
-            1.0
-        } else {
-            -1.0
-        };
+        let well = if normal(&mut self.rng) >= 0.0 { 1.0 } else { -1.0 };
         self.y = well;
         let phase = normal(&mut self.rng) * std::f64::consts::PI;
         self.a_re = phase.cos();
@@ -204,10 +180,7 @@ impl WakeModel {
     /// Changes the freestream speed (the state carries over, as in a tunnel).
     pub fn set_speed(&mut self, u_inf_mps: f64) -> Result<(), ParamError> {
         if !(u_inf_mps.is_finite() && u_inf_mps > 0.0) {
-            return Err(ParamError {
-                field: "u_inf_mps",
-                problem: format!("must be > 0, got {u_inf_mps}"),
-            });
+            return Err(ParamError { field: "u_inf_mps", problem: format!("must be > 0, got {u_inf_mps}") });
         }
         self.flow.u_inf_mps = u_inf_mps;
         Ok(())
@@ -258,18 +231,10 @@ impl WakeModel {
         let wn = 2.0 * std::f64::consts::PI * p.servo_freq_hz;
         let (wn2, two_zeta_wn) = (wn * wn, 2.0 * p.servo_damping * wn);
         let hold = p.p_hold_w_per_rad2 * (u / 15.0).powi(4);
-        let asym_gain = if no_flaps {
-            p.no_flaps_asymmetry_gain
-        } else {
-            1.0
-        };
-        let (sig_a, sig_b, sig_v) = (
-            p.sigma_a * (h / 2.0).sqrt(),
-            (2.0 * p.rate_b * h).sqrt(),
-            p.sigma_v * (2.0 * p.rate_v * h).sqrt(),
-        );
-        let (lambda, beta_a, c_ay, sigma_r, g_a, sigma_y) =
-            (p.lambda, p.beta_a, p.c_ay, p.sigma_r, p.g_a, p.sigma_y);
+        let asym_gain = if no_flaps { p.no_flaps_asymmetry_gain } else { 1.0 };
+        let (sig_a, sig_b, sig_v) =
+            (p.sigma_a * (h / 2.0).sqrt(), (2.0 * p.rate_b * h).sqrt(), p.sigma_v * (2.0 * p.rate_v * h).sqrt());
+        let (lambda, beta_a, c_ay, sigma_r, g_a, sigma_y) = (p.lambda, p.beta_a, p.c_ay, p.sigma_r, p.g_a, p.sigma_y);
         let (rate_b, rate_v, v_off) = (p.rate_b, p.rate_v, p.v_offset);
         let lag_k = h / p.lag_tau_star;
 
@@ -300,13 +265,10 @@ impl WakeModel {
                 normal(&mut self.rng),
             );
             let y = self.y;
-            self.y += (lambda * (y - y * y * y) + beta_a * u_a + c_ay * self.a_re) * h
-                + sigma_y * sqrt_h * n1;
+            self.y += (lambda * (y - y * y * y) + beta_a * u_a + c_ay * self.a_re) * h + sigma_y * sqrt_h * n1;
             let (ar, ai) = (self.a_re, self.a_im);
             let a2 = ar * ar + ai * ai;
-            self.a_re += (sigma_r * ar - omega_s * ai - sigma_r * a2 * ar + g_a * u_a_rate_star)
-                * h
-                + sig_a * n2;
+            self.a_re += (sigma_r * ar - omega_s * ai - sigma_r * a2 * ar + g_a * u_a_rate_star) * h + sig_a * n2;
             self.a_im += (sigma_r * ai + omega_s * ar - sigma_r * a2 * ai) * h + sig_a * n3;
             self.b += -rate_b * self.b * h + sig_b * n4;
             self.v += -rate_v * (self.v - v_off) * h + sig_v * n5;
@@ -337,39 +299,25 @@ impl WakeModel {
 
         // Base pressure and drag.
         let p = &self.p;
-        let cb0 = if no_flaps {
-            p.cb0_no_flaps
-        } else {
-            p.cb0_flaps
-        };
+        let cb0 = if no_flaps { p.cb0_no_flaps } else { p.cb0_flaps };
         let x = u_s / p.boat_tail_opt_rad;
         let boat_tail = p.boat_tail_gain * (2.0 * x - x * x);
         let asym_cost = |y2: f64| -p.alpha_y * (y2 - p.y2_ref);
         let common = cb0 + boat_tail - p.alpha_a * (m.a2 - p.a2_ref) + p.c_b * m.b;
         let cb = common + asym_cost(m.y2);
-        let cb_drag = if p.lagged_asymmetry {
-            common + asym_cost(self.lag_y2)
-        } else {
-            cb
-        };
+        let cb_drag = if p.lagged_asymmetry { common + asym_cost(self.lag_y2) } else { cb };
         let rho = f64::from(self.flow.air.rho_kgm3);
         let q = 0.5 * rho * u * u;
         let area = f64::from(self.rig.frontal_area_m2());
-        let cd0 = if no_flaps {
-            p.cd0_no_flaps
-        } else {
-            p.cd0_flaps
-        };
+        let cd0 = if no_flaps { p.cd0_no_flaps } else { p.cd0_flaps };
         let d0 = cd0 * q * area;
         // Slow drift: exact OU over one tick.
         let rho_drift = (-TICK_S / p.drift_tau_s).exp();
         let drift_noise = normal(&mut self.rng);
-        self.drift = rho_drift * self.drift
-            + p.drift_rel * (1.0 - rho_drift * rho_drift).sqrt() * drift_noise;
+        self.drift = rho_drift * self.drift + p.drift_rel * (1.0 - rho_drift * rho_drift).sqrt() * drift_noise;
         let load_noise = normal(&mut self.rng);
-        let drag =
-            d0 * (1.0 - p.drag_base_sensitivity * (cb_drag - cb0) / cb0.abs()) * (1.0 + self.drift)
-                + p.load_cell_noise_rel * d0 * load_noise;
+        let drag = d0 * (1.0 - p.drag_base_sensitivity * (cb_drag - cb0) / cb0.abs()) * (1.0 + self.drift)
+            + p.load_cell_noise_rel * d0 * load_noise;
 
         // Spatially correlated OU noise, one exact OU step per tick.
         let rho_eps = (-dt_star_tick / p.eps_tau_star).exp();
@@ -378,20 +326,10 @@ impl WakeModel {
             let n = normal(&mut self.rng);
             self.eps_raw[k] = rho_eps * self.eps_raw[k] + kick * n;
         }
-        let (g_y, g_s, g_v, eps_std, noise_pa) = (
-            p.g_y * asym_gain,
-            p.g_shedding,
-            p.g_v,
-            p.eps_std,
-            p.sensor_noise_pa,
-        );
+        let (g_y, g_s, g_v, eps_std, noise_pa) = (p.g_y * asym_gain, p.g_shedding, p.g_v, p.eps_std, p.sensor_noise_pa);
         for k in 0..N_TAPS {
             let row = &self.eps_chol[k * N_TAPS..k * N_TAPS + k + 1];
-            let eps: f64 = row
-                .iter()
-                .zip(&self.eps_raw[..=k])
-                .map(|(l, e)| l * e)
-                .sum();
+            let eps: f64 = row.iter().zip(&self.eps_raw[..=k]).map(|(l, e)| l * e).sum();
             // y > 0: the right half (z > 0) in stronger suction, so CoP_z > 0.
             let cp = cb * self.psi0[k] - (g_y * m.y + g_s * m.a_re) * self.phi_z[k]
                 + g_v * m.v * self.phi_h[k]
@@ -451,10 +389,7 @@ fn spatial_cholesky(rig: &RigGeometry, length_m: f64) -> Vec<f64> {
     }
     // Normalise rows so every tap's ε has unit variance (the nugget added a little).
     for i in 0..n {
-        let norm: f64 = (0..=i)
-            .map(|k| l[i * n + k] * l[i * n + k])
-            .sum::<f64>()
-            .sqrt();
+        let norm: f64 = (0..=i).map(|k| l[i * n + k] * l[i * n + k]).sum::<f64>().sqrt();
         for k in 0..=i {
             l[i * n + k] /= norm;
         }

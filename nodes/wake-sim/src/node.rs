@@ -12,8 +12,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use react_messages::rig::{Air, RigGeometry};
 use react_messages::{
-    now_ns, topics, FlapSetpoint, PivFrame, PivTrigger, RigName, SensorFrame, SimControlReply,
-    SimControlRequest,
+    now_ns, topics, FlapSetpoint, PivFrame, PivTrigger, RigName, SensorFrame, SimControlReply, SimControlRequest,
 };
 use react_runtime::{Bus, FieldError, NodeConfig, Publisher, RateLimited, Shutdown, StatsRecorder};
 use serde::{Deserialize, Serialize};
@@ -80,10 +79,7 @@ impl NodeConfig for SimConfig {
     fn validate(&self) -> Result<(), FieldError> {
         RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
         if !(self.u_inf_mps.is_finite() && (1.0..=60.0).contains(&self.u_inf_mps)) {
-            return Err(FieldError::new(
-                "u_inf_mps",
-                format!("expected 1 to 60 m/s, got {}", self.u_inf_mps),
-            ));
+            return Err(FieldError::new("u_inf_mps", format!("expected 1 to 60 m/s, got {}", self.u_inf_mps)));
         }
         if self.lockstep_timeout_ms == 0 || self.lockstep_timeout_ms > 60_000 {
             return Err(FieldError::new(
@@ -91,22 +87,13 @@ impl NodeConfig for SimConfig {
                 format!("expected 1 to 60000, got {}", self.lockstep_timeout_ms),
             ));
         }
-        self.model
-            .validate()
-            .map_err(|e| FieldError::new(format!("model.{}", e.field), e.problem))?;
-        self.geometry
-            .clone()
-            .validated()
-            .map_err(|e| FieldError::new(format!("geometry.{}", e.field), e.problem))?;
+        self.model.validate().map_err(|e| FieldError::new(format!("model.{}", e.field), e.problem))?;
+        self.geometry.clone().validated().map_err(|e| FieldError::new(format!("geometry.{}", e.field), e.problem))?;
         if self.piv.nx == 0 || self.piv.nz == 0 || self.piv.nx * self.piv.nz > 100_000 {
-            return Err(FieldError::new(
-                "piv.nx",
-                "grid must have 1 to 100000 cells",
-            ));
+            return Err(FieldError::new("piv.nx", "grid must have 1 to 100000 cells"));
         }
         if let Some(p) = &self.pxi {
-            p.validate()
-                .map_err(|(f, e)| FieldError::new(format!("pxi.{f}"), e))?;
+            p.validate().map_err(|(f, e)| FieldError::new(format!("pxi.{f}"), e))?;
             if self.clock != Clock::Realtime {
                 return Err(FieldError::new(
                     "clock",
@@ -124,28 +111,15 @@ type ControlMsg = (SimControlRequest, oneshot::Sender<SimControlReply>);
 /// Runs the node until shutdown (or `max_ticks`).
 pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone())?;
-    let flow = FlowSetting {
-        u_inf_mps: config.u_inf_mps,
-        air: config.air,
-        no_flaps: config.no_flaps,
-    };
-    let model = WakeModel::new(
-        config.model.clone(),
-        config.geometry.clone(),
-        flow,
-        config.seed,
-    )?;
+    let flow = FlowSetting { u_inf_mps: config.u_inf_mps, air: config.air, no_flaps: config.no_flaps };
+    let model = WakeModel::new(config.model.clone(), config.geometry.clone(), flow, config.seed)?;
 
     let (sp_tx, sp_rx) = std_mpsc::sync_channel::<FlapSetpoint>(1024);
     let (trig_tx, trig_rx) = std_mpsc::sync_channel::<PivTrigger>(64);
     let (ctl_tx, ctl_rx) = std_mpsc::sync_channel::<ControlMsg>(16);
 
-    let mut setpoints = bus
-        .subscribe::<FlapSetpoint>(&topics::setpoint(&rig))
-        .await?;
-    let mut triggers = bus
-        .subscribe::<PivTrigger>(&topics::piv_trigger(&rig))
-        .await?;
+    let mut setpoints = bus.subscribe::<FlapSetpoint>(&topics::setpoint(&rig)).await?;
+    let mut triggers = bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig)).await?;
     let mut control = bus.queryable(&topics::sim_control(&rig)).await?;
     let sensors = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
     let piv = bus.publisher::<PivFrame>(&topics::piv_frame(&rig)).await?;
@@ -193,11 +167,7 @@ pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Res
         max_ticks: config.max_ticks,
         sensors,
         piv,
-        piv_synth: PivSynth::new(
-            config.piv.clone(),
-            f64::from(config.geometry.width_m),
-            config.seed,
-        ),
+        piv_synth: PivSynth::new(config.piv.clone(), f64::from(config.geometry.width_m), config.seed),
         max_piv_frames: config.piv.max_frames,
         pxi,
         stats: bus.stats().clone(),
@@ -206,9 +176,7 @@ pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Res
         trig_rx,
         ctl_rx,
     };
-    let ticker = std::thread::Builder::new()
-        .name("wake-sim-tick".into())
-        .spawn(move || ctx.run())?;
+    let ticker = std::thread::Builder::new().name("wake-sim-tick".into()).spawn(move || ctx.run())?;
     // Wait for the tick thread without blocking the async runtime.
     let result = tokio::task::spawn_blocking(move || ticker.join()).await;
     shutdown.trigger();
@@ -281,10 +249,7 @@ impl TickLoop {
         let mut applied = [0.0f32; 2];
         let mut bursts: Vec<Burst> = Vec::new();
         let reject_log = RateLimited::per_second();
-        let mut jitter = Jitter {
-            samples: Vec::with_capacity(1024),
-            last_log: Instant::now(),
-        };
+        let mut jitter = Jitter { samples: Vec::with_capacity(1024), last_log: Instant::now() };
         let period = Duration::from_secs_f64(TICK_S);
         let start = monotonic_now();
         let mut tick_index: u64 = 0;
@@ -305,9 +270,7 @@ impl TickLoop {
         // The first frame is measured with the flaps at rest.
         self.produce(applied, &mut frame)?;
         loop {
-            if self.shutdown.is_triggered()
-                || (self.max_ticks > 0 && ticks_done + 1 >= self.max_ticks)
-            {
+            if self.shutdown.is_triggered() || (self.max_ticks > 0 && ticks_done + 1 >= self.max_ticks) {
                 break;
             }
             let answered = frame.seq;
@@ -316,8 +279,7 @@ impl TickLoop {
             match self.clock {
                 Clock::Realtime => {
                     tick_index += 1;
-                    let deadline =
-                        start + Duration::from_nanos(period.as_nanos() as u64 * tick_index);
+                    let deadline = start + Duration::from_nanos(period.as_nanos() as u64 * tick_index);
                     sleep_until(deadline);
                     let late = monotonic_now().saturating_sub(deadline);
                     if late > period {
@@ -377,11 +339,7 @@ impl TickLoop {
                     );
                     continue;
                 }
-                bursts.push(Burst {
-                    start_tick: self.model.seq() + 1,
-                    trigger: t,
-                    next_index: 0,
-                });
+                bursts.push(Burst { start_tick: self.model.seq() + 1, trigger: t, next_index: 0 });
             }
             if self.shutdown.is_triggered() {
                 break;
@@ -393,11 +351,7 @@ impl TickLoop {
             ticks_done += 1;
         }
         jitter.flush();
-        info!(
-            ticks = self.model.seq(),
-            rejected_actions = self.model.rejected_actions(),
-            "wake simulator stopped"
-        );
+        info!(ticks = self.model.seq(), rejected_actions = self.model.rejected_actions(), "wake simulator stopped");
         Ok(())
     }
 
@@ -423,17 +377,8 @@ impl TickLoop {
         }
         self.stats.rejected();
         if let Some(suppressed) = log.allow() {
-            let why = if sp.seq < answered {
-                "late"
-            } else {
-                "from the future"
-            };
-            warn!(
-                seq = sp.seq,
-                expected = answered,
-                suppressed,
-                "setpoint refused: {why}"
-            );
+            let why = if sp.seq < answered { "late" } else { "from the future" };
+            warn!(seq = sp.seq, expected = answered, suppressed, "setpoint refused: {why}");
         }
         None
     }
@@ -484,15 +429,7 @@ impl TickLoop {
                 && f64::from(b.next_index) / f64::from(b.trigger.rate_hz) <= elapsed_s + 1e-9
             {
                 let modal = self.model.modal();
-                let f = self.piv_synth.frame(
-                    &modal,
-                    u,
-                    w,
-                    seq,
-                    frame.t_ns,
-                    b.trigger.burst,
-                    b.next_index,
-                );
+                let f = self.piv_synth.frame(&modal, u, w, seq, frame.t_ns, b.trigger.burst, b.next_index);
                 if let Err(e) = self.piv.put_blocking(&f) {
                     warn!("publishing PIV frame: {e}");
                 }
@@ -517,13 +454,7 @@ fn sleep_until(deadline: Duration) {
     use nix::time::{clock_nanosleep, ClockId, ClockNanosleepFlags};
     let ts = TimeSpec::from_duration(deadline);
     // EINTR: retry until the deadline.
-    while clock_nanosleep(
-        ClockId::CLOCK_MONOTONIC,
-        ClockNanosleepFlags::TIMER_ABSTIME,
-        &ts,
-    )
-    .is_err()
-    {
+    while clock_nanosleep(ClockId::CLOCK_MONOTONIC, ClockNanosleepFlags::TIMER_ABSTIME, &ts).is_err() {
         if monotonic_now() >= deadline {
             break;
         }

@@ -189,10 +189,7 @@ impl WakeParams {
         ];
         for (field, v) in positive {
             if !(v.is_finite() && v > 0.0) {
-                return Err(ParamError {
-                    field,
-                    problem: format!("must be finite and > 0, got {v}"),
-                });
+                return Err(ParamError { field, problem: format!("must be finite and > 0, got {v}") });
             }
         }
         let finite: [(&'static str, f64); 25] = [
@@ -224,10 +221,7 @@ impl WakeParams {
         ];
         for (field, v) in finite {
             if !v.is_finite() {
-                return Err(ParamError {
-                    field,
-                    problem: format!("must be finite, got {v}"),
-                });
+                return Err(ParamError { field, problem: format!("must be finite, got {v}") });
             }
         }
         for (field, v) in [
@@ -240,10 +234,7 @@ impl WakeParams {
             ("drift_rel", self.drift_rel),
         ] {
             if v < 0.0 {
-                return Err(ParamError {
-                    field,
-                    problem: format!("a noise level must be >= 0, got {v}"),
-                });
+                return Err(ParamError { field, problem: format!("a noise level must be >= 0, got {v}") });
             }
         }
         if !(self.cb0_flaps < 0.0 && self.cb0_no_flaps < 0.0) {
@@ -255,17 +246,11 @@ impl WakeParams {
         if self.max_dt_star > 0.2 {
             return Err(ParamError {
                 field: "max_dt_star",
-                problem: format!(
-                    "must be <= 0.2 for a stable integration, got {}",
-                    self.max_dt_star
-                ),
+                problem: format!("must be <= 0.2 for a stable integration, got {}", self.max_dt_star),
             });
         }
         if !(0.0..=0.5).contains(&self.psi_edge) {
-            return Err(ParamError {
-                field: "psi_edge",
-                problem: format!("expected 0 to 0.5, got {}", self.psi_edge),
-            });
+            return Err(ParamError { field: "psi_edge", problem: format!("expected 0 to 0.5, got {}", self.psi_edge) });
         }
         Ok(())
     }

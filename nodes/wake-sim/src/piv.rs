@@ -25,14 +25,7 @@ pub struct PivConfig {
 
 impl Default for PivConfig {
     fn default() -> Self {
-        Self {
-            nx: 24,
-            nz: 16,
-            x_max_w: 2.0,
-            z_half_w: 0.75,
-            noise_rel: 0.03,
-            max_frames: 10_000,
-        }
+        Self { nx: 24, nz: 16, x_max_w: 2.0, z_half_w: 0.75, noise_rel: 0.03, max_frames: 10_000 }
     }
 }
 
@@ -47,20 +40,11 @@ pub struct PivSynth {
 
 impl PivSynth {
     pub fn new(cfg: PivConfig, width_m: f64, seed: u64) -> Self {
-        let x = (0..cfg.nx)
-            .map(|i| ((i as f64 + 0.5) / cfg.nx as f64 * cfg.x_max_w * width_m) as f32)
-            .collect();
+        let x = (0..cfg.nx).map(|i| ((i as f64 + 0.5) / cfg.nx as f64 * cfg.x_max_w * width_m) as f32).collect();
         let z = (0..cfg.nz)
-            .map(|j| {
-                (((j as f64 + 0.5) / cfg.nz as f64 * 2.0 - 1.0) * cfg.z_half_w * width_m) as f32
-            })
+            .map(|j| (((j as f64 + 0.5) / cfg.nz as f64 * 2.0 - 1.0) * cfg.z_half_w * width_m) as f32)
             .collect();
-        Self {
-            cfg,
-            x,
-            z,
-            rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x9e37_79b9),
-        }
+        Self { cfg, x, z, rng: Xoshiro256PlusPlus::seed_from_u64(seed ^ 0x9e37_79b9) }
     }
 
     pub fn config(&self) -> &PivConfig {
@@ -68,16 +52,7 @@ impl PivSynth {
     }
 
     /// One frame for the state `m` at speed `u`, base width `w`.
-    pub fn frame(
-        &mut self,
-        m: &ModalState,
-        u: f64,
-        w: f64,
-        seq: u64,
-        t_ns: u64,
-        burst: u64,
-        index: u32,
-    ) -> PivFrame {
+    pub fn frame(&mut self, m: &ModalState, u: f64, w: f64, seq: u64, t_ns: u64, burst: u64, index: u32) -> PivFrame {
         let (nx, nz) = (self.cfg.nx as usize, self.cfg.nz as usize);
         let mut u_f = Vec::with_capacity(nx * nz);
         let mut w_f = Vec::with_capacity(nx * nz);
@@ -87,8 +62,7 @@ impl PivSynth {
             for iz in 0..nz {
                 let zs = f64::from(self.z[iz]) / w;
                 // Mean recirculation bubble (length ≈ 1.4 W), deflected by y, pulsed by b.
-                let bubble =
-                    (-((xs - 0.7) / 0.6).powi(2) - ((zs - 0.12 * m.y) / 0.45).powi(2)).exp();
+                let bubble = (-((xs - 0.7) / 0.6).powi(2) - ((zs - 0.12 * m.y) / 0.45).powi(2)).exp();
                 let mean_u = 1.0 - (1.0 + 0.08 * m.b) * 1.3 * bubble;
                 // Shedding: a travelling antisymmetric wave growing downstream.
                 let envelope = (1.0 - (-xs / 0.8).exp()) * (-(zs / 0.5).powi(2)).exp();
@@ -125,10 +99,7 @@ mod tests {
     #[test]
     fn frames_have_the_grid_and_respond_to_the_asymmetry() {
         let mut s = PivSynth::new(PivConfig::default(), 0.216, 1);
-        let left = ModalState {
-            y: -1.0,
-            ..Default::default()
-        };
+        let left = ModalState { y: -1.0, ..Default::default() };
         let f = s.frame(&left, 15.0, 0.216, 7, 0, 0, 0);
         let f = decode::<PivFrame>(&encode(&f).unwrap()).expect("valid frame");
         assert_eq!(f.u_mps.len(), 24 * 16);
@@ -137,22 +108,9 @@ mod tests {
         // Reverse flow inside the bubble, freestream far downstream.
         let min_u = f.u_mps.iter().cloned().fold(f32::MAX, f32::min);
         assert!(min_u < 0.0, "recirculation present: {min_u}");
-        let mut s2 = PivSynth::new(
-            PivConfig {
-                noise_rel: 0.0,
-                ..Default::default()
-            },
-            0.216,
-            1,
-        );
-        let right = ModalState {
-            y: 1.0,
-            ..Default::default()
-        };
-        let (a, b) = (
-            s2.frame(&left, 15.0, 0.216, 0, 0, 0, 0),
-            s2.frame(&right, 15.0, 0.216, 0, 0, 0, 0),
-        );
+        let mut s2 = PivSynth::new(PivConfig { noise_rel: 0.0, ..Default::default() }, 0.216, 1);
+        let right = ModalState { y: 1.0, ..Default::default() };
+        let (a, b) = (s2.frame(&left, 15.0, 0.216, 0, 0, 0, 0), s2.frame(&right, 15.0, 0.216, 0, 0, 0, 0));
         assert_ne!(a.u_mps, b.u_mps, "the bubble follows y");
     }
 }

@@ -17,40 +17,20 @@ pub enum Probe {
     /// Static deflection: symmetric (inward > 0) and antisymmetric parts, normalised.
     Static { sym: f64, anti: f64 },
     /// Antisymmetric sinusoid at Strouhal `st`, normalised amplitude.
-    Sine {
-        st: f64,
-        amplitude: f64,
-        tick: u64,
-        u_over_w: f64,
-    },
+    Sine { st: f64, amplitude: f64, tick: u64, u_over_w: f64 },
     /// Antisymmetric proportional feedback of CoP_z, optionally through a first-order
     /// low-pass with corner `corner_st` (0 = wide-band).
-    Feedback {
-        gain: f64,
-        corner_st: f64,
-        state: f64,
-        u_over_w: f64,
-    },
+    Feedback { gain: f64, corner_st: f64, state: f64, u_over_w: f64 },
     /// Replays recorded actions in order (then neutral).
     Replay { actions: Vec<[f32; 2]>, next: usize },
 }
 
 impl Probe {
     pub fn sine(st: f64, amplitude: f64, u: f64, w: f64) -> Self {
-        Probe::Sine {
-            st,
-            amplitude,
-            tick: 0,
-            u_over_w: u / w,
-        }
+        Probe::Sine { st, amplitude, tick: 0, u_over_w: u / w }
     }
     pub fn feedback(gain: f64, corner_st: f64, u: f64, w: f64) -> Self {
-        Probe::Feedback {
-            gain,
-            corner_st,
-            state: 0.0,
-            u_over_w: u / w,
-        }
+        Probe::Feedback { gain, corner_st, state: 0.0, u_over_w: u / w }
     }
 
     /// The action for the next tick, from the frame just measured.
@@ -63,27 +43,14 @@ impl Probe {
             Probe::Neutral => [0.0, 0.0],
             Probe::Static { sym, anti: a } => {
                 let (s, a) = (*sym, *a);
-                [
-                    (s - a).clamp(-1.0, 1.0) as f32,
-                    (s + a).clamp(-1.0, 1.0) as f32,
-                ]
+                [(s - a).clamp(-1.0, 1.0) as f32, (s + a).clamp(-1.0, 1.0) as f32]
             }
-            Probe::Sine {
-                st,
-                amplitude,
-                tick,
-                u_over_w,
-            } => {
+            Probe::Sine { st, amplitude, tick, u_over_w } => {
                 *tick += 1;
                 let t_star = *tick as f64 * 0.01 * *u_over_w;
                 anti(*amplitude * (2.0 * std::f64::consts::PI * *st * t_star).sin())
             }
-            Probe::Feedback {
-                gain,
-                corner_st,
-                state,
-                u_over_w,
-            } => {
+            Probe::Feedback { gain, corner_st, state, u_over_w } => {
                 let c = cop_z(&frame.pressure_pa, rig).map(f64::from).unwrap_or(0.0) / COP_REF;
                 let filtered = if *corner_st > 0.0 {
                     let dt_star = 0.01 * *u_over_w;

@@ -36,23 +36,13 @@ impl Default for PxiEmulation {
 
 impl PxiEmulation {
     pub fn validate(&self) -> Result<(), (&'static str, String)> {
-        self.host_addr
-            .parse::<SocketAddr>()
-            .map_err(|e| ("host_addr", format!("{:?}: {e}", self.host_addr)))?;
-        self.listen_addr
-            .parse::<SocketAddr>()
-            .map_err(|e| ("listen_addr", format!("{:?}: {e}", self.listen_addr)))?;
+        self.host_addr.parse::<SocketAddr>().map_err(|e| ("host_addr", format!("{:?}: {e}", self.host_addr)))?;
+        self.listen_addr.parse::<SocketAddr>().map_err(|e| ("listen_addr", format!("{:?}: {e}", self.listen_addr)))?;
         if self.outputs.scale[0] == 0.0 || self.outputs.scale[1] == 0.0 {
-            return Err((
-                "outputs.scale",
-                "flaps 0 and 1 need a non-zero scale".into(),
-            ));
+            return Err(("outputs.scale", "flaps 0 and 1 need a non-zero scale".into()));
         }
         if self.drag_sign.abs() != 1.0 {
-            return Err((
-                "drag_sign",
-                format!("expected 1 or -1, got {}", self.drag_sign),
-            ));
+            return Err(("drag_sign", format!("expected 1 or -1, got {}", self.drag_sign)));
         }
         Ok(())
     }
@@ -72,17 +62,9 @@ impl PxiLink {
     pub fn open(cfg: &PxiEmulation) -> std::io::Result<Self> {
         let socket = UdpSocket::bind(&cfg.listen_addr)?;
         socket.set_nonblocking(true)?;
-        let host = cfg
-            .host_addr
-            .parse()
-            .map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{e}")))?;
-        Ok(Self {
-            socket,
-            host,
-            outputs: cfg.outputs,
-            drag_sign: cfg.drag_sign,
-            buf: [0; OBS_BYTES],
-        })
+        let host =
+            cfg.host_addr.parse().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{e}")))?;
+        Ok(Self { socket, host, outputs: cfg.outputs, drag_sign: cfg.drag_sign, buf: [0; OBS_BYTES] })
     }
 
     /// Sends one observation datagram in the lab's layout.

@@ -37,27 +37,15 @@ impl RunRecord {
 }
 
 /// Runs `ticks` ticks (after `warmup` discarded ones) under `probe`.
-pub fn run(
-    params: &WakeParams,
-    flow: FlowSetting,
-    seed: u64,
-    warmup: u64,
-    ticks: u64,
-    mut probe: Probe,
-) -> RunRecord {
+pub fn run(params: &WakeParams, flow: FlowSetting, seed: u64, warmup: u64, ticks: u64, mut probe: Probe) -> RunRecord {
     #[allow(clippy::expect_used)]
-    let mut m =
-        WakeModel::new(params.clone(), Default::default(), flow, seed).expect("validated params");
+    let mut m = WakeModel::new(params.clone(), Default::default(), flow, seed).expect("validated params");
     let rig = m.rig().clone();
     let q = 0.5 * f64::from(flow.air.rho_kgm3) * flow.u_inf_mps.powi(2);
     let mut action = [0.0f32; 2];
     let mut frame = m.step(action);
     // A replay starts with the first recorded action after the warm-up.
-    let mut warm_probe = if matches!(probe, Probe::Replay { .. }) {
-        Probe::Neutral
-    } else {
-        probe.clone()
-    };
+    let mut warm_probe = if matches!(probe, Probe::Replay { .. }) { Probe::Neutral } else { probe.clone() };
     for _ in 0..warmup {
         action = warm_probe.next(&frame, &rig);
         m.step_into(action, &mut frame);
@@ -66,10 +54,7 @@ pub fn run(
     if !matches!(probe, Probe::Replay { .. }) {
         probe = warm_probe;
     }
-    let mut r = RunRecord {
-        u: flow.u_inf_mps,
-        ..Default::default()
-    };
+    let mut r = RunRecord { u: flow.u_inf_mps, ..Default::default() };
     r.cop_z.reserve(n);
     let (mut s1, mut s2) = (vec![0.0; N_TAPS], vec![0.0; N_TAPS]);
     let (mut y2, mut a2) = (0.0, 0.0);
@@ -78,11 +63,7 @@ pub fn run(
         action = probe.next(&frame, &rig);
         m.step_into(action, &mut frame);
         r.actions.push(action);
-        r.cop_z.push(
-            cop_z(&frame.pressure_pa, &rig)
-                .map(f64::from)
-                .unwrap_or(0.0),
-        );
+        r.cop_z.push(cop_z(&frame.pressure_pa, &rig).map(f64::from).unwrap_or(0.0));
         let (mut left_sum, mut right_sum) = (0.0, 0.0);
         for k in 0..N_TAPS {
             let cp = f64::from(frame.pressure_pa[k]) / q;
@@ -94,14 +75,9 @@ pub fn run(
                 left_sum += cp;
             }
         }
-        r.antisym_cp
-            .push((left_sum - right_sum) / (N_TAPS as f64 / 2.0));
+        r.antisym_cp.push((left_sum - right_sum) / (N_TAPS as f64 / 2.0));
         r.drag_n.push(f64::from(frame.drag_n));
-        r.base_pa.push(
-            mean_base_pressure(&frame.pressure_pa, &rig)
-                .map(f64::from)
-                .unwrap_or(f64::NAN),
-        );
+        r.base_pa.push(mean_base_pressure(&frame.pressure_pa, &rig).map(f64::from).unwrap_or(f64::NAN));
         r.power_w.push(f64::from(frame.total_flap_power_w()));
         let md = m.modal();
         y2 += md.y2;
@@ -111,10 +87,6 @@ pub fn run(
     r.y2 = y2 / nf;
     r.a2 = a2 / nf;
     r.cp_mean = s1.iter().map(|s| s / nf).collect();
-    r.cp_std = s1
-        .iter()
-        .zip(&s2)
-        .map(|(a, b)| (b / nf - (a / nf).powi(2)).max(0.0).sqrt())
-        .collect();
+    r.cp_std = s1.iter().zip(&s2).map(|(a, b)| (b / nf - (a / nf).powi(2)).max(0.0).sqrt()).collect();
     r
 }

@@ -7,9 +7,7 @@ use react_wake_sim::{FlowSetting, WakeModel, WakeParams};
 fn same_seed_same_frames_other_seed_other_frames() {
     let run = |seed| {
         let mut m = WakeModel::paper(seed);
-        (0..500)
-            .map(|i| m.step([0.1 * (i % 3) as f32, -0.2]).pressure_pa[7])
-            .collect::<Vec<_>>()
+        (0..500).map(|i| m.step([0.1 * (i % 3) as f32, -0.2]).pressure_pa[7]).collect::<Vec<_>>()
     };
     assert_eq!(run(3), run(3));
     assert_ne!(run(3), run(4));
@@ -28,17 +26,9 @@ fn non_finite_actions_never_reach_the_state() {
         let f = m.step(a);
         assert!(f.pressure_pa.iter().all(|p| p.is_finite()) && f.drag_n.is_finite());
         let th = f.flap_angle_rad.unwrap();
-        assert!(
-            th.iter()
-                .all(|t| t.is_finite() && t.abs() <= 15f32.to_radians() * 1.1),
-            "{th:?}"
-        );
+        assert!(th.iter().all(|t| t.is_finite() && t.abs() <= 15f32.to_radians() * 1.1), "{th:?}");
     }
-    assert_eq!(
-        m.rejected_actions(),
-        1500,
-        "three non-finite values every four ticks, counted per value"
-    );
+    assert_eq!(m.rejected_actions(), 1500, "three non-finite values every four ticks, counted per value");
 }
 
 #[test]
@@ -47,20 +37,14 @@ fn pressures_and_drag_scale_with_q_and_frames_carry_the_flow() {
         let mut m = WakeModel::new(
             WakeParams::default(),
             Default::default(),
-            FlowSetting {
-                u_inf_mps: u,
-                ..Default::default()
-            },
+            FlowSetting { u_inf_mps: u, ..Default::default() },
             5,
         )
         .unwrap();
         let f = m.step([0.0; 2]);
         assert_eq!(f.u_inf_mps, u as f32);
         assert_eq!(f.seq, 1);
-        (0..20_000)
-            .map(|_| f64::from(m.step([0.0; 2]).drag_n))
-            .sum::<f64>()
-            / 20_000.0
+        (0..20_000).map(|_| f64::from(m.step([0.0; 2]).drag_n)).sum::<f64>() / 20_000.0
     };
     let (d15, d30) = (mean_drag(15.0), mean_drag(30.0));
     assert!((d30 / d15 - 4.0).abs() < 0.1, "drag ∝ U²: {d15} {d30}");
@@ -68,19 +52,13 @@ fn pressures_and_drag_scale_with_q_and_frames_carry_the_flow() {
 
 #[test]
 fn invalid_parameters_name_the_field() {
-    let p = WakeParams {
-        lambda: -1.0,
-        ..Default::default()
-    };
+    let p = WakeParams { lambda: -1.0, ..Default::default() };
     let e = WakeModel::new(p, Default::default(), FlowSetting::default(), 1).unwrap_err();
     assert_eq!(e.field, "lambda");
     let e = WakeModel::new(
         WakeParams::default(),
         Default::default(),
-        FlowSetting {
-            u_inf_mps: 0.0,
-            ..Default::default()
-        },
+        FlowSetting { u_inf_mps: 0.0, ..Default::default() },
         1,
     )
     .unwrap_err();
@@ -96,12 +74,7 @@ fn every_simulator_target_holds_at_6_15_and_36_mps() {
     let failed: Vec<String> = checks
         .iter()
         .filter(|c| !c.pass)
-        .map(|c| {
-            format!(
-                "{} at {:?} m/s: {} (expected {})",
-                c.target, c.u_mps, c.value, c.expected
-            )
-        })
+        .map(|c| format!("{} at {:?} m/s: {} (expected {})", c.target, c.u_mps, c.value, c.expected))
         .collect();
     assert!(failed.is_empty(), "failed targets:\n{}", failed.join("\n"));
 }

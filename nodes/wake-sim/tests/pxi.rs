@@ -44,34 +44,23 @@ async fn emulated_pxi_speaks_the_lab_protocol() {
         };
         assert_eq!(len, 720, "observation datagram size");
         let ch = pxi::decode_observation(&buf[..len]).unwrap();
-        assert!(
-            ch[layout::TAPS].iter().all(|p| *p < 0.0 && p.is_finite()),
-            "base in suction, Pa"
-        );
+        assert!(ch[layout::TAPS].iter().all(|p| *p < 0.0 && p.is_finite()), "base in suction, Pa");
         drags.push(ch[layout::DRAG]);
         right_power = ch[layout::POWER.start + 1];
         assert!((ch[layout::VOLTAGE.start] - 12.0).abs() < 0.1);
         // One action per observation: full right flap; plus garbage that must be refused.
-        host.send_to(&pxi::encode_action(&map.to_outputs([0.0, 1.0])), from)
-            .unwrap();
+        host.send_to(&pxi::encode_action(&map.to_outputs([0.0, 1.0])), from).unwrap();
         host.send_to(&[1, 2, 3], &pxi_addr).unwrap();
-        host.send_to(&pxi::encode_action(&[f64::NAN, 0.0, 0.0, 0.0]), &pxi_addr)
-            .unwrap();
+        host.send_to(&pxi::encode_action(&[f64::NAN, 0.0, 0.0, 0.0]), &pxi_addr).unwrap();
         n += 1;
     }
     handle.await.unwrap().unwrap();
     assert!(n >= 100, "observations received: {n}");
     let mean_drag = drags.iter().sum::<f64>() / drags.len() as f64;
-    assert!(
-        mean_drag < -1.0,
-        "the lab's load cell reads drag negative: {mean_drag}"
-    );
+    assert!(mean_drag < -1.0, "the lab's load cell reads drag negative: {mean_drag}");
     // The deflected right flap holds against the load: it draws power.
     assert!(right_power > 0.05, "right flap power {right_power} W");
     let (received, _, decode_errors, _, _) = stats.counts();
     assert!(received >= 90, "actions applied: {received}");
-    assert!(
-        decode_errors >= 180,
-        "short and NaN datagrams refused: {decode_errors}"
-    );
+    assert!(decode_errors >= 180, "short and NaN datagrams refused: {decode_errors}");
 }
