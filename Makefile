@@ -29,7 +29,8 @@ lint:
 bench:
 	@$(ENV) && $(CARGO) build --release --workspace --bins && \
 	  ./target/release/react bench bus --json && \
-	  ./target/release/react-wake-sim bench --json
+	  ./target/release/react-wake-sim bench --json && \
+	  ./target/release/react-rl-info
 
 # The main job: the simulated tunnel (see README).
 run:
