@@ -228,9 +228,15 @@ impl WakeModel {
         let h_s = TICK_S / n_sub as f64;
         let sqrt_h = h.sqrt();
         let omega_s = 2.0 * std::f64::consts::PI * p.st_shedding;
+        // Position loop designed for (ω_n, ζ) at this q: J θ̈ + (c + K_t(K_d + K_e)/R) θ̇ +
+        // (K_t K_p/R + k_θ + k_a q) θ = ..., with static feed-forward so a hold is exact.
+        let q_now = 0.5 * f64::from(self.flow.air.rho_kgm3) * u * u;
         let wn = 2.0 * std::f64::consts::PI * p.servo_freq_hz;
-        let (wn2, two_zeta_wn) = (wn * wn, 2.0 * p.servo_damping * wn);
-        let hold = p.p_hold_w_per_rad2 * (u / 15.0).powi(4);
+        let (j, kt, ke, r, c) = (p.flap_inertia_kgm2, p.motor_kt, p.motor_ke, p.motor_r_ohm, p.flap_friction_nms_per_rad);
+        let k_load = p.flap_spring_nm_per_rad + p.aero_hinge_m3_per_rad * q_now;
+        let kp = (r / kt * (j * wn * wn - k_load)).max(0.0);
+        let kd = (r / kt * (2.0 * p.servo_damping * wn * j - c) - ke).max(0.0);
+        let v_supply = p.supply_voltage_v;
         let asym_gain = if no_flaps { p.no_flaps_asymmetry_gain } else { 1.0 };
         let (sig_a, sig_b, sig_v) =
             (p.sigma_a * (h / 2.0).sqrt(), (2.0 * p.rate_b * h).sqrt(), p.sigma_v * (2.0 * p.rate_v * h).sqrt());
@@ -245,11 +251,14 @@ impl WakeModel {
             // Flap servos: dimensional time (a mechanical system does not scale with U).
             if !no_flaps {
                 for i in 0..N_FLAPS {
-                    let acc_i = wn2 * (cmd[i] - self.theta[i]) - two_zeta_wn * self.theta_dot[i];
+                    let (th, th_dot) = (self.theta[i], self.theta_dot[i]);
+                    let v_ff = r * k_load * cmd[i] / kt;
+                    let volts = (v_ff + kp * (cmd[i] - th) - kd * th_dot).clamp(-v_supply, v_supply);
+                    let amps = (volts - ke * th_dot) / r;
+                    let acc_i = (kt * amps - k_load * th - c * th_dot) / j;
                     self.theta_dot[i] += acc_i * h_s;
                     self.theta[i] += self.theta_dot[i] * h_s;
-                    power[i] += hold * self.theta[i] * self.theta[i]
-                        + p.p_move_w_per_rad2s2 * self.theta_dot[i] * self.theta_dot[i];
+                    power[i] += (volts * amps).abs();
                 }
             }
             // u_s > 0 inward ("clapping"), u_a = (θ_R − θ_L)/2 ("snaking").

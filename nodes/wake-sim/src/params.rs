@@ -44,16 +44,28 @@ pub struct WakeParams {
     /// Stationary std of v.
     pub sigma_v: f64,
 
-    // --- flaps (reduced form): 2nd-order position servo, power P = p_h(U/15)⁴θ² + p_m θ̇²
+    // --- flaps, each: J θ̈ = K_t i − k_θ θ − c_θ θ̇ − k_a q θ,  i = (V − K_e θ̇)/R,  P = |V i|
+    // V comes from a PD position loop with static feed-forward, designed for the natural
+    // frequency and damping below at every q, saturating at the supply voltage.
     /// Mechanical limit, rad (±15°); the normalised command ±1 maps to it.
     pub flap_limit_rad: f64,
+    /// Position-loop design: natural frequency, Hz, and damping ratio.
     pub servo_freq_hz: f64,
     pub servo_damping: f64,
-    /// Holding power coefficient p_h at 15 m/s, W/rad² (aerodynamic load ∝ q, power ∝ q²).
-    pub p_hold_w_per_rad2: f64,
-    /// Moving power coefficient p_m, W/(rad/s)².
-    pub p_move_w_per_rad2s2: f64,
-    /// Actuator supply voltage, V (published in every frame).
+    /// Flap and gearing inertia reflected to the hinge J, kg·m².
+    pub flap_inertia_kgm2: f64,
+    /// Return spring k_θ, N·m/rad.
+    pub flap_spring_nm_per_rad: f64,
+    /// Viscous friction c_θ, N·m·s/rad (what moving costs beyond inertia).
+    pub flap_friction_nms_per_rad: f64,
+    /// Aerodynamic hinge stiffness k_a: hinge moment k_a·q·θ, m³/rad (holding a deflection
+    /// against the flow costs power ∝ q²).
+    pub aero_hinge_m3_per_rad: f64,
+    /// Motor torque and back-EMF constants (N·m/A, V·s/rad) and winding resistance (Ω).
+    pub motor_kt: f64,
+    pub motor_ke: f64,
+    pub motor_r_ohm: f64,
+    /// Actuator supply voltage, V: the drive saturates here (published in every frame).
     pub supply_voltage_v: f64,
 
     // --- base pressure: C̄b = Cb0 + ΔC_s(u_s) − α_y(y² − ⟨y²⟩₀) − α_A(|A|² − ⟨|A|²⟩₀) + c_b·b
@@ -126,8 +138,15 @@ impl Default for WakeParams {
             flap_limit_rad: 15f64.to_radians(),
             servo_freq_hz: 15.0,
             servo_damping: 0.7,
-            p_hold_w_per_rad2: 2.0,
-            p_move_w_per_rad2s2: 0.01,
+            // Chosen so that holding costs ≈ 2 W/rad² at 15 m/s (∝ U⁴, mostly aerodynamic)
+            // and moving ≈ 0.01 W/(rad/s)² (friction), SIMULATOR.md's power levels.
+            flap_inertia_kgm2: 5.0e-5,
+            flap_spring_nm_per_rad: 0.005,
+            flap_friction_nms_per_rad: 3.5e-3,
+            aero_hinge_m3_per_rad: 3.27e-4,
+            motor_kt: 0.05,
+            motor_ke: 0.05,
+            motor_r_ohm: 2.0,
             supply_voltage_v: 12.0,
             cb0_flaps: -0.0996,
             cb0_no_flaps: -0.116,
@@ -169,7 +188,13 @@ pub struct ParamError {
 impl WakeParams {
     /// Checks every coefficient; the error names the field.
     pub fn validate(&self) -> Result<(), ParamError> {
-        let positive: [(&'static str, f64); 16] = [
+        let positive: [(&'static str, f64); 22] = [
+            ("flap_inertia_kgm2", self.flap_inertia_kgm2),
+            ("flap_friction_nms_per_rad", self.flap_friction_nms_per_rad),
+            ("motor_kt", self.motor_kt),
+            ("motor_ke", self.motor_ke),
+            ("motor_r_ohm", self.motor_r_ohm),
+            ("supply_voltage_v", self.supply_voltage_v),
             ("max_dt_star", self.max_dt_star),
             ("lambda", self.lambda),
             ("st_shedding", self.st_shedding),
@@ -192,7 +217,9 @@ impl WakeParams {
                 return Err(ParamError { field, problem: format!("must be finite and > 0, got {v}") });
             }
         }
-        let finite: [(&'static str, f64); 25] = [
+        let finite: [(&'static str, f64); 24] = [
+            ("flap_spring_nm_per_rad", self.flap_spring_nm_per_rad),
+            ("aero_hinge_m3_per_rad", self.aero_hinge_m3_per_rad),
             ("sigma_y", self.sigma_y),
             ("beta_a", self.beta_a),
             ("c_ay", self.c_ay),
@@ -201,9 +228,6 @@ impl WakeParams {
             ("g_a", self.g_a),
             ("v_offset", self.v_offset),
             ("sigma_v", self.sigma_v),
-            ("p_hold_w_per_rad2", self.p_hold_w_per_rad2),
-            ("p_move_w_per_rad2s2", self.p_move_w_per_rad2s2),
-            ("supply_voltage_v", self.supply_voltage_v),
             ("g_y", self.g_y),
             ("g_shedding", self.g_shedding),
             ("g_v", self.g_v),
@@ -248,6 +272,9 @@ impl WakeParams {
                 field: "max_dt_star",
                 problem: format!("must be <= 0.2 for a stable integration, got {}", self.max_dt_star),
             });
+        }
+        if self.flap_spring_nm_per_rad < 0.0 || self.aero_hinge_m3_per_rad < 0.0 {
+            return Err(ParamError { field: "flap_spring_nm_per_rad", problem: "spring and hinge stiffness must be >= 0".into() });
         }
         if !(0.0..=0.5).contains(&self.psi_edge) {
             return Err(ParamError { field: "psi_edge", problem: format!("expected 0 to 0.5, got {}", self.psi_edge) });
