@@ -101,6 +101,19 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
     let sink: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
 
     let lat = &sink["latency"];
+    let floor = if opts.low_latency { None } else { Some(tcp_floor(opts.count, opts.rate_hz, size)?) };
+    if let Some(f) = &floor {
+        println!(
+            "{}",
+            json!({
+                "bench": "bus_hop_floor_tcp",
+                "transport": "plain blocking TCP loopback, two processes, same bytes and pacing",
+                "bytes": size, "rate_hz": opts.rate_hz, "sent": opts.count, "received": f["count"],
+                "p50_us": f["p50_us"], "p90_us": f["p90_us"], "p99_us": f["p99_us"], "max_us": f["max_us"],
+            })
+        );
+    }
+    let ratio = |k: &str| floor.as_ref().and_then(|f| Some(lat[k].as_f64()? / f[k].as_f64()?));
     println!(
         "{}",
         json!({
@@ -111,6 +124,7 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
             "rate_hz": opts.rate_hz, "sent": opts.count, "received": lat["count"],
             "p50_us": lat["p50_us"], "p90_us": lat["p90_us"], "p99_us": lat["p99_us"], "max_us": lat["max_us"],
             "goal_p99_us": 200.0,
+            "p50_over_tcp_floor": ratio("p50_us"), "p99_over_tcp_floor": ratio("p99_us"),
         })
     );
     let thr = &sink["throughput"];
@@ -163,5 +177,57 @@ pub async fn bench_sink(rig: &str, endpoint: &str, low_latency: bool) -> anyhow:
     });
     println!("{report}");
     bus.close(Duration::from_secs(2)).await.ok();
+    Ok(())
+}
+
+/// The floor under the bus hop: the same bytes, the same pacing and the same clocks over
+/// a plain blocking TCP socket between two processes (no zenoh, no async runtime).
+pub fn tcp_floor(count: u64, rate_hz: f64, bytes: usize) -> anyhow::Result<serde_json::Value> {
+    use std::io::Write;
+    let listener = std::net::TcpListener::bind("127.0.0.1:0")?;
+    let port = listener.local_addr()?.port().to_string();
+    let exe = std::env::current_exe()?;
+    let child = std::process::Command::new(exe)
+        .args(["bench", "tcp-sink", "--port", &port, "--bytes", &bytes.to_string(), "--count", &count.to_string()])
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("starting the TCP sink")?;
+    let (mut stream, _) = listener.accept()?;
+    stream.set_nodelay(true)?;
+    let mut msg = vec![0u8; bytes.max(8)];
+    let period = Duration::from_secs_f64(1.0 / rate_hz);
+    let start = Instant::now();
+    for i in 0..count {
+        let due = start + period * i as u32;
+        if let Some(wait) = due.checked_duration_since(Instant::now()) {
+            std::thread::sleep(wait);
+        }
+        msg[..8].copy_from_slice(&now_ns().to_le_bytes());
+        stream.write_all(&msg)?;
+    }
+    let out = child.wait_with_output()?;
+    Ok(serde_json::from_slice(&out.stdout)
+        .with_context(|| format!("TCP sink report: {:?}", String::from_utf8_lossy(&out.stdout)))?)
+}
+
+/// The receiving side of [`tcp_floor`].
+pub fn tcp_sink(port: u16, bytes: usize, count: u64) -> anyhow::Result<()> {
+    use std::io::Read;
+    let mut stream = std::net::TcpStream::connect(("127.0.0.1", port))?;
+    stream.set_nodelay(true)?;
+    let mut msg = vec![0u8; bytes.max(8)];
+    let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
+    for _ in 0..count {
+        stream.read_exact(&mut msg)?;
+        let recv = now_ns();
+        let mut t = [0u8; 8];
+        t.copy_from_slice(&msg[..8]);
+        hist.saturating_record(recv.saturating_sub(u64::from_le_bytes(t)).max(1));
+    }
+    let us = |q: f64| hist.value_at_quantile(q) as f64 / 1000.0;
+    println!(
+        "{}",
+        json!({"count": hist.len(), "p50_us": us(0.5), "p90_us": us(0.9), "p99_us": us(0.99), "max_us": hist.max() as f64 / 1000.0})
+    );
     Ok(())
 }

@@ -113,6 +113,16 @@ pub enum BenchCmd {
         #[arg(long)]
         default_only: bool,
     },
+    /// (internal) the receiving process of the TCP floor of `bench bus`.
+    #[command(hide = true)]
+    TcpSink {
+        #[arg(long)]
+        port: u16,
+        #[arg(long)]
+        bytes: usize,
+        #[arg(long)]
+        count: u64,
+    },
     /// (internal) the receiving process of `bench bus`.
     #[command(hide = true)]
     BusSink {
@@ -179,6 +189,10 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     let opts = bench_bus::BenchBusOptions { low_latency, count, rate_hz: rate, throughput_count };
                     bench_bus::bench_bus(opts).await?;
                 }
+                Ok(ExitCode::SUCCESS)
+            }
+            BenchCmd::TcpSink { port, bytes, count } => {
+                bench_bus::tcp_sink(port, bytes, count)?;
                 Ok(ExitCode::SUCCESS)
             }
             BenchCmd::BusSink { rig, connect, low_latency } => {

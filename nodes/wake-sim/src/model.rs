@@ -232,7 +232,8 @@ impl WakeModel {
         // (K_t K_p/R + k_θ + k_a q) θ = ..., with static feed-forward so a hold is exact.
         let q_now = 0.5 * f64::from(self.flow.air.rho_kgm3) * u * u;
         let wn = 2.0 * std::f64::consts::PI * p.servo_freq_hz;
-        let (j, kt, ke, r, c) = (p.flap_inertia_kgm2, p.motor_kt, p.motor_ke, p.motor_r_ohm, p.flap_friction_nms_per_rad);
+        let (j, kt, ke, r, c) =
+            (p.flap_inertia_kgm2, p.motor_kt, p.motor_ke, p.motor_r_ohm, p.flap_friction_nms_per_rad);
         let k_load = p.flap_spring_nm_per_rad + p.aero_hinge_m3_per_rad * q_now;
         let kp = (r / kt * (j * wn * wn - k_load)).max(0.0);
         let kd = (r / kt * (2.0 * p.servo_damping * wn * j - c) - ke).max(0.0);

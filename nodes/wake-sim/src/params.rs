@@ -274,7 +274,10 @@ impl WakeParams {
             });
         }
         if self.flap_spring_nm_per_rad < 0.0 || self.aero_hinge_m3_per_rad < 0.0 {
-            return Err(ParamError { field: "flap_spring_nm_per_rad", problem: "spring and hinge stiffness must be >= 0".into() });
+            return Err(ParamError {
+                field: "flap_spring_nm_per_rad",
+                problem: "spring and hinge stiffness must be >= 0".into(),
+            });
         }
         if !(0.0..=0.5).contains(&self.psi_edge) {
             return Err(ParamError { field: "psi_edge", problem: format!("expected 0 to 0.5, got {}", self.psi_edge) });
