@@ -36,15 +36,11 @@ fn frame() -> SensorFrame {
     f
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
-}
-
 pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
     if opts.count == 0 || !(opts.rate_hz > 0.0) {
         bail!("--count must be > 0 and --rate > 0 Hz");
     }
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let endpoint = react_runtime::free_loopback_endpoint()?;
     let rig = RigName::new(format!("bench{}", std::process::id()))?;
     let bus =
         Bus::open(&BusArgs { mode: Some(Mode::Peer), listen: vec![endpoint.clone()], ..BusArgs::default() }).await?;

@@ -14,7 +14,7 @@ pub fn free_port() -> u16 {
 }
 
 pub fn free_endpoint() -> String {
-    format!("tcp/127.0.0.1:{}", free_port())
+    react_runtime::free_loopback_endpoint().unwrap()
 }
 
 /// The `react` binary built for this test run.

@@ -62,6 +62,13 @@ pub struct BusArgs {
     pub no_multicast_scouting: bool,
 }
 
+/// A `tcp/127.0.0.1:<port>` endpoint on a port that was free a moment ago (benchmarks and
+/// tests that need a private bus; never a fixed port).
+pub fn free_loopback_endpoint() -> std::io::Result<String> {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
+    Ok(format!("tcp/127.0.0.1:{port}"))
+}
+
 /// Checks an endpoint string (`proto/address:port`) is one this build can use.
 pub fn validate_endpoint(field: &str, ep: &str) -> Result<(), RuntimeError> {
     let (proto, addr) = ep

@@ -23,7 +23,7 @@ mod shutdown;
 mod stats;
 mod telemetry;
 
-pub use args::{validate_endpoint, BusArgs, Mode, NodeArgs, DEFAULT_ENDPOINT};
+pub use args::{free_loopback_endpoint, validate_endpoint, BusArgs, Mode, NodeArgs, DEFAULT_ENDPOINT};
 pub use bus::{
     AliveToken, Bus, IncomingQuery, Publisher, Queryable, RawSample, RawSubscriber, Received, Reply, SubscribeOptions,
     Subscriber,

@@ -35,14 +35,10 @@ pub fn in_process(u: f64, ticks: u64) -> f64 {
     ticks as f64 / t0.elapsed().as_secs_f64()
 }
 
-fn free_port() -> anyhow::Result<u16> {
-    Ok(std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port())
-}
-
 /// Closed loop in lockstep: this process runs the simulator node, a child process
 /// (`react-wake-sim bench-responder`) answers every frame with a zero setpoint.
 pub async fn closed_loop(ticks: u64) -> anyhow::Result<f64> {
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
+    let endpoint = react_runtime::free_loopback_endpoint()?;
     let rig = RigName::new(format!("bench{}", std::process::id()))?;
     let bus =
         Bus::open(&BusArgs { mode: Some(Mode::Peer), listen: vec![endpoint.clone()], ..BusArgs::default() }).await?;

@@ -4,8 +4,8 @@
 use react_analysis::{band_means, density, mean, moving_mean, peak_frequency, std_dev, switches, welch_psd};
 use serde::Serialize;
 
-use crate::model::FlowSetting;
-use crate::params::WakeParams;
+use crate::model::{FlowSetting, WakeModel};
+use crate::params::{ParamError, WakeParams};
 use crate::probe::Probe;
 use crate::run::{run, RunRecord};
 
@@ -85,7 +85,9 @@ fn delta_base(base: &RunRecord, r: &RunRecord) -> f64 {
 }
 
 /// Runs every check. Deterministic for `opts.seed`.
-pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
+pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Result<Vec<Check>, ParamError> {
+    let proto = WakeModel::new(params.clone(), Default::default(), FlowSetting::default(), opts.seed)?;
+    let params = &proto;
     let mut out = Vec::new();
     let flow = |u: f64, no_flaps: bool| FlowSetting { u_inf_mps: u, no_flaps, ..Default::default() };
     let n = ticks(opts.seconds);
@@ -306,7 +308,7 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Vec<Check> {
         "< closed-loop ΔD",
         dd_replay < dd_lp,
     ));
-    out
+    Ok(out)
 }
 
 /// Prints checks as a table or JSON lines.

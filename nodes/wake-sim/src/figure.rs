@@ -4,13 +4,13 @@
 use react_analysis::plot::{panels_png, Panel, Series};
 use react_analysis::{density, moving_mean, welch_psd};
 
-use crate::model::FlowSetting;
+use crate::model::{FlowSetting, WakeModel};
 use crate::params::WakeParams;
 use crate::probe::Probe;
 use crate::run::run;
 
 pub fn plot(out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Result<()> {
-    let params = WakeParams::default();
+    let params = WakeModel::new(WakeParams::default(), Default::default(), FlowSetting::default(), seed)?;
     let w = 0.216;
     let mut panels = Vec::new();
     let mut psd = Vec::new();

@@ -88,7 +88,13 @@ fn main() -> ExitCode {
                 return ExitCode::from(2);
             }
             let opts = calibrate::CalibrateOptions { speeds: u, seconds, control_seconds: seconds / 2.0, seed };
-            let checks = calibrate::calibrate(&react_wake_sim::WakeParams::default(), &opts);
+            let checks = match calibrate::calibrate(&react_wake_sim::WakeParams::default(), &opts) {
+                Ok(c) => c,
+                Err(e) => {
+                    eprintln!("react-wake-sim calibrate: {e}");
+                    return ExitCode::from(2);
+                }
+            };
             calibrate::print(&checks, json);
             if checks.iter().all(|c| c.pass) {
                 ExitCode::SUCCESS

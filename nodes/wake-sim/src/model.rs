@@ -186,6 +186,15 @@ impl WakeModel {
         Ok(())
     }
 
+    /// Sets speed, air and flaps at once (`u_inf_mps` must be finite and > 0; a bad one is
+    /// ignored, as `FlowSetting` values come from validated configs).
+    pub fn set_flow(&mut self, flow: FlowSetting) {
+        if self.set_speed(flow.u_inf_mps).is_ok() {
+            self.flow.air = flow.air;
+        }
+        self.set_no_flaps(flow.no_flaps);
+    }
+
     pub fn set_no_flaps(&mut self, no_flaps: bool) {
         self.flow.no_flaps = no_flaps;
         if no_flaps {

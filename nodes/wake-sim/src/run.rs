@@ -4,7 +4,6 @@ use react_messages::aero::{cop_z, mean_base_pressure};
 use react_messages::N_TAPS;
 
 use crate::model::{FlowSetting, WakeModel};
-use crate::params::WakeParams;
 use crate::probe::Probe;
 
 /// Everything a calibration check needs from one run.
@@ -36,10 +35,12 @@ impl RunRecord {
     }
 }
 
-/// Runs `ticks` ticks (after `warmup` discarded ones) under `probe`.
-pub fn run(params: &WakeParams, flow: FlowSetting, seed: u64, warmup: u64, ticks: u64, mut probe: Probe) -> RunRecord {
-    #[allow(clippy::expect_used)]
-    let mut m = WakeModel::new(params.clone(), Default::default(), flow, seed).expect("validated params");
+/// Runs a copy of `proto` at `flow` from `seed` for `ticks` ticks (after `warmup`
+/// discarded ones) under `probe`.
+pub fn run(proto: &WakeModel, flow: FlowSetting, seed: u64, warmup: u64, ticks: u64, mut probe: Probe) -> RunRecord {
+    let mut m = proto.clone();
+    m.set_flow(flow);
+    m.reset(seed);
     let rig = m.rig().clone();
     let q = 0.5 * f64::from(flow.air.rho_kgm3) * flow.u_inf_mps.powi(2);
     let mut action = [0.0f32; 2];

@@ -69,7 +69,7 @@ fn invalid_parameters_name_the_field() {
 /// statistics `react-wake-sim calibrate` prints (20 min of rig time per speed).
 #[test]
 fn every_simulator_target_holds_at_6_15_and_36_mps() {
-    let checks = calibrate(&WakeParams::default(), &CalibrateOptions::default());
+    let checks = calibrate(&WakeParams::default(), &CalibrateOptions::default()).unwrap();
     assert!(checks.len() >= 30, "all targets measured");
     let failed: Vec<String> = checks
         .iter()
