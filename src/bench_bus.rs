@@ -37,7 +37,7 @@ fn frame() -> SensorFrame {
 }
 
 pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
-    if opts.count == 0 || !(opts.rate_hz > 0.0) {
+    if opts.count == 0 || opts.rate_hz.is_nan() || opts.rate_hz <= 0.0 {
         bail!("--count must be > 0 and --rate > 0 Hz");
     }
     let endpoint = react_runtime::free_loopback_endpoint()?;
@@ -202,8 +202,8 @@ pub fn tcp_floor(count: u64, rate_hz: f64, bytes: usize) -> anyhow::Result<serde
         stream.write_all(&msg)?;
     }
     let out = child.wait_with_output()?;
-    Ok(serde_json::from_slice(&out.stdout)
-        .with_context(|| format!("TCP sink report: {:?}", String::from_utf8_lossy(&out.stdout)))?)
+    serde_json::from_slice(&out.stdout)
+        .with_context(|| format!("TCP sink report: {:?}", String::from_utf8_lossy(&out.stdout)))
 }
 
 /// The receiving side of [`tcp_floor`].

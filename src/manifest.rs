@@ -422,6 +422,7 @@ fn resolve_bin(name: &str, manifest_dir: &Path, react_dir: &Path) -> Option<Path
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

@@ -1,6 +1,7 @@
 //! A Python zenoh client (eclipse-zenoh) with Python msgpack decodes what the Rust runtime
 //! publishes, by field name and with the contract's units: what lets a lab tap the bus
 //! from a notebook.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod support;
 

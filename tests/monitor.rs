@@ -1,4 +1,5 @@
 //! `react nodes` and `react topics` see a live node and its stats.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod support;
 

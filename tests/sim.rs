@@ -1,5 +1,6 @@
 //! The simulator node as a real process over zenoh: lockstep against a scripted
 //! responder for 10 000 ticks with no miss, and real time for 5 s with measured jitter.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod support;
 

@@ -1,5 +1,6 @@
 //! `react up` with real child processes: start, restart policies, Ctrl-C, manifest errors,
 //! and `react tap --json` reading what a node publishes through the in-process router.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod support;
 

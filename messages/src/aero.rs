@@ -96,6 +96,7 @@ pub fn mean_base_pressure(p_pa: &[f32; N_TAPS], rig: &RigGeometry) -> Option<f32
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

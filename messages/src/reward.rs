@@ -169,6 +169,7 @@ impl CumulativeEnergy {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
     use crate::rig::RigGeometry;

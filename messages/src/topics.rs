@@ -301,6 +301,7 @@ pub fn decode_untyped_to_json(bytes: &[u8]) -> Result<serde_json::Value, DecodeE
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

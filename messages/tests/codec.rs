@@ -1,4 +1,5 @@
 //! Codec contract: round trips, field names on the wire, and a decoder that never panics.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use proptest::prelude::*;
 use react_messages::topics::MessageKind;

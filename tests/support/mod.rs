@@ -1,5 +1,6 @@
 //! Helpers for system tests: free ports, binaries, bounded waits, child processes that
 //! are always reaped.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 #![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};

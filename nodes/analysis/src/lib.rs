@@ -42,7 +42,7 @@ pub fn welch_psd(x: &[f64], fs: f64, nperseg: usize) -> Option<(Vec<f64>, Vec<f6
         .iter()
         .enumerate()
         .map(|(k, a)| {
-            let one_sided = if k == 0 || (nperseg % 2 == 0 && k == nfreq - 1) { 1.0 } else { 2.0 };
+            let one_sided = if k == 0 || (nperseg.is_multiple_of(2) && k == nfreq - 1) { 1.0 } else { 2.0 };
             a * scale * one_sided
         })
         .collect();
@@ -138,6 +138,7 @@ pub fn band_means(freqs: &[f64], psd: &[f64], edges: &[f64]) -> Vec<f64> {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

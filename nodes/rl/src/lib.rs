@@ -45,6 +45,7 @@ pub fn device_report() -> DeviceReport {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
     use tch::{Kind, Tensor};

@@ -1,5 +1,6 @@
 //! A tch-linked binary runs with no environment at all (no LD_LIBRARY_PATH, no venv):
 //! the RUNPATH from build.rs finds libtorch.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 #[test]
 fn tch_binary_runs_without_environment_variables() {

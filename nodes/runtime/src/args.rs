@@ -79,7 +79,7 @@ pub fn validate_endpoint(field: &str, ep: &str) -> Result<(), RuntimeError> {
     }
     let supported = ["tcp"];
     let known_but_off = ["tls", "quic", "udp", "ws", "unixsock-stream"];
-    if !supported.contains(&proto) && !(cfg!(feature = "tls") && proto == "tls") {
+    if !(supported.contains(&proto) || cfg!(feature = "tls") && proto == "tls") {
         let why = if known_but_off.contains(&proto) {
             "this build supports tcp (build react-runtime with --features tls for tls)"
         } else {
@@ -157,6 +157,7 @@ pub struct NodeArgs {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

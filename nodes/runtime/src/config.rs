@@ -57,6 +57,7 @@ pub fn load_config<C: NodeConfig>(path: Option<&Path>) -> Result<C, ConfigError>
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
 

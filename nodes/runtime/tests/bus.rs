@@ -1,4 +1,5 @@
 //! The bus interface, on the in-memory backend and on zenoh over loopback.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Duration;
 

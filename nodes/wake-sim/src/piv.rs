@@ -51,7 +51,8 @@ impl PivSynth {
         &self.cfg
     }
 
-    /// One frame for the state `m` at speed `u`, base width `w`.
+    /// One frame for the state `m` at speed `u`, base width `w`, stamped with its tick.
+    #[allow(clippy::too_many_arguments)]
     pub fn frame(&mut self, m: &ModalState, u: f64, w: f64, seq: u64, t_ns: u64, burst: u64, index: u32) -> PivFrame {
         let (nx, nz) = (self.cfg.nx as usize, self.cfg.nz as usize);
         let mut u_f = Vec::with_capacity(nx * nz);
@@ -92,6 +93,7 @@ impl PivSynth {
 }
 
 #[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
     use super::*;
     use react_messages::{decode, encode};

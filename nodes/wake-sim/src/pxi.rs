@@ -79,10 +79,9 @@ impl PxiLink {
             ch[layout::VOLTAGE.start + i] = f64::from(f.flap_voltage_v[i]);
         }
         pxi::encode_observation(&ch, &mut self.buf);
-        match self.socket.send_to(&self.buf, self.host) {
-            Ok(_) => stats.published(),
-            // Nobody listening yet (ECONNREFUSED on loopback) is normal before the bridge starts.
-            Err(_) => {}
+        // Nobody listening yet (ECONNREFUSED on loopback) is normal before the bridge starts.
+        if self.socket.send_to(&self.buf, self.host).is_ok() {
+            stats.published();
         }
     }
 

@@ -1,4 +1,5 @@
 //! The model's contract: determinism, robustness, scaling, and every SIMULATOR.md target.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use react_wake_sim::calibrate::{calibrate, CalibrateOptions};
 use react_wake_sim::{FlowSetting, WakeModel, WakeParams};

@@ -1,5 +1,6 @@
 //! The simulator node on the in-memory bus: lockstep semantics, bad setpoints, control,
 //! PIV bursts. No network.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::time::Duration;
 

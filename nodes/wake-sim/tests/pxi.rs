@@ -1,4 +1,5 @@
 //! PXI emulation: 720-byte observations out, 32-byte actions in, on loopback UDP.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::net::UdpSocket;
 use std::time::{Duration, Instant};
