@@ -72,7 +72,8 @@ async fn lockstep_runs_10000_ticks_against_a_scripted_responder_without_a_miss()
     };
     assert_eq!(final_stats.deadline_misses, 0, "{final_stats:?}");
     assert_eq!(final_stats.rejected, 0);
-    assert_eq!(final_stats.received, 9_999, "every answer that had a next tick was received");
+    // The answer to the last frame may or may not be read before the node stops.
+    assert!(final_stats.received >= 9_999, "every answer that had a next tick was received: {final_stats:?}");
     bus.close(Duration::from_secs(2)).await.unwrap();
 }
 
