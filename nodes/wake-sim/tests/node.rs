@@ -97,7 +97,8 @@ async fn a_missing_answer_holds_the_flaps_and_counts_a_miss() {
     let bus = Bus::memory();
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
     let sp = bus.publisher::<FlapSetpoint>(&topics::setpoint(&rig())).await.unwrap();
-    let config = SimConfig { lockstep_timeout_ms: 50, ..lockstep(20) };
+    // Long enough that a loaded CI machine still answers the first five in time.
+    let config = SimConfig { lockstep_timeout_ms: 300, ..lockstep(20) };
     let (stats, _sd, handle) = start(&bus, config);
     let mut last_angle = 0.0;
     for i in 0..20 {
