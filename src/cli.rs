@@ -50,7 +50,7 @@ pub enum Cmd {
     },
     /// Live keys with message rate and mean size.
     Topics {
-        #[arg(long, default_value = "react/**")]
+        #[arg(long, default_value_t = react_messages::topics::everything())]
         keyexpr: String,
         /// Measurement window, s.
         #[arg(long, default_value_t = 2.0)]
