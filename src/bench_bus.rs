@@ -42,13 +42,22 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
     }
     let endpoint = react_runtime::free_loopback_endpoint()?;
     let rig = RigName::new(format!("bench{}", std::process::id()))?;
-    let bus =
-        Bus::open(&BusArgs { mode: Some(Mode::Peer), listen: vec![endpoint.clone()], ..BusArgs::default() }).await?;
+    let bus = Bus::open(&BusArgs {
+        mode: Some(Mode::Peer),
+        listen: vec![endpoint.clone()],
+        low_latency: opts.low_latency,
+        ..BusArgs::default()
+    })
+    .await?;
     let publisher = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
 
     let exe = std::env::current_exe().context("locating the react binary")?;
+    let mut sink_args = vec!["bench", "bus-sink", "--rig", rig.as_str(), "--connect", &endpoint];
+    if opts.low_latency {
+        sink_args.push("--low-latency");
+    }
     let mut child = tokio::process::Command::new(exe)
-        .args(["bench", "bus-sink", "--rig", rig.as_str(), "--connect", &endpoint])
+        .args(&sink_args)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .kill_on_drop(true)
@@ -57,13 +66,7 @@ pub async fn bench_bus(opts: BenchBusOptions) -> anyhow::Result<()> {
 
     // The sink declares its subscriber before its liveliness token, on the same link:
     // once the token is visible, the subscription is too.
-    let sink = format!("bench-sink-{rig}");
-    let t0 = Instant::now();
-    while !bus.alive_nodes(Duration::from_millis(200)).await?.contains(&sink) {
-        if t0.elapsed() > Duration::from_secs(20) {
-            bail!("the sink process did not join the bus within 20 s");
-        }
-    }
+    bus.wait_for_node(&format!("bench-sink-{rig}"), Duration::from_secs(20)).await?;
 
     let mut f = frame();
     let mut every = tokio::time::interval(Duration::from_secs_f64(1.0 / opts.rate_hz));

@@ -233,6 +233,17 @@ impl Bus {
         Ok(names)
     }
 
+    /// Waits until `node`'s liveliness token is visible (a child process has joined).
+    pub async fn wait_for_node(&self, node: &str, timeout: Duration) -> Result<()> {
+        let deadline = tokio::time::Instant::now() + timeout;
+        while !self.alive_nodes(Duration::from_millis(200)).await?.iter().any(|n| n == node) {
+            if tokio::time::Instant::now() >= deadline {
+                return Err(RuntimeError::Timeout(timeout, format!("node {node} to join the bus")));
+            }
+        }
+        Ok(())
+    }
+
     /// Serves queries on `key` (simulator control, checkpoints).
     pub async fn queryable(&self, key: &str) -> Result<Queryable> {
         let ke = key_expr(key)?;
@@ -298,14 +309,6 @@ impl Bus {
                 m.close();
                 Ok(())
             }
-        }
-    }
-
-    /// The underlying zenoh session, for tools (the in-process router) that need it.
-    pub fn zenoh_session(&self) -> Option<&zenoh::Session> {
-        match &self.backend {
-            Backend::Zenoh(s) => Some(s),
-            Backend::Memory(_) => None,
         }
     }
 }

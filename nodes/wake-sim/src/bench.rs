@@ -48,13 +48,7 @@ pub async fn closed_loop(ticks: u64) -> anyhow::Result<f64> {
         .kill_on_drop(true)
         .spawn()
         .context("starting the responder")?;
-    let responder = format!("responder-{rig}");
-    let t0 = Instant::now();
-    while !bus.alive_nodes(Duration::from_millis(200)).await?.contains(&responder) {
-        if t0.elapsed() > Duration::from_secs(20) {
-            bail!("responder did not join within 20 s");
-        }
-    }
+    bus.wait_for_node(&format!("responder-{rig}"), Duration::from_secs(20)).await?;
     let config = SimConfig {
         rig: rig.to_string(),
         clock: Clock::Lockstep,
