@@ -1,0 +1,28 @@
+//! The actuator bridge: the safety layer between every controller and the flaps. It runs
+//! in every deployment, simulated or real.
+//!
+//! For each rig tick (a `sensors` frame) it waits up to `deadline_ms` for the `cmd` with
+//! the same seq, passes it through the [`envelope`] (non-finite refused, per-flap clamp,
+//! slew-rate limit, hold-then-ramp watchdog, latched e-stop), and drives the backend with
+//! the result: the `bus` backend leaves it to the simulator (which consumes `setpoint`),
+//! the `pxi-udp` backend sends one action datagram to the PXI. Either way the `setpoint`
+//! topic carries what was applied and why, exactly once per frame.
+//!
+//! Faults and the ticks they take to reach neutral (defaults):
+//! - silent or dead policy server: held for `hold_ticks` (3), then a linear ramp over
+//!   `ramp_ticks` (3): neutral at most 6 ticks (60 ms) after the last valid command;
+//! - NaN/inf command: refused, counted, the last setpoint is held (then the same watchdog);
+//! - e-stop: neutral at the next tick, latched until an `EStop { engage: false }`;
+//! - no frames for `source_timeout_ms` (50 ms; dead bus, dead sensor source): neutral at
+//!   once, not waiting for a tick; also at start-up and shutdown.
+//!
+//! Depends on react-messages and react-runtime. Never on tch.
+
+pub mod backend;
+pub mod envelope;
+pub mod node;
+pub mod ticks;
+
+pub use backend::{Backend, BackendKind, PxiOutput};
+pub use envelope::{Decision, Envelope, EnvelopeConfig, TickInput};
+pub use node::{run, BridgeConfig};

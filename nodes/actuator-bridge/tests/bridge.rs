@@ -1,0 +1,207 @@
+//! The bridge node on the in-memory bus (and real UDP on loopback for the PXI backend):
+//! one setpoint per frame, watchdog, e-stop, NaN, lost source. No zenoh.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::net::UdpSocket;
+use std::sync::Arc;
+use std::time::Duration;
+
+use react_actuator_bridge::{run, BackendKind, BridgeConfig, PxiOutput};
+use react_messages::*;
+use react_runtime::{Bus, Publisher, Shutdown, StatsRecorder, Subscriber};
+
+const WAIT: Duration = Duration::from_secs(10);
+
+fn rig() -> RigName {
+    RigName::new("sim0").unwrap()
+}
+
+struct Harness {
+    frames: Publisher<SensorFrame>,
+    cmds: Publisher<FlapCommand>,
+    estop: Publisher<EStop>,
+    setpoints: Subscriber<FlapSetpoint>,
+    stats: Arc<StatsRecorder>,
+    shutdown: Shutdown,
+    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+async fn start(config: BridgeConfig) -> Harness {
+    let bus = Bus::memory();
+    let setpoints = bus.subscribe::<FlapSetpoint>(&topics::setpoint(&rig())).await.unwrap();
+    let frames = bus.publisher::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
+    let cmds = bus.publisher::<FlapCommand>(&topics::cmd(&rig())).await.unwrap();
+    let estop = bus.publisher::<EStop>(&topics::estop(&rig())).await.unwrap();
+    let stats = Arc::new(StatsRecorder::new("actuator-bridge"));
+    let node_bus = bus.for_node(stats.clone());
+    let shutdown = Shutdown::new();
+    let s = shutdown.clone();
+    let handle = tokio::spawn(async move { run(config, node_bus, s).await });
+    // Let the node subscribe before anything is published.
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    Harness { frames, cmds, estop, setpoints, stats, shutdown, handle }
+}
+
+impl Harness {
+    async fn frame(&self, seq: u64) {
+        self.frames.put(&SensorFrame::zeroed(seq, now_ns(), 15.0, 1.225, 1.5e-5)).await.unwrap();
+    }
+    async fn cmd(&self, seq: u64, action: [f32; 2]) {
+        let c =
+            FlapCommand { seq, t_ns: now_ns(), action, controller: "test".into(), policy_version: 0, compute_us: 1.0 };
+        self.cmds.put(&c).await.unwrap();
+    }
+    async fn setpoint(&mut self) -> FlapSetpoint {
+        tokio::time::timeout(WAIT, self.setpoints.recv()).await.expect("setpoint in time").unwrap().msg
+    }
+    async fn stop(self) {
+        self.shutdown.trigger();
+        tokio::time::timeout(WAIT, self.handle).await.unwrap().unwrap().unwrap();
+    }
+}
+
+fn lockstep_like() -> BridgeConfig {
+    BridgeConfig { deadline_ms: 200, source_timeout_ms: 5_000, ..BridgeConfig::default() }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_frame_gets_exactly_one_setpoint_with_the_commanded_action() {
+    let mut h = start(lockstep_like()).await;
+    for seq in 1..=200u64 {
+        h.frame(seq).await;
+        let a = (seq as f32 * 0.05).sin() * 0.5;
+        h.cmd(seq, [a, -a]).await;
+        let sp = h.setpoint().await;
+        assert_eq!(sp.seq, seq);
+        assert_eq!(sp.action, [a, -a]);
+        assert_eq!(sp.reason, SetpointReason::Ok);
+        assert!(!sp.limited);
+        assert!((sp.angle_rad[0] - a * 15f32.to_radians()).abs() < 1e-6);
+    }
+    assert!(h.setpoints.try_recv().is_none(), "no second setpoint for any tick");
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dead_controller_ends_at_neutral_within_the_watchdog_bound() {
+    let cfg = BridgeConfig { deadline_ms: 5, source_timeout_ms: 5_000, ..BridgeConfig::default() };
+    let bound = cfg.envelope.ticks_to_neutral() as u64;
+    let mut h = start(cfg).await;
+    for seq in 1..=10 {
+        h.frame(seq).await;
+        h.cmd(seq, [0.9, -0.9]).await;
+        assert_eq!(h.setpoint().await.reason, SetpointReason::Ok);
+    }
+    // The controller dies: frames go on, nothing answers.
+    let mut neutral_after = None;
+    for k in 1..=20u64 {
+        h.frame(10 + k).await;
+        let sp = h.setpoint().await;
+        assert_eq!(sp.seq, 10 + k);
+        assert_eq!(sp.reason, SetpointReason::Stale);
+        if sp.action == [0.0, 0.0] && neutral_after.is_none() {
+            neutral_after = Some(k);
+        }
+    }
+    let k = neutral_after.expect("reached neutral");
+    assert!(k <= bound, "neutral after {k} ticks, bound {bound}");
+    assert_eq!(h.stats.counts().4, 20, "every unanswered tick is a deadline miss");
+    // A late answer for a closed tick is refused, not applied.
+    h.cmd(12, [1.0, 1.0]).await;
+    h.frame(31).await;
+    assert_eq!(h.setpoint().await.action, [0.0, 0.0]);
+    assert!(h.stats.rejected_count() >= 1);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn estop_is_neutral_on_the_next_tick_and_latched_until_reset() {
+    let mut h = start(lockstep_like()).await;
+    h.frame(1).await;
+    h.cmd(1, [0.7, 0.7]).await;
+    assert_eq!(h.setpoint().await.action, [0.7, 0.7]);
+    h.estop.put(&EStop { t_ns: now_ns(), engage: true, source: "test".into(), reason: "drill".into() }).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    for seq in 2..=6 {
+        h.frame(seq).await;
+        h.cmd(seq, [0.7, 0.7]).await;
+        let sp = h.setpoint().await;
+        assert_eq!((sp.seq, sp.action, sp.reason), (seq, [0.0, 0.0], SetpointReason::Estop));
+    }
+    h.estop.put(&EStop { t_ns: now_ns(), engage: false, source: "test".into(), reason: String::new() }).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    h.frame(7).await;
+    h.cmd(7, [0.7, 0.7]).await;
+    assert_eq!(h.setpoint().await.reason, SetpointReason::Ok);
+    h.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nan_commands_never_reach_a_setpoint() {
+    let mut h = start(lockstep_like()).await;
+    h.frame(1).await;
+    h.cmd(1, [0.2, 0.3]).await;
+    h.setpoint().await;
+    for (k, bad) in [[f32::NAN, 0.0], [0.0, f32::INFINITY], [f32::NAN, f32::NEG_INFINITY]].iter().enumerate() {
+        let seq = 2 + k as u64;
+        h.frame(seq).await;
+        h.cmd(seq, *bad).await;
+        let sp = h.setpoint().await;
+        assert_eq!(sp.reason, SetpointReason::Nan);
+        assert_eq!(sp.action, [0.2, 0.3], "held");
+    }
+    assert_eq!(h.stats.rejected_count(), 3);
+    assert_eq!(h.stats.counts().2, 0, "nothing undecodable was published");
+    h.stop().await;
+}
+
+fn pxi_config(pxi_addr: String) -> BridgeConfig {
+    BridgeConfig {
+        backend: BackendKind::PxiUdp,
+        deadline_ms: 200,
+        source_timeout_ms: 300,
+        pxi: PxiOutput { pxi_addr, bind_addr: "127.0.0.1:0".into(), ..PxiOutput::default() },
+        ..BridgeConfig::default()
+    }
+}
+
+fn recv_action(pxi: &UdpSocket) -> [f64; 4] {
+    let mut buf = [0u8; 64];
+    let n = pxi.recv(&mut buf).expect("action datagram in time");
+    pxi::decode_action(&buf[..n]).unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_pxi_backend_sends_one_mapped_datagram_per_tick_and_neutral_when_the_source_goes_quiet() {
+    let pxi = UdpSocket::bind("127.0.0.1:0").unwrap();
+    pxi.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut h = start(pxi_config(pxi.local_addr().unwrap().to_string())).await;
+    // Start-up: neutral before anything else.
+    assert_eq!(recv_action(&pxi), [-2.5, -2.5, 0.0, 0.0]);
+    for seq in 1..=50u64 {
+        h.frame(seq).await;
+        h.cmd(seq, [1.0, -0.5]).await;
+        h.setpoint().await;
+        // Lab mapping: out = −2.5 + 2.5·a for flaps 0–1, zero for 2–3.
+        assert_eq!(recv_action(&pxi), [0.0, -3.75, 0.0, 0.0], "tick {seq}");
+    }
+    // No more frames: after source_timeout the bridge sends neutral on its own.
+    let t0 = std::time::Instant::now();
+    assert_eq!(recv_action(&pxi), [-2.5, -2.5, 0.0, 0.0]);
+    let waited = t0.elapsed();
+    assert!(waited >= Duration::from_millis(200), "not before the timeout: {waited:?}");
+    h.stop().await;
+    // Shutdown also ends at neutral.
+    assert_eq!(recv_action(&pxi), [-2.5, -2.5, 0.0, 0.0]);
+}
+
+#[test]
+fn config_errors_name_the_field() {
+    use react_runtime::NodeConfig;
+    let bad: BridgeConfig = toml::from_str("backend = \"pxi-udp\"\n[pxi]\npxi_addr = \"nowhere\"\n").unwrap();
+    assert_eq!(bad.validate().unwrap_err().field, "pxi.pxi_addr");
+    let bad: BridgeConfig = toml::from_str("[envelope]\nmax = [2.0, 1.0]\n").unwrap();
+    assert!(bad.validate().unwrap_err().field.starts_with("envelope."));
+    assert!(toml::from_str::<BridgeConfig>("deadline = 3\n").is_err(), "unknown fields are refused");
+    assert!(toml::from_str::<BridgeConfig>("backend = \"serial\"\n").is_err());
+}
