@@ -225,21 +225,17 @@ impl Envelope {
         }
         let k = (self.missing - cfg.hold_ticks).min(cfg.ramp_ticks);
         let frac = k as f32 / cfg.ramp_ticks as f32;
-        let mut out = [0.0; N_FLAPS];
-        for i in 0..N_FLAPS {
-            out[i] = if k == cfg.ramp_ticks {
-                cfg.neutral[i]
-            } else {
-                self.ramp_from[i] + (cfg.neutral[i] - self.ramp_from[i]) * frac
-            };
+        if k == cfg.ramp_ticks {
+            return cfg.neutral;
         }
-        out
+        std::array::from_fn(|i| self.ramp_from[i] + (cfg.neutral[i] - self.ramp_from[i]) * frac)
     }
 }
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
+    #![allow(clippy::needless_range_loop)]
     use super::*;
     use proptest::prelude::*;
 
