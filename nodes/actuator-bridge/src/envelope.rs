@@ -233,9 +233,8 @@ impl Envelope {
 }
 
 #[cfg(test)]
-#[allow(clippy::unwrap_used, clippy::expect_used)]
+#[allow(clippy::unwrap_used, clippy::expect_used, clippy::needless_range_loop)]
 mod tests {
-    #![allow(clippy::needless_range_loop)]
     use super::*;
     use proptest::prelude::*;
 
