@@ -41,3 +41,24 @@ impl Message for PolicyRelease {
         Ok(())
     }
 }
+
+/// A policy checkpoint as the learner's queryable serves it: the actor's safetensors
+/// bytes and its JSON sidecar (architecture, observation layout, hash, provenance).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PolicyCheckpoint {
+    pub version: u64,
+    pub sidecar_json: String,
+    #[serde(with = "serde_bytes")]
+    pub weights: Vec<u8>,
+}
+
+impl Message for PolicyCheckpoint {
+    const TYPE_NAME: &'static str = "PolicyCheckpoint";
+
+    fn validate(&self) -> Result<(), String> {
+        if self.weights.is_empty() {
+            return Err("weights must not be empty".into());
+        }
+        Ok(())
+    }
+}

@@ -2,8 +2,21 @@
 //! policy server and the critics and SAC update used by the learner (LEARNING.md).
 //! Only those two crates depend on this one; nothing else links libtorch.
 //!
-//! For now this crate holds the device layer every network uses: which device to run on
-//! and what libtorch sees on this machine.
+//! - [`obs`]: the observation pipeline (pure Rust) both sides share;
+//! - [`actor`]: the MLP + LSTM actor, its tanh-squashed Gaussian and log-prob;
+//! - [`inference`]: the fused batch-1 per-tick actor of the policy server;
+//! - [`checkpoint`]: safetensors + JSON sidecar, validated on load;
+//! - the device layer below: which device to run on and what libtorch sees.
+
+pub mod actor;
+pub mod checkpoint;
+pub mod inference;
+pub mod obs;
+
+pub use actor::{Actor, ActorConfig, LstmState, Sample};
+pub use checkpoint::{Checkpoint, CheckpointError, Provenance, Sidecar};
+pub use inference::{ActorStep, Precision, StepOutput};
+pub use obs::{ObsError, ObservationSpec, OBS_DIM};
 
 use serde::Serialize;
 use tch::{Cuda, Device};

@@ -1,0 +1,199 @@
+//! The actor: log-prob against a numeric reference, the fused per-tick path against the
+//! training network, checkpoints round-tripping and refusing bad ones. Small preset, CPU.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use react_rl::actor::{squashed_from_noise, Actor, ActorConfig};
+use react_rl::{ActorStep, Checkpoint, CheckpointError, ObservationSpec, Precision, Provenance};
+use tch::{Device, Kind, Tensor};
+
+fn actor(seed: i64) -> Actor {
+    tch::manual_seed(seed);
+    Actor::new(ActorConfig::small(), Device::Cpu).unwrap()
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1)).unwrap()
+}
+
+/// log density of a = tanh(u), u ~ N(μ, σ), from the CDF by central differences.
+fn numeric_log_density(a: f64, mu: f64, sigma: f64) -> f64 {
+    let cdf = |x: f64| {
+        let z = (x.atanh() - mu) / sigma;
+        0.5 * (1.0 + erf(z / std::f64::consts::SQRT_2))
+    };
+    let h = 1e-5;
+    ((cdf(a + h) - cdf(a - h)) / (2.0 * h)).ln()
+}
+
+/// Abramowitz–Stegun 7.1.26 is too coarse here; use the series/continued fraction.
+fn erf(x: f64) -> f64 {
+    // erf via the complementary error function's Chebyshev fit (Numerical Recipes erfc).
+    let z = x.abs();
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let r = t
+        * (-z * z - 1.265_512_23
+            + t * (1.000_023_68
+                + t * (0.374_091_96
+                    + t * (0.096_784_18
+                        + t * (-0.186_288_06
+                            + t * (0.278_868_07
+                                + t * (-1.135_203_98
+                                    + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77)))))))))
+            .exp();
+    if x >= 0.0 {
+        1.0 - r
+    } else {
+        r - 1.0
+    }
+}
+
+#[test]
+fn log_prob_with_the_tanh_correction_matches_a_numeric_density() {
+    let cases = [(0.0, 0.0, 0.3), (0.4, -0.5, 1.0), (-1.0, 0.2, 0.5), (0.1, -1.2, -0.2), (1.5, 0.3, 0.8)];
+    for (mu, log_std, eps) in cases {
+        let m = Tensor::from_slice(&[mu as f32]).to_kind(Kind::Double);
+        let ls = Tensor::from_slice(&[log_std as f32]).to_kind(Kind::Double);
+        let e = Tensor::from_slice(&[eps as f32]).to_kind(Kind::Double);
+        let s = squashed_from_noise(&m, &ls, &e);
+        let a = s.action.double_value(&[0]);
+        let lp = s.log_prob.double_value(&[0]);
+        let reference = numeric_log_density(a, mu, (log_std as f32 as f64).exp());
+        assert!((lp - reference).abs() < 2e-3, "μ {mu} logσ {log_std} ε {eps}: {lp} vs numeric {reference}");
+    }
+}
+
+#[test]
+fn log_prob_sums_over_action_dimensions() {
+    let m = Tensor::from_slice(&[0.1f32, -0.3]).reshape([1, 2]);
+    let ls = Tensor::from_slice(&[-0.5f32, 0.2]).reshape([1, 2]);
+    let e = Tensor::from_slice(&[0.7f32, -0.4]).reshape([1, 2]);
+    let both = squashed_from_noise(&m, &ls, &e).log_prob.double_value(&[0, 0]);
+    let one = |i: i64| squashed_from_noise(&m.narrow(1, i, 1), &ls.narrow(1, i, 1), &e.narrow(1, i, 1));
+    let sum = one(0).log_prob.double_value(&[0, 0]) + one(1).log_prob.double_value(&[0, 0]);
+    assert!((both - sum).abs() < 1e-5);
+}
+
+fn random_obs(seed: i64, len: i64) -> Tensor {
+    tch::manual_seed(seed);
+    Tensor::randn([1, len, 65], (Kind::Float, Device::Cpu)) * 0.3
+}
+
+#[test]
+fn the_fused_tick_path_computes_the_training_network() {
+    let a = actor(3);
+    let obs = random_obs(4, 40);
+    let mut step = ActorStep::new(&a, Precision::F32, 0).unwrap();
+    let mut prev = vec![0f32; 2];
+    let mut prev_seq = Vec::new();
+    let mut means = Vec::new();
+    for t in 0..40 {
+        prev_seq.extend_from_slice(&prev);
+        let o = values(&obs.narrow(1, t, 1));
+        let out = step.step(&o, true).unwrap();
+        means.extend_from_slice(&out.mean);
+        prev = out.action.to_vec();
+    }
+    let prev_t = Tensor::from_slice(&prev_seq).reshape([1, 40, 2]);
+    let (mean, log_std, _) = tch::no_grad(|| a.forward(&obs, &prev_t, &a.zero_state(1)));
+    let reference = values(&mean);
+    for (k, (x, y)) in means.iter().zip(&reference).enumerate() {
+        assert!((x - y).abs() < 1e-4, "tick {} dim {}: fused {x} vs network {y}", k / 2, k % 2);
+    }
+    assert!(values(&log_std).iter().all(|v| (-20.0..=2.0).contains(v)));
+
+    // bf16 halves the bytes and stays close.
+    let mut bf = ActorStep::new(&a, Precision::Bf16, 0).unwrap();
+    assert!(bf.weight_bytes() < step.weight_bytes() * 6 / 10);
+    let o = values(&obs.narrow(1, 0, 1));
+    let x = bf.step(&o, true).unwrap().mean;
+    assert!((x[0] - reference[0]).abs() < 0.05 && (x[1] - reference[1]).abs() < 0.05, "{x:?} vs {reference:?}");
+}
+
+#[test]
+fn reset_restarts_the_episode() {
+    let a = actor(5);
+    let mut s = ActorStep::new(&a, Precision::F32, 0).unwrap();
+    let o = vec![0.1f32; 65];
+    let first = s.step(&o, true).unwrap();
+    let second = s.step(&o, true).unwrap();
+    assert_ne!(first.mean, second.mean, "the LSTM state and previous action carry over");
+    s.reset();
+    assert_eq!(s.step(&o, true).unwrap().mean, first.mean);
+    assert!(s.step(&[0.0; 64], true).is_err(), "wrong observation length");
+}
+
+#[test]
+fn stochastic_actions_are_seeded_and_inside_the_range() {
+    let a = actor(6);
+    let o = vec![0.2f32; 65];
+    let run = |seed| {
+        let mut s = ActorStep::new(&a, Precision::F32, seed).unwrap();
+        (0..50).map(|_| s.step(&o, false).unwrap().action).collect::<Vec<_>>()
+    };
+    assert_eq!(run(1), run(1));
+    assert_ne!(run(1), run(2));
+    assert!(run(3).iter().flatten().all(|x| x.abs() < 1.0));
+}
+
+#[test]
+fn a_checkpoint_round_trips_with_identical_outputs() {
+    let a = actor(7);
+    let ck = Checkpoint::from_actor(&a, 12, Provenance { source: "test".into(), ..Default::default() }).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("actor-v12.safetensors");
+    ck.save(&path).unwrap();
+    assert!(dir.path().join("actor-v12.json").is_file());
+    let back = Checkpoint::load(&path).unwrap();
+    assert_eq!(back, ck);
+    let b = back.to_actor(&ObservationSpec::default(), Device::Cpu).unwrap();
+    let obs = random_obs(8, 10);
+    let prev = Tensor::zeros([1, 10, 2], (Kind::Float, Device::Cpu));
+    let (m1, s1, _) = tch::no_grad(|| a.forward(&obs, &prev, &a.zero_state(1)));
+    let (m2, s2, _) = tch::no_grad(|| b.forward(&obs, &prev, &b.zero_state(1)));
+    assert_eq!(values(&m1), values(&m2));
+    assert_eq!(values(&s1), values(&s2));
+    // And over the bus message.
+    let msg = ck.to_message().unwrap();
+    assert_eq!(Checkpoint::from_message(&msg).unwrap(), ck);
+}
+
+fn refused(ck: &Checkpoint) -> String {
+    ck.to_actor(&ObservationSpec::default(), Device::Cpu).unwrap_err().to_string()
+}
+
+#[test]
+fn bad_checkpoints_are_refused_with_a_clear_error() {
+    let a = actor(9);
+    let good = Checkpoint::from_actor(&a, 1, Provenance::default()).unwrap();
+
+    // Wrong input size.
+    tch::manual_seed(1);
+    let wide = Actor::new(ActorConfig { obs_dim: 66, ..ActorConfig::small() }, Device::Cpu).unwrap();
+    let mut ck = Checkpoint::from_actor(&wide, 2, Provenance::default()).unwrap();
+    ck.sidecar.observation.dim = 66;
+    assert!(refused(&ck).contains("66"), "{}", refused(&ck));
+    let mut ck = Checkpoint::from_actor(&wide, 2, Provenance::default()).unwrap();
+    assert!(refused(&ck).contains("network input is 66"), "{}", refused(&ck));
+    // A sidecar that lies about the shapes.
+    ck.sidecar.config.obs_dim = 65;
+    assert!(refused(&ck).contains("shape"), "{}", refused(&ck));
+
+    // NaN weights.
+    let _ = tch::no_grad(|| a.fc1.ws.narrow(0, 0, 1).fill_(f64::NAN));
+    let nan = Checkpoint::from_actor(&a, 3, Provenance::default()).unwrap();
+    let msg = refused(&nan);
+    assert!(msg.contains("fc1.weight") && msg.contains("non-finite"), "{msg}");
+
+    // Tampered bytes.
+    let mut bytes = good.weights.clone();
+    let n = bytes.len();
+    bytes[n - 1] ^= 0xff;
+    let sidecar = serde_json::to_string(&good.sidecar).unwrap();
+    assert!(matches!(Checkpoint::from_parts(&sidecar, bytes), Err(CheckpointError::Hash { .. })));
+    // Another format.
+    let other = sidecar.replace("react-actor/1", "react-critic/1");
+    assert!(matches!(Checkpoint::from_parts(&other, good.weights.clone()), Err(CheckpointError::Format { .. })));
+    // Missing files name the path.
+    let e = Checkpoint::load(std::path::Path::new("/nonexistent/actor.safetensors")).unwrap_err().to_string();
+    assert!(e.contains("/nonexistent/actor.json"), "{e}");
+}
