@@ -18,6 +18,10 @@ pub struct ControlMode {
     /// Controller parameters by name (gains, corners, ...); meaning is the controller's.
     #[serde(default)]
     pub params: BTreeMap<String, f64>,
+    /// For `replay`: the command file to play, on the policy server's machine (empty: the
+    /// server's configured default).
+    #[serde(default)]
+    pub source: String,
 }
 
 impl Message for ControlMode {

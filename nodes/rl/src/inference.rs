@@ -90,14 +90,21 @@ impl ActorStep {
             let w_head = Tensor::cat(&[cpu(&actor.mean.ws), cpu(&actor.log_std.ws)], 0);
             let b_head = Tensor::cat(&[cpu(bias(&actor.mean)?), cpu(bias(&actor.log_std)?)], 0);
             let k = |t: Tensor| t.to_kind(kind).contiguous();
+            // Matrices: f32 batch-1 products run fastest here from column-major storage
+            // (measured: `mv` on a transposed view streams ~15 % faster than row-major);
+            // libtorch's bf16 kernel is fastest row-major.
+            let m = |t: Tensor| match precision {
+                Precision::F32 => t.transpose(0, 1).contiguous().transpose(0, 1),
+                Precision::Bf16 => k(t),
+            };
             Ok::<_, String>([
-                k(w_in),
+                m(w_in),
                 k(b_in),
-                k(w_gates),
+                m(w_gates),
                 k(b_gates),
-                k(cpu(&actor.fc1.ws)),
+                m(cpu(&actor.fc1.ws)),
                 k(cpu(bias(&actor.fc1)?)),
-                k(cpu(&actor.fc2.ws)),
+                m(cpu(&actor.fc2.ws)),
                 k(cpu(bias(&actor.fc2)?)),
                 // Heads in f32: two outputs, the precision is worth more than the bytes.
                 w_head.contiguous(),
@@ -198,7 +205,7 @@ impl ActorStep {
 
     fn forward(&mut self) -> Tensor {
         let kind = self.precision.kind();
-        let (h, l) = (self.config.hidden as i64, self.config.lstm_hidden as i64);
+        let h = self.config.hidden as i64;
         let x = Tensor::from_slice(&self.input).to_kind(kind);
         let both = self.b_in.addmv(&self.w_in, &x).relu_();
         let ff = both.narrow(0, 0, h);
@@ -214,7 +221,6 @@ impl ActorStep {
         let z = Tensor::cat(&[ff, self.h.to_kind(kind)], 0);
         let z = self.b_fc1.addmv(&self.w_fc1, &z).relu_();
         let z = self.b_fc2.addmv(&self.w_fc2, &z).relu_().to_kind(Kind::Float);
-        let _ = l;
         self.b_head.addmv(&self.w_head, &z)
     }
 }

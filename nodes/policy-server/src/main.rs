@@ -1,0 +1,51 @@
+//! `react-policy-server`: the node (default) and its benchmark.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use react_runtime::NodeArgs;
+
+#[derive(Debug, Parser)]
+#[command(name = "react-policy-server", version, about = "Answers every sensor frame with a flap command")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    node: NodeArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Per-tick latency of the controllers, the memory floor and the PyTorch reference (JSON lines).
+    Bench {
+        #[arg(long, default_value = "paper", value_parser = ["paper", "small"])]
+        preset: String,
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
+        #[arg(long, default_value_t = 5000)]
+        ticks: usize,
+        /// Skip the PyTorch eager reference.
+        #[arg(long)]
+        no_pytorch: bool,
+        /// Accepted for symmetry with the other benches: output is always JSON lines.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.cmd {
+        None => react_runtime::run_node("policy-server", cli.node, react_policy_server::run),
+        Some(Cmd::Bench { preset, threads, ticks, no_pytorch, json: _ }) => {
+            let args = react_policy_server::bench::BenchArgs { preset, threads, ticks, pytorch: !no_pytorch };
+            match react_policy_server::bench::run(&args) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("bench: {e:#}");
+                    ExitCode::from(1)
+                }
+            }
+        }
+    }
+}

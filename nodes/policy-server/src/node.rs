@@ -1,0 +1,291 @@
+//! The policy-server node: one `cmd` per `sensors` frame, controller chosen by `mode`,
+//! policy versions followed from `react/learner/policy`.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use react_messages::rig::RigGeometry;
+use react_messages::{
+    now_ns, topics, ControlMode, EpisodeEvent, FlapCommand, PhaseEvent, PolicyRelease, RigName, SensorFrame,
+};
+use react_rl::Precision;
+use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, Shutdown, StatsRecorder};
+use serde::{Deserialize, Serialize};
+use tokio::sync::mpsc;
+use tracing::{error, info, warn};
+
+use crate::controllers::{self, BaselineConfig, Controller, CopFeedback, Neutral, Replay};
+use crate::policy::{self, LoadedPolicy, PolicyController};
+
+/// The node's configuration (TOML). Every field has a default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ServerConfig {
+    pub rig: String,
+    /// Controller at start-up (`neutral`, `proportional`, `filtered`, `loop-shaped`,
+    /// `replay`, `policy`); `mode` messages change it.
+    pub controller: String,
+    /// `policy` at start-up: tanh(mean) instead of sampling.
+    pub deterministic: bool,
+    /// A checkpoint to load at start-up (either file of the safetensors + JSON pair).
+    pub checkpoint: Option<PathBuf>,
+    /// libtorch intra-op threads: 1 is fastest for batch-1 ticks (TOOLCHAIN.md).
+    pub threads: usize,
+    /// Per-tick weights: `f32` or `bf16`.
+    pub precision: Precision,
+    /// Seed of the policy's sampling noise.
+    pub seed: u64,
+    /// How long to wait for the learner's checkpoint queryable.
+    pub fetch_timeout_ms: u64,
+    /// Body geometry (tap positions for CoP_z).
+    pub geometry: RigGeometry,
+    pub baselines: BaselineConfig,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            rig: "sim0".into(),
+            controller: "neutral".into(),
+            deterministic: true,
+            checkpoint: None,
+            threads: 1,
+            precision: Precision::F32,
+            seed: 1,
+            fetch_timeout_ms: 5_000,
+            geometry: RigGeometry::default(),
+            baselines: BaselineConfig::default(),
+        }
+    }
+}
+
+impl NodeConfig for ServerConfig {
+    fn validate(&self) -> Result<(), FieldError> {
+        RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
+        if !(1..=64).contains(&self.threads) {
+            return Err(FieldError::new("threads", format!("expected 1 to 64, got {}", self.threads)));
+        }
+        if !(100..=600_000).contains(&self.fetch_timeout_ms) {
+            return Err(FieldError::new(
+                "fetch_timeout_ms",
+                format!("expected 100 to 600000, got {}", self.fetch_timeout_ms),
+            ));
+        }
+        self.geometry.clone().validated().map_err(|e| FieldError::new(format!("geometry.{}", e.field), e.problem))?;
+        // Every baseline must be buildable from its defaults: a typo'd corner fails here,
+        // not at the moment a scenario switches to it.
+        let cfg = self.clone();
+        let mut f = Factory { cfg, policy_loaded: false };
+        for name in ["proportional", "filtered", "loop-shaped"] {
+            let mode = ControlMode {
+                t_ns: 0,
+                controller: name.into(),
+                deterministic: true,
+                params: Default::default(),
+                source: String::new(),
+            };
+            f.build(&mode).map_err(|e| FieldError::new(format!("baselines.{}", name.replace('-', "_")), e))?;
+        }
+        let known = ["neutral", "proportional", "filtered", "loop-shaped", "replay", "policy"];
+        if !known.contains(&self.controller.as_str()) {
+            return Err(FieldError::new("controller", format!("{:?} is not one of {known:?}", self.controller)));
+        }
+        if self.controller == "policy" && self.checkpoint.is_none() {
+            return Err(FieldError::new("checkpoint", "controller = \"policy\" at start-up needs a checkpoint"));
+        }
+        if self.controller == "replay" && self.baselines.replay.path.is_empty() {
+            return Err(FieldError::new("baselines.replay.path", "controller = \"replay\" at start-up needs a file"));
+        }
+        Ok(())
+    }
+}
+
+/// What the server runs now.
+enum Active {
+    Baseline(Box<dyn Controller>),
+    Policy,
+}
+
+/// Builds baselines from the config and a mode's parameters.
+struct Factory {
+    cfg: ServerConfig,
+    policy_loaded: bool,
+}
+
+impl Factory {
+    fn build(&mut self, mode: &ControlMode) -> Result<Active, String> {
+        let rig = self.cfg.geometry.clone().validated().map_err(|e| e.to_string())?;
+        let b = &self.cfg.baselines;
+        let p = &mode.params;
+        Ok(match mode.controller.as_str() {
+            "neutral" => Active::Baseline(Box::new(Neutral)),
+            "proportional" => Active::Baseline(Box::new(CopFeedback::proportional(rig, &b.proportional, p)?)),
+            "filtered" => Active::Baseline(Box::new(CopFeedback::filtered(rig, &b.filtered, p)?)),
+            "loop-shaped" => Active::Baseline(Box::new(CopFeedback::loop_shaped(rig, &b.loop_shaped, p)?)),
+            "replay" => {
+                let path = if mode.source.is_empty() { b.replay.path.clone() } else { mode.source.clone() };
+                if path.is_empty() {
+                    return Err("replay: no source file in the mode and none configured".into());
+                }
+                let actions = controllers::load_replay(std::path::Path::new(&path)).map_err(|e| e.to_string())?;
+                info!(path, commands = actions.len(), "replay loaded");
+                Active::Baseline(Box::new(Replay::new(actions, b.replay.repeat)))
+            }
+            "policy" => {
+                if !self.policy_loaded {
+                    return Err("policy: no policy loaded yet (no checkpoint configured, no release received)".into());
+                }
+                Active::Policy
+            }
+            other => return Err(format!("unknown controller {other:?}")),
+        })
+    }
+}
+
+/// Runs the server until shutdown.
+pub async fn run(config: ServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+    let rig = RigName::new(config.rig.clone())?;
+    tch::set_num_threads(config.threads as i32);
+    let mut policy: Option<PolicyController> = match &config.checkpoint {
+        Some(path) => {
+            let p = policy::load_file(path, config.precision, config.seed).map_err(anyhow::Error::msg)?;
+            info!(version = p.version, sha256 = %p.sha256, path = %path.display(), "policy loaded");
+            Some(PolicyController::new(p, config.deterministic))
+        }
+        None => None,
+    };
+    let mut factory = Factory { cfg: config.clone(), policy_loaded: policy.is_some() };
+    let initial = ControlMode {
+        t_ns: now_ns(),
+        controller: config.controller.clone(),
+        deterministic: config.deterministic,
+        params: Default::default(),
+        source: String::new(),
+    };
+    let mut active = factory.build(&initial).map_err(anyhow::Error::msg)?;
+
+    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
+    let mut modes = bus.subscribe::<ControlMode>(&topics::mode(&rig)).await?;
+    let mut episodes = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    let mut releases = bus.subscribe::<PolicyRelease>(&topics::learner_policy()).await?;
+    let commands = bus.publisher::<FlapCommand>(&topics::cmd(&rig)).await?;
+    let (ready_tx, mut ready_rx) = mpsc::channel::<Result<LoadedPolicy, String>>(4);
+    let stats = bus.stats().clone();
+    let log = RateLimited::per_second();
+    let skip_log = RateLimited::per_second();
+    info!(rig = %rig, controller = %config.controller, threads = config.threads, precision = ?config.precision, "policy server ready");
+
+    loop {
+        tokio::select! {
+            biased;
+            _ = shutdown.wait() => break,
+            // Control messages first: each is applied between two ticks.
+            Some(ready) = ready_rx.recv() => match ready {
+                Ok(p) => {
+                    info!(version = p.version, sha256 = %p.sha256, from = %p.origin, "policy version swapped in");
+                    match &mut policy {
+                        Some(pc) => { pc.swap(p); }
+                        None => policy = Some(PolicyController::new(p, config.deterministic)),
+                    }
+                    factory.policy_loaded = true;
+                }
+                Err(e) => error!("policy release refused, the running policy is kept: {e}"),
+            },
+            Some(m) = modes.recv() => {
+                let m = m.msg;
+                match factory.build(&m) {
+                    Ok(a) => {
+                        if let (Active::Policy, Some(pc)) = (&a, &mut policy) {
+                            pc.set_deterministic(m.deterministic);
+                            pc.reset();
+                        }
+                        info!(controller = %m.controller, params = ?m.params, deterministic = m.deterministic, "controller switched");
+                        active = a;
+                    }
+                    Err(e) => error!(requested = %m.controller, "mode refused, keeping the current controller: {e}"),
+                }
+            }
+            Some(e) = episodes.recv() => {
+                if e.msg.event == PhaseEvent::Start {
+                    if let Active::Baseline(c) = &mut active { c.reset(); }
+                    if let Some(pc) = &mut policy { pc.reset(); }
+                }
+            }
+            Some(r) = releases.recv() => {
+                let r = r.msg;
+                info!(version = r.version, key = %r.checkpoint_key, "policy release announced; fetching");
+                let (bus, tx) = (bus.clone(), ready_tx.clone());
+                let (timeout, precision, seed) = (Duration::from_millis(config.fetch_timeout_ms), config.precision, config.seed);
+                tokio::spawn(async move {
+                    let _ = tx.send(policy::fetch_release(&bus, &r, timeout, precision, seed).await).await;
+                });
+            }
+            Some(f) = frames.recv() => {
+                let mut frame = f.msg;
+                // Answering an old frame is useless (its tick has closed): take the newest.
+                let mut skipped = 0u64;
+                while let Some(newer) = frames.try_recv() {
+                    frame = newer.msg;
+                    skipped += 1;
+                    stats.deadline_miss();
+                }
+                if skipped > 0 {
+                    if let Some(suppressed) = skip_log.allow() {
+                        warn!(skipped, seq = frame.seq, suppressed, "behind the sensor stream: older frames skipped");
+                    }
+                }
+                answer(&frame, &mut active, &mut policy, &commands, &stats, &log).await;
+            }
+            else => break,
+        }
+    }
+    info!("policy server stopped");
+    Ok(())
+}
+
+async fn answer(
+    frame: &SensorFrame,
+    active: &mut Active,
+    policy: &mut Option<PolicyController>,
+    commands: &react_runtime::Publisher<FlapCommand>,
+    stats: &StatsRecorder,
+    log: &RateLimited,
+) {
+    let t0 = Instant::now();
+    let controller: &mut dyn Controller = match active {
+        Active::Baseline(c) => c.as_mut(),
+        Active::Policy => match policy {
+            Some(p) => p,
+            None => return,
+        },
+    };
+    match controller.act(frame) {
+        Ok(action) if action.iter().all(|a| a.is_finite()) => {
+            let compute = t0.elapsed();
+            let cmd = FlapCommand {
+                seq: frame.seq,
+                t_ns: now_ns(),
+                action,
+                controller: controller.label(),
+                policy_version: controller.policy_version(),
+                compute_us: compute.as_secs_f32() * 1e6,
+            };
+            if let Err(e) = commands.put(&cmd).await {
+                warn!(seq = frame.seq, "publishing cmd: {e}");
+            }
+            stats.record_step(compute);
+        }
+        Ok(action) => {
+            stats.rejected();
+            if let Some(suppressed) = log.allow() {
+                error!(seq = frame.seq, ?action, suppressed, "controller produced a non-finite action; not sent");
+            }
+        }
+        Err(e) => {
+            stats.rejected();
+            if let Some(suppressed) = log.allow() {
+                warn!(seq = frame.seq, suppressed, controller = %controller.label(), "no command for this frame: {e}");
+            }
+        }
+    }
+}
