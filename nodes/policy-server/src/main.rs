@@ -31,6 +31,19 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Write a freshly initialised actor checkpoint (safetensors + JSON sidecar): a policy
+    /// to test the plumbing with before the learner has produced one.
+    InitCheckpoint {
+        #[arg(long, default_value = "small", value_parser = ["paper", "small"])]
+        preset: String,
+        #[arg(long, default_value_t = 1)]
+        seed: i64,
+        #[arg(long, default_value_t = 0)]
+        version: u64,
+        /// Output path (`.safetensors`; the sidecar goes next to it as `.json`).
+        #[arg(long)]
+        out: std::path::PathBuf,
+    },
 }
 
 fn main() -> ExitCode {
@@ -39,13 +52,20 @@ fn main() -> ExitCode {
         None => react_runtime::run_node("policy-server", cli.node, react_policy_server::run),
         Some(Cmd::Bench { preset, threads, ticks, no_pytorch, json: _ }) => {
             let args = react_policy_server::bench::BenchArgs { preset, threads, ticks, pytorch: !no_pytorch };
-            match react_policy_server::bench::run(&args) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("bench: {e:#}");
-                    ExitCode::from(1)
-                }
-            }
+            report("bench", react_policy_server::bench::run(&args))
+        }
+        Some(Cmd::InitCheckpoint { preset, seed, version, out }) => {
+            report("init-checkpoint", react_policy_server::policy::init_checkpoint(&preset, seed, version, &out))
+        }
+    }
+}
+
+fn report(what: &str, r: anyhow::Result<()>) -> ExitCode {
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{what}: {e:#}");
+            ExitCode::from(1)
         }
     }
 }

@@ -33,6 +33,23 @@ pub fn load_file(path: &std::path::Path, precision: Precision, seed: u64) -> Res
     prepare(&ck, precision, seed, path.display().to_string())
 }
 
+/// Writes a freshly initialised actor of `preset` as a checkpoint pair at `out`.
+pub fn init_checkpoint(preset: &str, seed: i64, version: u64, out: &std::path::Path) -> anyhow::Result<()> {
+    let cfg = react_rl::ActorConfig::preset(preset).map_err(anyhow::Error::msg)?;
+    tch::manual_seed(seed);
+    let actor = react_rl::Actor::new(cfg, Device::Cpu).map_err(anyhow::Error::msg)?;
+    let provenance = react_rl::Provenance {
+        source: "init".into(),
+        software: env!("CARGO_PKG_VERSION").into(),
+        ..Default::default()
+    };
+    let ck = Checkpoint::from_actor(&actor, version, provenance)?;
+    ck.save(out)?;
+    let (w, s) = Checkpoint::paths(out);
+    println!("wrote {} and {} (version {version}, sha256 {})", w.display(), s.display(), ck.sidecar.sha256);
+    Ok(())
+}
+
 /// Fetches a release's checkpoint from the learner's queryable and validates it. Every
 /// failure is an error message for the log; nothing here touches the running policy.
 pub async fn fetch_release(
