@@ -1,0 +1,171 @@
+//! The safety envelope as real processes over zenoh in real time: a killed policy server
+//! ends at neutral within the watchdog bound (measured in ticks), an e-stop is neutral on
+//! the next tick and latched until reset, a NaN command never becomes a setpoint.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod support;
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use nix::sys::signal::Signal;
+use react_messages::*;
+use react_runtime::{Bus, BusArgs, Mode, Subscriber};
+use support::*;
+
+async fn router(ep: &str) -> Bus {
+    Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.to_string()], ..Default::default() }).await.unwrap()
+}
+
+fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
+    let cfg = dir.join(format!("{name}.toml"));
+    std::fs::write(&cfg, config).unwrap();
+    Proc::spawn(Command::new(workspace_bin(bin)).arg("--node-config").arg(&cfg).args([
+        "--connect",
+        ep,
+        "--node-name",
+        name,
+    ]))
+}
+
+async fn next(sp: &mut Subscriber<FlapSetpoint>) -> FlapSetpoint {
+    tokio::time::timeout(Duration::from_secs(10), sp.recv()).await.expect("setpoint within 10 s").unwrap().msg
+}
+
+/// A real-time graph whose controller holds the flaps far from neutral: a replay of a
+/// constant command.
+struct Graph {
+    bus: Bus,
+    rig: RigName,
+    setpoints: Subscriber<FlapSetpoint>,
+    server: Proc,
+    _bridge: Proc,
+    _sim: Proc,
+    _dir: tempfile::TempDir,
+}
+
+async fn graph(rig: &str) -> Graph {
+    let ep = free_endpoint();
+    let bus = router(&ep).await;
+    let rig = RigName::new(rig).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let replay = dir.path().join("hold.csv");
+    let rows: String = (0..100_000).map(|i| format!("{i},0.8,-0.8\n")).collect();
+    std::fs::write(&replay, rows).unwrap();
+    let setpoints = bus.subscribe::<FlapSetpoint>(&topics::setpoint(&rig)).await.unwrap();
+    let server_cfg = format!(
+        "rig = \"{rig}\"\ncontroller = \"replay\"\n[baselines.replay]\npath = {:?}\n",
+        replay.display().to_string()
+    );
+    let server = node("react-policy-server", "policy-server", dir.path(), &ep, &server_cfg);
+    let bridge = node("react-actuator-bridge", "actuator-bridge", dir.path(), &ep, &format!("rig = \"{rig}\"\n"));
+    bus.wait_for_node("policy-server", Duration::from_secs(60)).await.unwrap();
+    bus.wait_for_node("actuator-bridge", Duration::from_secs(60)).await.unwrap();
+    let sim = node("react-wake-sim", "wake-sim", dir.path(), &ep, &format!("rig = \"{rig}\"\nclock = \"realtime\"\n"));
+    let mut g = Graph { bus, rig, setpoints, server, _bridge: bridge, _sim: sim, _dir: dir };
+    // Running: the commanded 0.8 reaches the flaps.
+    for _ in 0..2000 {
+        if next(&mut g.setpoints).await.action == [0.8, -0.8] {
+            return g;
+        }
+    }
+    panic!("the controller's command never reached the setpoint");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_policy_server_ends_at_neutral_within_the_watchdog_bound() {
+    let mut g = graph("sf0").await;
+    for _ in 0..50 {
+        assert_eq!(next(&mut g.setpoints).await.reason, SetpointReason::Ok);
+    }
+    g.server.signal(Signal::SIGKILL);
+    // From the first tick without a command to the first neutral setpoint, in ticks.
+    let mut first_stale = None;
+    let mut neutral_at = None;
+    for _ in 0..500 {
+        let sp = next(&mut g.setpoints).await;
+        if sp.reason == SetpointReason::Stale && first_stale.is_none() {
+            first_stale = Some(sp.seq);
+        }
+        if first_stale.is_some() && sp.action == [0.0, 0.0] {
+            neutral_at = Some(sp.seq);
+            break;
+        }
+    }
+    let (s, n) = (first_stale.expect("stale ticks after the kill"), neutral_at.expect("neutral after the kill"));
+    let ticks = n - s + 1;
+    eprintln!("{}", serde_json::json!({"kill_to_neutral_ticks": ticks, "bound_ticks": 6}));
+    assert!(ticks <= 6, "neutral {ticks} ticks after the last command (bound: hold 3 + ramp 3)");
+    // And it stays there.
+    for _ in 0..20 {
+        assert_eq!(next(&mut g.setpoints).await.action, [0.0, 0.0]);
+    }
+    g.bus.close(Duration::from_secs(2)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn estop_is_neutral_on_the_next_tick_and_latched_until_reset() {
+    let mut g = graph("sf1").await;
+    let estop = g.bus.publisher::<EStop>(&topics::estop(&g.rig)).await.unwrap();
+    let sent_after = next(&mut g.setpoints).await.seq;
+    estop.put(&EStop { t_ns: now_ns(), engage: true, source: "test".into(), reason: "drill".into() }).await.unwrap();
+    // The e-stop arrives within a tick; from the first e-stop setpoint on, neutral only.
+    let mut first = None;
+    for _ in 0..100 {
+        let sp = next(&mut g.setpoints).await;
+        if sp.reason == SetpointReason::Estop {
+            assert_eq!(sp.action, [0.0, 0.0]);
+            first = Some(sp.seq);
+            break;
+        }
+        assert_eq!(sp.action, [0.8, -0.8], "no ramp before the e-stop lands");
+    }
+    let first = first.expect("e-stop applied");
+    assert!(first - sent_after <= 2, "applied {} ticks after sending", first - sent_after);
+    for _ in 0..100 {
+        let sp = next(&mut g.setpoints).await;
+        assert_eq!((sp.action, sp.reason), ([0.0, 0.0], SetpointReason::Estop), "latched");
+    }
+    estop.put(&EStop { t_ns: now_ns(), engage: false, source: "test".into(), reason: "reset".into() }).await.unwrap();
+    let mut resumed = false;
+    for _ in 0..100 {
+        if next(&mut g.setpoints).await.action == [0.8, -0.8] {
+            resumed = true;
+            break;
+        }
+    }
+    assert!(resumed, "control resumes after the explicit reset");
+    g.bus.close(Duration::from_secs(2)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_nan_command_never_becomes_a_setpoint() {
+    let mut g = graph("sf2").await;
+    // A rogue controller publishing NaN for every tick, racing the real one.
+    let rogue = g.bus.publisher::<FlapCommand>(&topics::cmd(&g.rig)).await.unwrap();
+    let mut frames = g.bus.subscribe::<SensorFrame>(&topics::sensors(&g.rig)).await.unwrap();
+    let (mut seen, mut nan_reasons) = (0u64, 0u64);
+    for _ in 0..200 {
+        let f = tokio::time::timeout(Duration::from_secs(5), frames.recv()).await.unwrap().unwrap().msg;
+        let c = FlapCommand {
+            seq: f.seq,
+            t_ns: now_ns(),
+            action: [f32::NAN, f32::INFINITY],
+            controller: "rogue".into(),
+            policy_version: 0,
+            compute_us: 0.0,
+        };
+        rogue.put(&c).await.unwrap();
+        while let Some(sp) = g.setpoints.try_recv() {
+            assert!(sp.msg.action.iter().all(|a| a.is_finite()), "{:?}", sp.msg);
+            seen += 1;
+            nan_reasons += u64::from(sp.msg.reason == SetpointReason::Nan);
+        }
+    }
+    assert!(seen > 150, "setpoints kept flowing: {seen}");
+    // A NaN setpoint would not even decode (FlapSetpoint validates): none failed to.
+    assert_eq!(g.bus.stats().counts().2, 0, "no undecodable setpoint was published");
+    eprintln!("{}", serde_json::json!({"setpoints": seen, "nan_refusals_visible": nan_reasons}));
+    g.bus.close(Duration::from_secs(2)).await.unwrap();
+}
