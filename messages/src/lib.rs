@@ -22,6 +22,7 @@ pub mod rig;
 mod sensor;
 mod stats;
 pub mod topics;
+mod tunnel;
 
 pub use codec::{decode, encode, DecodeError, EncodeError, Message};
 pub use control::{ControlMode, EStop, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply, SimControlRequest};
@@ -30,6 +31,7 @@ pub use piv::{PivFrame, PivTrigger};
 pub use sensor::{FlapCommand, FlapSetpoint, SensorFrame, SetpointReason, N_FLAPS, N_TAPS};
 pub use stats::{LatencySummary, NodeStats};
 pub use topics::{NodeName, RigName};
+pub use tunnel::{ActuatorStatus, FlowConditions};
 
 /// Wall-clock time in nanoseconds since the Unix epoch, the `t_ns` of every message.
 ///

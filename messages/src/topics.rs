@@ -10,8 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{decode, DecodeError, Message};
 use crate::{
-    ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, NodeStats, PivFrame, PivTrigger, PolicyRelease,
-    SensorFrame, SimControlReply, SimControlRequest,
+    ActuatorStatus, ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, FlowConditions, NodeStats, PivFrame,
+    PivTrigger, PolicyRelease, SensorFrame, SimControlReply, SimControlRequest,
 };
 
 /// First chunk of every key of the system.
@@ -125,6 +125,14 @@ pub fn piv_frame(rig: &RigName) -> String {
 pub fn sim_control(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/sim/control")
 }
+/// `react/<rig>/tunnel/flow`: FlowConditions from the tunnel's speed controller.
+pub fn tunnel_flow(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/tunnel/flow")
+}
+/// `react/<rig>/actuator/status`: queryable, the actuator bridge answers ActuatorStatus.
+pub fn actuator_status(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/actuator/status")
+}
 /// `react/<rig>/**`: everything of one rig.
 pub fn rig_all(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/**")
@@ -180,10 +188,12 @@ pub enum MessageKind {
     NodeStats,
     SimControlRequest,
     SimControlReply,
+    FlowConditions,
+    ActuatorStatus,
 }
 
 impl MessageKind {
-    pub const ALL: [MessageKind; 12] = [
+    pub const ALL: [MessageKind; 14] = [
         Self::SensorFrame,
         Self::FlapCommand,
         Self::FlapSetpoint,
@@ -196,6 +206,8 @@ impl MessageKind {
         Self::NodeStats,
         Self::SimControlRequest,
         Self::SimControlReply,
+        Self::FlowConditions,
+        Self::ActuatorStatus,
     ];
 
     /// The type's name, as in `Message::TYPE_NAME`.
@@ -213,6 +225,8 @@ impl MessageKind {
             Self::NodeStats => NodeStats::TYPE_NAME,
             Self::SimControlRequest => SimControlRequest::TYPE_NAME,
             Self::SimControlReply => SimControlReply::TYPE_NAME,
+            Self::FlowConditions => FlowConditions::TYPE_NAME,
+            Self::ActuatorStatus => ActuatorStatus::TYPE_NAME,
         }
     }
 
@@ -236,6 +250,7 @@ impl MessageKind {
             [_, "estop"] => Some(Self::EStop),
             [_, "piv", "trigger"] => Some(Self::PivTrigger),
             [_, "piv", "frame"] => Some(Self::PivFrame),
+            [_, "tunnel", "flow"] => Some(Self::FlowConditions),
             _ => None,
         }
     }
@@ -263,6 +278,8 @@ impl MessageKind {
             Self::NodeStats => typed::<NodeStats>(bytes),
             Self::SimControlRequest => typed::<SimControlRequest>(bytes),
             Self::SimControlReply => typed::<SimControlReply>(bytes),
+            Self::FlowConditions => typed::<FlowConditions>(bytes),
+            Self::ActuatorStatus => typed::<ActuatorStatus>(bytes),
         }
     }
 
@@ -287,6 +304,8 @@ impl MessageKind {
             Self::NodeStats => typed::<NodeStats>(value),
             Self::SimControlRequest => typed::<SimControlRequest>(value),
             Self::SimControlReply => typed::<SimControlReply>(value),
+            Self::FlowConditions => typed::<FlowConditions>(value),
+            Self::ActuatorStatus => typed::<ActuatorStatus>(value),
         }
     }
 }
@@ -341,6 +360,7 @@ mod tests {
             (estop(&r), MessageKind::EStop),
             (piv_trigger(&r), MessageKind::PivTrigger),
             (piv_frame(&r), MessageKind::PivFrame),
+            (tunnel_flow(&r), MessageKind::FlowConditions),
             (learner_policy(), MessageKind::PolicyRelease),
             (stats(&n), MessageKind::NodeStats),
         ];
@@ -350,6 +370,7 @@ mod tests {
         assert_eq!(MessageKind::of_key("react/sim0/unknown"), None);
         assert_eq!(MessageKind::of_key("other/sim0/sensors"), None);
         assert_eq!(MessageKind::of_key(&sim_control(&r)), None);
+        assert_eq!(MessageKind::of_key(&actuator_status(&r)), None, "a queryable, not a topic");
     }
 
     #[test]

@@ -2,7 +2,9 @@
 
 use std::time::{Duration, Instant};
 
-use react_messages::{now_ns, topics, EStop, FlapCommand, FlapSetpoint, RigName, SensorFrame, SetpointReason};
+use react_messages::{
+    now_ns, topics, ActuatorStatus, EStop, FlapCommand, FlapSetpoint, RigName, SensorFrame, SetpointReason,
+};
 use react_runtime::{Bus, FieldError, NodeConfig, Publisher, RateLimited, Shutdown, StatsRecorder};
 use serde::{Deserialize, Serialize};
 use tracing::{error, info, warn};
@@ -72,6 +74,7 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
     let mut commands = bus.subscribe::<FlapCommand>(&topics::cmd(&rig)).await?;
     let mut estops = bus.subscribe::<EStop>(&topics::estop(&rig)).await?;
     let setpoints = bus.publisher::<FlapSetpoint>(&topics::setpoint(&rig)).await?;
+    let mut status_queries = bus.queryable(&topics::actuator_status(&rig)).await?;
     let envelope = Envelope::new(config.envelope.clone());
     info!(
         rig = %rig,
@@ -88,6 +91,8 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
         stats: bus.stats().clone(),
         log: RateLimited::per_second(),
         source_lost: true,
+        writes: 0,
+        write_errors: 0,
     };
     // Whatever the flaps did before this process started, they start at neutral.
     bridge.drive_neutral("start-up");
@@ -101,6 +106,9 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
             biased;
             _ = shutdown.wait() => break,
             Some(e) = estops.recv() => bridge.on_estop(&e.msg),
+            Some(q) = status_queries.recv() => {
+                let _ = q.reply_message(&bridge.status()).await;
+            }
             Some(f) = frames.recv() => {
                 last_frame_at = Instant::now();
                 bridge.on_frame(f.msg.seq, last_frame_at).await;
@@ -142,9 +150,23 @@ struct Bridge {
     stats: std::sync::Arc<StatsRecorder>,
     log: RateLimited,
     source_lost: bool,
+    writes: u64,
+    write_errors: u64,
 }
 
 impl Bridge {
+    fn status(&self) -> ActuatorStatus {
+        ActuatorStatus {
+            t_ns: now_ns(),
+            backend: self.backend.describe(),
+            envelope_json: serde_json::to_string(self.envelope.config()).unwrap_or_default(),
+            ticks_to_neutral: self.envelope.config().ticks_to_neutral(),
+            estopped: self.envelope.estopped(),
+            writes: self.writes,
+            write_errors: self.write_errors,
+        }
+    }
+
     fn on_estop(&mut self, e: &EStop) {
         if e.engage {
             if !self.envelope.estopped() {
@@ -219,8 +241,12 @@ impl Bridge {
     }
 
     async fn emit(&mut self, seq: u64, d: Decision) {
+        self.writes += 1;
         if let Err(e) = self.backend.apply(d.action) {
-            error!(seq, "driving the actuators: {e}");
+            self.write_errors += 1;
+            if let Some(suppressed) = self.log.allow() {
+                error!(seq, suppressed, "driving the actuators: {e}");
+            }
         }
         let sp = FlapSetpoint {
             seq,

@@ -17,6 +17,7 @@ fn rig() -> RigName {
 }
 
 struct Harness {
+    bus: Bus,
     frames: Publisher<SensorFrame>,
     cmds: Publisher<FlapCommand>,
     estop: Publisher<EStop>,
@@ -37,9 +38,10 @@ async fn start(config: BridgeConfig) -> Harness {
     let shutdown = Shutdown::new();
     let s = shutdown.clone();
     let handle = tokio::spawn(async move { run(config, node_bus, s).await });
+    let bus = bus.clone();
     // Let the node subscribe before anything is published.
     tokio::time::sleep(Duration::from_millis(100)).await;
-    Harness { frames, cmds, estop, setpoints, stats, shutdown, handle }
+    Harness { bus, frames, cmds, estop, setpoints, stats, shutdown, handle }
 }
 
 impl Harness {
@@ -79,6 +81,10 @@ async fn every_frame_gets_exactly_one_setpoint_with_the_commanded_action() {
         assert!((sp.angle_rad[0] - a * 15f32.to_radians()).abs() < 1e-6);
     }
     assert!(h.setpoints.try_recv().is_none(), "no second setpoint for any tick");
+    let replies = h.bus.query(&topics::actuator_status(&rig()), None, WAIT).await.unwrap();
+    let status: ActuatorStatus = decode(replies[0].result.as_ref().unwrap()).unwrap();
+    assert_eq!((status.writes, status.write_errors, status.ticks_to_neutral), (200, 0, 6));
+    assert!(status.envelope_json.contains("max_step"));
     h.stop().await;
 }
 
