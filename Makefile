@@ -30,6 +30,8 @@ bench:
 	@$(ENV) && $(CARGO) build --release --workspace --bins && \
 	  ./target/release/react bench bus --json && \
 	  ./target/release/react-wake-sim bench --json && \
+	  ./target/release/react-policy-server bench --json && \
+	  ./target/release/react bench tunnel --json && \
 	  ./target/release/react-rl-info
 
 # The main job: the simulated tunnel (see README).

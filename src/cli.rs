@@ -7,7 +7,7 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 use react_runtime::{BusArgs, Shutdown};
 
-use crate::{bench_bus, inspect, supervisor};
+use crate::{bench_bus, bench_tunnel, check_rig, inspect, supervisor};
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
 #[derive(Debug, Parser)]
@@ -85,6 +85,22 @@ pub enum Cmd {
         #[command(flatten)]
         bus: BusArgs,
     },
+    /// Pre-run conformance check of a running graph: frames, commands, actuators, envelope.
+    CheckRig {
+        manifest: PathBuf,
+        /// The rig to check [default: the one the manifest's nodes name].
+        #[arg(long)]
+        rig: Option<String>,
+        /// Replace every bus endpoint of the manifest (as for `react up`).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Listening window, s.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// One JSON object per check.
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks that print JSON lines.
     Bench {
         #[command(subcommand)]
@@ -112,6 +128,19 @@ pub enum BenchCmd {
         /// low-latency transport are measured, one after the other).
         #[arg(long)]
         default_only: bool,
+    },
+    /// The tunnel path on loopback: PXI datagram in to action datagram out, through the
+    /// real sensor bridge, policy server and actuator bridge.
+    Tunnel {
+        #[arg(long, default_value_t = 3_000)]
+        ticks: u64,
+        /// The emulated PXI's rate, Hz (0: back to back).
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
+        #[arg(long, default_value = "neutral")]
+        controller: String,
+        #[arg(long)]
+        json: bool,
     },
     /// (internal) the receiving process of the TCP floor of `bench bus`.
     #[command(hide = true)]
@@ -180,6 +209,11 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             b.close(Duration::from_secs(2)).await.ok();
             r.map(|_| ExitCode::SUCCESS)
         }
+        Cmd::CheckRig { manifest, rig, endpoint, seconds: s, json } => {
+            seconds(s, "--seconds")?;
+            let opts = check_rig::CheckOptions { manifest: &manifest, rig, endpoint, seconds: s, json };
+            Ok(if check_rig::check_rig(opts).await? { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
         Cmd::Bench { which } => match which {
             BenchCmd::Bus { count, rate, throughput_count, json: _, default_only } => {
                 for low_latency in [false, true] {
@@ -189,6 +223,11 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                     let opts = bench_bus::BenchBusOptions { low_latency, count, rate_hz: rate, throughput_count };
                     bench_bus::bench_bus(opts).await?;
                 }
+                Ok(ExitCode::SUCCESS)
+            }
+            BenchCmd::Tunnel { ticks, rate, controller, json: _ } => {
+                bench_tunnel::bench_tunnel(bench_tunnel::BenchTunnelOptions { ticks, rate_hz: rate, controller })
+                    .await?;
                 Ok(ExitCode::SUCCESS)
             }
             BenchCmd::TcpSink { port, bytes, count } => {

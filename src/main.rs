@@ -4,6 +4,8 @@
 //! `topics`, `nodes`, `pub`) and benchmarks (`bench`). It never links libtorch.
 
 mod bench_bus;
+mod bench_tunnel;
+mod check_rig;
 mod cli;
 mod inspect;
 mod manifest;

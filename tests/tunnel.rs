@@ -1,0 +1,266 @@
+//! The tunnel path over real UDP on loopback: PXI → sensor-bridge → policy server →
+//! actuator-bridge → PXI, with the test as the PXI (10 000 ticks, one action datagram per
+//! observation, the lab's mapping), and with the simulator's PXI emulation from the
+//! shipped deploy/tunnel-loopback.toml (`react check-rig` passes; the frames equal the bus
+//! simulator's for the same seed).
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+mod support;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use react_messages::pxi::{decode_action, encode_observation, OutputMap, OBS_BYTES, OBS_DOUBLES};
+use react_messages::*;
+use react_runtime::{Bus, BusArgs, Mode, SubscribeOptions};
+use support::*;
+use tokio::net::UdpSocket;
+
+async fn router(ep: &str) -> Bus {
+    Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.to_string()], ..Default::default() }).await.unwrap()
+}
+
+fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
+    let cfg = dir.join(format!("{name}.toml"));
+    std::fs::write(&cfg, config).unwrap();
+    Proc::spawn(Command::new(workspace_bin(bin)).arg("--node-config").arg(&cfg).args([
+        "--connect",
+        ep,
+        "--node-name",
+        name,
+    ]))
+}
+
+fn free_udp() -> u16 {
+    std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// An observation whose spanwise skew varies slowly, so the proportional controller's
+/// commands sweep the range.
+fn observation(k: u64) -> [u8; OBS_BYTES] {
+    let skew = (k as f64 * 0.013).sin() * 0.8;
+    let ch: [f64; OBS_DOUBLES] = std::array::from_fn(|i| match i {
+        0..=63 => -40.0 * (1.0 + skew * ((i % 8) as f64 / 7.0 - 0.5)),
+        71 => -1.4,
+        74 | 75 => 0.1,
+        78 | 79 => 24.0,
+        _ => 0.0,
+    });
+    let mut b = [0u8; OBS_BYTES];
+    encode_observation(&ch, &mut b);
+    b
+}
+
+async fn recv_action(pxi: &UdpSocket, timeout: Duration) -> Option<[f64; 4]> {
+    let mut buf = [0u8; 64];
+    match tokio::time::timeout(timeout, pxi.recv(&mut buf)).await {
+        Ok(Ok(n)) => Some(decode_action(&buf[..n]).expect("a valid action datagram")),
+        _ => None,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ten_thousand_ticks_through_the_tunnel_path_one_mapped_action_per_observation() {
+    const TICKS: u64 = 10_000;
+    let ep = free_endpoint();
+    let bus = router(&ep).await;
+    let rig = RigName::new("tp0").unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let pxi = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let pxi_addr = pxi.local_addr().unwrap();
+    let obs_port = free_udp();
+    // Read after the run: room for all of them.
+    let opts = SubscribeOptions { capacity: 2 * TICKS as usize };
+    let mut setpoints = bus.subscribe_with::<FlapSetpoint>(&topics::setpoint(&rig), opts).await.unwrap();
+
+    let _server = node(
+        "react-policy-server",
+        "policy-server",
+        dir.path(),
+        &ep,
+        "rig = \"tp0\"\ncontroller = \"proportional\"\n[baselines.proportional]\ngain = 40.0\n",
+    );
+    let _bridge = node(
+        "react-actuator-bridge",
+        "actuator-bridge",
+        dir.path(),
+        &ep,
+        &format!(
+            "rig = \"tp0\"\nbackend = \"pxi-udp\"\ndeadline_ms = 2000\nsource_timeout_ms = 60000\n[pxi]\npxi_addr = \"{pxi_addr}\"\nbind_addr = \"127.0.0.1:0\"\n"
+        ),
+    );
+    let mut sensor = node(
+        "react-sensor-bridge",
+        "sensor-bridge",
+        dir.path(),
+        &ep,
+        &format!("rig = \"tp0\"\nbind_addr = \"127.0.0.1:{obs_port}\"\nallow_from = [\"{pxi_addr}\"]\n"),
+    );
+    sensor.wait_for_line("sensor bridge listening", Duration::from_secs(60));
+    for n in ["policy-server", "actuator-bridge", "sensor-bridge"] {
+        bus.wait_for_node(n, Duration::from_secs(60)).await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    // The actuator bridge drives neutral at start-up, before any tick.
+    assert_eq!(recv_action(&pxi, Duration::from_secs(5)).await, Some([-2.5, -2.5, 0.0, 0.0]));
+
+    // The PXI's cycle: send the observation, wait for the action, next tick.
+    let obs_to = format!("127.0.0.1:{obs_port}");
+    let mut outputs = Vec::with_capacity(TICKS as usize);
+    let mut latency_us = Vec::with_capacity(TICKS as usize);
+    for k in 1..=TICKS {
+        let t0 = std::time::Instant::now();
+        pxi.send_to(&observation(k), &obs_to).await.unwrap();
+        let out = recv_action(&pxi, Duration::from_secs(5)).await.unwrap_or_else(|| panic!("no action for tick {k}"));
+        latency_us.push(t0.elapsed().as_secs_f64() * 1e6);
+        outputs.push(out);
+    }
+    // Exactly one datagram per observation: nothing else arrives.
+    assert_eq!(recv_action(&pxi, Duration::from_millis(300)).await, None, "an extra action datagram");
+
+    let mut by_seq: BTreeMap<u64, FlapSetpoint> = BTreeMap::new();
+    while (by_seq.len() as u64) < TICKS {
+        let s = tokio::time::timeout(Duration::from_secs(10), setpoints.recv()).await.expect("setpoints").unwrap().msg;
+        by_seq.insert(s.seq, s);
+    }
+    let map = OutputMap::default();
+    let mut moved = 0;
+    for (k, out) in outputs.iter().enumerate() {
+        let sp = &by_seq[&(k as u64 + 1)];
+        assert_eq!(sp.reason, SetpointReason::Ok, "tick {}: {sp:?}", k + 1);
+        assert_eq!(*out, map.to_outputs(sp.action), "tick {}: lab mapping of {:?}", k + 1, sp.action);
+        moved += usize::from(sp.action[0].abs() > 0.3);
+    }
+    assert!(moved > 1000, "the controller actually moved the flaps ({moved} ticks beyond 0.3)");
+    latency_us.sort_by(f64::total_cmp);
+    let q = |p: f64| latency_us[((latency_us.len() - 1) as f64 * p) as usize];
+    eprintln!(
+        "{}",
+        serde_json::json!({"tunnel_loop_ticks": TICKS, "obs_to_action_p50_us": q(0.5), "p99_us": q(0.99), "max_us": q(1.0)})
+    );
+    bus.close(Duration::from_secs(2)).await.unwrap();
+}
+
+/// The shipped loopback manifest with its fixed ports moved to free ones (tests run in
+/// parallel) and the neutral controller (so the flaps rest and the frames are comparable).
+fn loopback_manifest(dir: &Path) -> std::path::PathBuf {
+    let text = std::fs::read_to_string(repo_root().join("deploy/tunnel-loopback.toml")).unwrap();
+    let text = text
+        .replace("16388", &free_udp().to_string())
+        .replace("16385", &free_udp().to_string())
+        .replace("controller = \"proportional\"", "controller = \"neutral\"")
+        .replace(
+            "zenoh_config = \"zenoh-local.json5\"",
+            &format!("zenoh_config = {:?}", repo_root().join("deploy/zenoh-local.json5").display().to_string()),
+        );
+    let p = dir.join("tunnel-loopback.toml");
+    std::fs::write(&p, text).unwrap();
+    p
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_emulated_pxi_passes_check_rig_and_gives_the_bus_simulators_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = loopback_manifest(dir.path());
+    let ep = free_endpoint();
+    let mut up = Proc::spawn(Command::new(react_bin()).arg("up").arg(&manifest).args(["--endpoint", &ep]));
+    up.wait_for_line("policy server ready", Duration::from_secs(60));
+    let bus = Bus::open(&BusArgs { mode: Some(Mode::Client), connect: vec![ep.clone()], ..Default::default() })
+        .await
+        .unwrap();
+    let rig = RigName::new("t2").unwrap();
+    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
+    let mut via_pxi = Vec::new();
+    while via_pxi.len() < 400 {
+        let f =
+            tokio::time::timeout(Duration::from_secs(10), frames.recv()).await.expect("frames via the PXI").unwrap();
+        via_pxi.push(f.msg);
+    }
+    let check = Command::new(react_bin())
+        .arg("check-rig")
+        .arg(&manifest)
+        .args(["--endpoint", &ep, "--seconds", "2"])
+        .output()
+        .unwrap();
+    let table = String::from_utf8_lossy(&check.stdout);
+    assert!(
+        check.status.success(),
+        "check-rig failed on the emulated tunnel:\n{table}\n{}",
+        String::from_utf8_lossy(&check.stderr)
+    );
+    assert!(table.contains("all checks passed"));
+    up.signal(nix::sys::signal::Signal::SIGINT);
+    let st = up.wait_exit(Duration::from_secs(30));
+    assert!(st.success(), "{}", up.output());
+    bus.close(Duration::from_secs(2)).await.unwrap();
+
+    // The simulator on the bus, same seed, flaps at rest, in lockstep.
+    let ep2 = free_endpoint();
+    let bus2 = router(&ep2).await;
+    let rig2 = RigName::new("t2b").unwrap();
+    let mut frames2 = bus2.subscribe::<SensorFrame>(&topics::sensors(&rig2)).await.unwrap();
+    let sp = bus2.publisher::<FlapSetpoint>(&topics::setpoint(&rig2)).await.unwrap();
+    let _sim = node(
+        "react-wake-sim",
+        "wake-sim",
+        dir.path(),
+        &ep2,
+        "rig = \"t2b\"\nclock = \"lockstep\"\nseed = 1\nmax_ticks = 600\n",
+    );
+    let mut via_bus = Vec::new();
+    while via_bus.len() < 600 {
+        let f = tokio::time::timeout(Duration::from_secs(20), frames2.recv()).await.expect("bus frames").unwrap().msg;
+        let s = FlapSetpoint {
+            seq: f.seq,
+            t_ns: now_ns(),
+            action: [0.0; 2],
+            angle_rad: [0.0; 2],
+            limited: false,
+            reason: SetpointReason::Ok,
+        };
+        sp.put(&s).await.unwrap();
+        via_bus.push(f);
+    }
+    // The sensor bridge numbers what it receives: find the PXI's first datagram in the bus
+    // run (one sent before the bridge bound its port would be lost), then frame by frame.
+    let same = |a: &SensorFrame, b: &SensorFrame| {
+        a.pressure_pa == b.pressure_pa
+            && a.drag_n == b.drag_n
+            && a.flap_power_w == b.flap_power_w
+            && a.flap_voltage_v == b.flap_voltage_v
+    };
+    let offset = (0..200).find(|&o| same(&via_pxi[0], &via_bus[o])).expect("the PXI frames appear in the bus run");
+    for (k, f) in via_pxi.iter().enumerate().take(300) {
+        assert!(same(f, &via_bus[k + offset]), "frame {k} (bus seq {}) differs", via_bus[k + offset].seq);
+        assert_eq!((f.u_inf_mps, f.rho_kgm3, f.nu_m2s), (15.0, 1.225, 1.5e-5));
+    }
+    eprintln!("{}", serde_json::json!({"pxi_vs_bus_frames_equal": 300, "offset": offset}));
+    bus2.close(Duration::from_secs(2)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn check_rig_passes_on_the_simulated_tunnel() {
+    let ep = free_endpoint();
+    let mut up = Proc::spawn(
+        Command::new(react_bin()).arg("up").arg(repo_root().join("deploy/sim.toml")).args(["--endpoint", &ep]),
+    );
+    up.wait_for_line("policy server ready", Duration::from_secs(60));
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let check = Command::new(react_bin())
+        .arg("check-rig")
+        .arg(repo_root().join("deploy/sim.toml"))
+        .args(["--endpoint", &ep, "--seconds", "2", "--json"])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&check.stdout);
+    let rows: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(rows.len() >= 15, "{text}");
+    for r in &rows {
+        assert_ne!(r["result"], "fail", "{r}");
+    }
+    assert!(check.status.success());
+    up.signal(nix::sys::signal::Signal::SIGINT);
+    assert!(up.wait_exit(Duration::from_secs(30)).success());
+}
