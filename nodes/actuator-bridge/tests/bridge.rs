@@ -191,6 +191,11 @@ async fn the_pxi_backend_sends_one_mapped_datagram_per_tick_and_neutral_when_the
         // Lab mapping: out = −2.5 + 2.5·a for flaps 0–1, zero for 2–3.
         assert_eq!(recv_action(&pxi), [0.0, -3.75, 0.0, 0.0], "tick {seq}");
     }
+    // A NaN command never reaches the PXI: the datagram holds the last good output.
+    h.frame(51).await;
+    h.cmd(51, [f32::NAN, 0.0]).await;
+    assert_eq!(h.setpoint().await.reason, SetpointReason::Nan);
+    assert_eq!(recv_action(&pxi), [0.0, -3.75, 0.0, 0.0]);
     // No more frames: after source_timeout the bridge sends neutral on its own.
     let t0 = std::time::Instant::now();
     assert_eq!(recv_action(&pxi), [-2.5, -2.5, 0.0, 0.0]);
