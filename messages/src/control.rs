@@ -2,12 +2,13 @@
 
 use std::collections::BTreeMap;
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::Message;
 
 /// Selects the controller the policy server runs (conductor → policy server).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ControlMode {
     pub t_ns: u64,
     /// Controller name: `neutral`, `proportional`, `filtered`, `loop-shaped`, `replay`, `policy`.
@@ -43,7 +44,7 @@ impl Message for ControlMode {
 }
 
 /// A phase of an episode or benchmark (ARCHITECTURE.md, Episodes).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum EpisodePhase {
     /// Flaps neutral, uncontrolled drag measured.
@@ -59,7 +60,7 @@ pub enum EpisodePhase {
 }
 
 /// What happens to the phase.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum PhaseEvent {
     Start,
@@ -69,7 +70,7 @@ pub enum PhaseEvent {
 }
 
 /// Announces phase boundaries (conductor → learner, logger) and learner readiness.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct EpisodeEvent {
     pub t_ns: u64,
     /// The rig tick at which the event applies.
@@ -94,7 +95,7 @@ impl Message for EpisodeEvent {
 }
 
 /// Emergency stop: `engage = true` latches the flaps at neutral, `false` is the explicit reset.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct EStop {
     pub t_ns: u64,
     pub engage: bool,
@@ -113,7 +114,7 @@ impl Message for EStop {
 }
 
 /// Request to the simulator's control queryable. Absent fields are left unchanged.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct SimControlRequest {
     #[serde(default)]
     pub u_inf_mps: Option<f32>,
@@ -138,7 +139,7 @@ impl Message for SimControlRequest {
 }
 
 /// The simulator's answer: the state after the request was applied.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct SimControlReply {
     pub ok: bool,
     pub message: String,

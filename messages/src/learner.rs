@@ -1,12 +1,13 @@
 //! Policy versions released by the learner.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::Message;
 
 /// A new policy version is available (learner → policy server). The checkpoint bytes are
 /// fetched from the queryable at `checkpoint_key` and must hash to `sha256`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct PolicyRelease {
     pub t_ns: u64,
     pub version: u64,
@@ -44,11 +45,12 @@ impl Message for PolicyRelease {
 
 /// A policy checkpoint as the learner's queryable serves it: the actor's safetensors
 /// bytes and its JSON sidecar (architecture, observation layout, hash, provenance).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct PolicyCheckpoint {
     pub version: u64,
     pub sidecar_json: String,
     #[serde(with = "serde_bytes")]
+    #[schemars(with = "Vec<u8>")]
     pub weights: Vec<u8>,
 }
 

@@ -1,11 +1,12 @@
 //! PIV acquisition: triggers aligned with the data stream and (synthetic) velocity fields.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::Message;
 
 /// Start of a PIV burst: `frames` images at `rate_hz`, the first aligned to tick `seq`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct PivTrigger {
     pub t_ns: u64,
     pub seq: u64,
@@ -31,7 +32,7 @@ impl Message for PivTrigger {
 
 /// One two-component velocity field on an x–z grid behind the base, row-major
 /// (`index = ix * nz + iz`), velocities in m/s, coordinates in m from the base centre.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct PivFrame {
     pub t_ns: u64,
     /// The tick the frame belongs to.

@@ -1,5 +1,6 @@
 //! The 100 Hz hot-path messages: frames in, commands and setpoints out.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use serde_big_array::BigArray;
 
@@ -11,7 +12,7 @@ pub const N_TAPS: usize = 64;
 pub const N_FLAPS: usize = 2;
 
 /// One tick of the clock source (PXI or simulator): everything the controller observes.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct SensorFrame {
     /// Tick counter of the clock source, strictly increasing within a run.
     pub seq: u64,
@@ -19,6 +20,7 @@ pub struct SensorFrame {
     pub t_ns: u64,
     /// Gauge base pressures in tap order, Pa.
     #[serde(with = "BigArray")]
+    #[schemars(with = "Vec<f32>", length(equal = 64))]
     pub pressure_pa: [f32; N_TAPS],
     /// Streamwise force, N, positive = drag.
     pub drag_n: f32,
@@ -89,7 +91,7 @@ impl Message for SensorFrame {
 }
 
 /// A controller's answer to one SensorFrame, before the safety envelope.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct FlapCommand {
     /// The SensorFrame seq this command answers.
     pub seq: u64,
@@ -114,7 +116,7 @@ impl Message for FlapCommand {
 }
 
 /// Why the actuator bridge changed (or did not change) a command.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, JsonSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SetpointReason {
     Ok,
@@ -139,7 +141,7 @@ impl SetpointReason {
 }
 
 /// What is actually applied to the flaps for one tick, after the safety envelope.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct FlapSetpoint {
     pub seq: u64,
     pub t_ns: u64,

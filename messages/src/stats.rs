@@ -1,11 +1,12 @@
 //! Per-node health counters published at 1 Hz on `react/stats/<node>`.
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::Message;
 
 /// Latency percentiles over the last reporting window, µs.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct LatencySummary {
     /// Samples in the window.
     pub count: u64,
@@ -15,7 +16,7 @@ pub struct LatencySummary {
 }
 
 /// A node's counters since start (monotonic), plus the latency of the last window.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct NodeStats {
     pub node: String,
     pub t_ns: u64,

@@ -255,6 +255,30 @@ impl MessageKind {
         }
     }
 
+    /// The JSON Schema (draft 2020-12) of this type's decoded form: the fields of the
+    /// MessagePack map, as JSON. Used for JSON channels in MCAP exports.
+    pub fn json_schema(self) -> serde_json::Value {
+        fn s<M: schemars::JsonSchema>() -> serde_json::Value {
+            schemars::schema_for!(M).to_value()
+        }
+        match self {
+            Self::SensorFrame => s::<SensorFrame>(),
+            Self::FlapCommand => s::<FlapCommand>(),
+            Self::FlapSetpoint => s::<FlapSetpoint>(),
+            Self::ControlMode => s::<ControlMode>(),
+            Self::EpisodeEvent => s::<EpisodeEvent>(),
+            Self::EStop => s::<EStop>(),
+            Self::PivTrigger => s::<PivTrigger>(),
+            Self::PivFrame => s::<PivFrame>(),
+            Self::PolicyRelease => s::<PolicyRelease>(),
+            Self::NodeStats => s::<NodeStats>(),
+            Self::SimControlRequest => s::<SimControlRequest>(),
+            Self::SimControlReply => s::<SimControlReply>(),
+            Self::FlowConditions => s::<FlowConditions>(),
+            Self::ActuatorStatus => s::<ActuatorStatus>(),
+        }
+    }
+
     /// Decodes a payload of this type (strictly, as nodes do) into JSON.
     pub fn decode_to_json(self, bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
         fn typed<M: Message>(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
@@ -371,6 +395,18 @@ mod tests {
         assert_eq!(MessageKind::of_key("other/sim0/sensors"), None);
         assert_eq!(MessageKind::of_key(&sim_control(&r)), None);
         assert_eq!(MessageKind::of_key(&actuator_status(&r)), None, "a queryable, not a topic");
+    }
+
+    #[test]
+    fn every_type_has_a_json_schema_with_its_fields() {
+        for k in MessageKind::ALL {
+            let s = k.json_schema();
+            assert_eq!(s["type"], "object", "{}", k.name());
+            assert_eq!(s["title"], k.name());
+        }
+        let s = MessageKind::SensorFrame.json_schema();
+        assert_eq!(s["properties"]["pressure_pa"]["minItems"], 64);
+        assert!(s["required"].as_array().expect("required").iter().any(|r| r == "seq"));
     }
 
     #[test]

@@ -1,13 +1,14 @@
 //! The real tunnel's side channels: flow conditions from the tunnel controller, and the
 //! actuator bridge's status (for `react check-rig`).
 
+use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 
 use crate::codec::Message;
 
 /// Freestream conditions, published by whatever knows them (the tunnel's speed controller,
 /// an operator script); the sensor bridge stamps them on every frame.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct FlowConditions {
     pub t_ns: u64,
     pub u_inf_mps: f32,
@@ -37,7 +38,7 @@ impl Message for FlowConditions {
 }
 
 /// The actuator bridge's answer on `react/<rig>/actuator/status`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct ActuatorStatus {
     pub t_ns: u64,
     /// `bus` or `pxi-udp <address>`.

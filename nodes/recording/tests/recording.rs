@@ -1,0 +1,156 @@
+//! Recordings written, rotated, cut short, corrupted, read back and exported.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::collections::BTreeMap;
+
+use react_messages::*;
+use react_recording::*;
+
+fn frame(seq: u64) -> SensorFrame {
+    let mut f = SensorFrame::zeroed(seq, 1_000 + seq, 15.0, 1.225, 1.5e-5);
+    for (k, p) in f.pressure_pa.iter_mut().enumerate() {
+        *p = -30.0 - (seq % 17) as f32 - k as f32 * 0.01;
+    }
+    f
+}
+
+fn cmd(seq: u64) -> FlapCommand {
+    FlapCommand {
+        seq,
+        t_ns: 2_000 + seq,
+        action: [0.1, -0.1],
+        controller: "p".into(),
+        policy_version: 0,
+        compute_us: 1.0,
+    }
+}
+
+/// Writes `n` ticks of sensors + cmd; flushes every `flush_every` ticks.
+fn write_run(dir: &std::path::Path, n: u64, flush_every: u64, options: WriterOptions) -> RunWriter {
+    let mut w = RunWriter::create(dir, "run1", options).unwrap();
+    let mut meta = BTreeMap::new();
+    meta.insert("seed".to_string(), "7".to_string());
+    w.run_metadata("rig", meta).unwrap();
+    for seq in 1..=n {
+        w.write("react/sim0/sensors", &encode(&frame(seq)).unwrap(), 10_000 + seq * 10, 1_000 + seq).unwrap();
+        w.write("react/sim0/cmd", &encode(&cmd(seq)).unwrap(), 10_000 + seq * 10 + 1, 2_000 + seq).unwrap();
+        if seq % flush_every == 0 {
+            w.flush().unwrap();
+        }
+    }
+    w
+}
+
+#[test]
+fn a_run_reads_back_complete_in_order_with_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let w = write_run(dir.path(), 2000, 100, WriterOptions::default());
+    let files = w.finish().unwrap();
+    assert_eq!(files.len(), 1);
+    let c = read_run(&dir.path().join("run1")).unwrap();
+    assert!(c.warnings.is_empty(), "{:?}", c.warnings);
+    assert_eq!(c.messages.len(), 4000);
+    let (frames, bad) = c.typed::<SensorFrame>("react/sim0/sensors");
+    assert_eq!(bad, 0);
+    assert_eq!(frames, (1..=2000).map(frame).collect::<Vec<_>>(), "bytes exactly as published, in order");
+    let m = c.messages.iter().find(|m| &*m.topic == "react/sim0/cmd").unwrap();
+    assert_eq!((&*m.type_name, &*m.encoding, m.publish_time), ("FlapCommand", "msgpack", 2_001));
+    assert_eq!(c.metadata("rig").unwrap()["seed"], "7");
+    let info = RunInfo::of(&c);
+    assert_eq!(info.topics.len(), 2);
+    assert_eq!(info.topics[1].count, 2000);
+    assert!(info.to_string().contains("react/sim0/sensors"));
+}
+
+#[test]
+fn rotation_splits_a_run_into_self_describing_segments() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = WriterOptions { rotate_bytes: 64 * 1024, chunk_bytes: 16 * 1024, ..Default::default() };
+    let w = write_run(dir.path(), 3000, 50, opts);
+    let files = w.finish().unwrap();
+    assert!(files.len() >= 3, "{} segments", files.len());
+    for f in &files {
+        let c = read_file(f).unwrap();
+        assert!(c.warnings.is_empty());
+        assert_eq!(c.metadata("rig").unwrap()["seed"], "7", "{} has the run metadata", f.display());
+    }
+    let all = read_run(&dir.path().join("run1")).unwrap();
+    assert_eq!(all.messages.len(), 6000);
+    let seqs: Vec<u64> = all.typed::<SensorFrame>("react/sim0/sensors").0.iter().map(|f| f.seq).collect();
+    assert_eq!(seqs, (1..=3000).collect::<Vec<_>>());
+}
+
+#[test]
+fn a_file_cut_short_keeps_everything_flushed_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    // Flushed every 100 ticks; never finished (a killed logger).
+    let w = write_run(dir.path(), 1050, 100, WriterOptions::default());
+    let path = w.current_path().unwrap().to_path_buf();
+    let bytes = std::fs::read(&path).unwrap();
+    std::mem::forget(w); // no summary, no footer: as after SIGKILL
+    let c = read_file(&path).unwrap();
+    let (frames, _) = c.typed::<SensorFrame>("react/sim0/sensors");
+    assert!(frames.len() >= 1000, "everything up to the last flush: {}", frames.len());
+    assert_eq!(frames.iter().map(|f| f.seq).collect::<Vec<_>>(), (1..=frames.len() as u64).collect::<Vec<_>>());
+    // Cut in the middle of a chunk: the chunks before it survive, with a warning.
+    for cut in [bytes.len() - 1, bytes.len() * 2 / 3, bytes.len() / 3] {
+        let p = dir.path().join(format!("cut-{cut}.mcap"));
+        std::fs::write(&p, &bytes[..cut]).unwrap();
+        let c = read_file(&p).unwrap();
+        assert!(!c.warnings.is_empty() || cut == bytes.len() - 1, "cut at {cut}: a warning");
+        let (frames, bad) = c.typed::<SensorFrame>("react/sim0/sensors");
+        assert_eq!(bad, 0);
+        assert!(frames.iter().enumerate().all(|(i, f)| f.seq == i as u64 + 1));
+    }
+}
+
+#[test]
+fn garbage_is_a_clear_error_not_a_panic() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("garbage.mcap");
+    std::fs::write(&p, (0..5000u32).map(|i| (i * 7919 % 251) as u8).collect::<Vec<_>>()).unwrap();
+    let e = read_file(&p).unwrap_err().to_string();
+    assert!(e.contains("not an MCAP file") && e.contains("garbage.mcap"), "{e}");
+    std::fs::write(&p, b"").unwrap();
+    assert!(read_file(&p).is_err());
+    // A valid start followed by garbage: what is readable is kept, then a warning.
+    let w = write_run(dir.path(), 200, 50, WriterOptions::default());
+    let path = w.current_path().unwrap().to_path_buf();
+    std::mem::forget(w);
+    let mut bytes = std::fs::read(&path).unwrap();
+    let n = bytes.len();
+    for b in &mut bytes[n / 2..] {
+        *b = b.wrapping_mul(31).wrapping_add(7);
+    }
+    std::fs::write(&p, &bytes).unwrap();
+    let c = read_file(&p).unwrap();
+    assert!(!c.warnings.is_empty(), "the damage is reported");
+    assert!(read_run(dir.path().join("nothing").as_path()).is_err());
+}
+
+#[test]
+fn the_json_export_has_json_channels_with_json_schemas() {
+    let dir = tempfile::tempdir().unwrap();
+    write_run(dir.path(), 100, 10, WriterOptions::default()).finish().unwrap();
+    let out = dir.path().join("run1.json.mcap");
+    let report = export_json(&dir.path().join("run1"), &out).unwrap();
+    assert_eq!((report.messages, report.untyped), (200, 0));
+    let bytes = std::fs::read(&out).unwrap();
+    let mut schemas = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        assert_eq!(m.channel.message_encoding, "json");
+        let schema = m.channel.schema.as_ref().unwrap();
+        assert_eq!(schema.encoding, "jsonschema");
+        let s: serde_json::Value = serde_json::from_slice(&schema.data).unwrap();
+        let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        // Every required field of the schema is in the message.
+        for r in s["required"].as_array().unwrap() {
+            assert!(v.get(r.as_str().unwrap()).is_some(), "{} lacks {r}", schema.name);
+        }
+        schemas += 1;
+    }
+    assert_eq!(schemas, 200);
+    let c = read_file(&out).unwrap();
+    assert_eq!(c.metadata("rig").unwrap()["seed"], "7", "metadata carried over");
+}
