@@ -121,7 +121,9 @@ fn read_into(path: &Path, bytes: &[u8], out: &mut Contents) -> Result<(), ReadEr
     let reader = ChunkFlattener::new_with_options(bytes, Options::IgnoreEndMagic.into())
         .map_err(|e| ReadError::NotMcap { path: path.to_path_buf(), problem: e.to_string() })?;
     let mut schemas: HashMap<u16, Arc<str>> = HashMap::new();
-    let mut channels: HashMap<u16, (Arc<str>, Arc<str>, Arc<str>)> = HashMap::new();
+    // channel id → (topic, type name, encoding)
+    type ChannelInfo = (Arc<str>, Arc<str>, Arc<str>);
+    let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
     let unknown: Arc<str> = Arc::from("unknown");
     let before = out.messages.len();
     for record in reader {
