@@ -101,6 +101,22 @@ pub enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Topics, counts, rates, duration and metadata of a recording (file or run folder).
+    Info {
+        recording: PathBuf,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Copy a recording with JSON channels and JSON Schemas (what Foxglove decodes).
+    Export {
+        recording: PathBuf,
+        /// JSON channels (the only export format so far; required for clarity).
+        #[arg(long)]
+        json: bool,
+        /// Output file [default: <recording>.json.mcap].
+        #[arg(long, short)]
+        output: Option<PathBuf>,
+    },
     /// Benchmarks that print JSON lines.
     Bench {
         #[command(subcommand)]
@@ -208,6 +224,29 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             .await;
             b.close(Duration::from_secs(2)).await.ok();
             r.map(|_| ExitCode::SUCCESS)
+        }
+        Cmd::Info { recording, json } => {
+            let c = react_recording::read_run(&recording)?;
+            let info = react_recording::RunInfo::of(&c);
+            if json {
+                println!("{}", info.to_json());
+            } else {
+                print!("{info}");
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Export { recording, json, output } => {
+            if !json {
+                anyhow::bail!("say --json: JSON channels are the export format");
+            }
+            let stem = recording.to_string_lossy().trim_end_matches('/').trim_end_matches(".mcap").to_string();
+            let out = output.unwrap_or_else(|| PathBuf::from(format!("{stem}.json.mcap")));
+            let r = react_recording::export_json(&recording, &out)?;
+            for w in &r.warnings {
+                eprintln!("warning: {w}");
+            }
+            println!("wrote {} ({} messages, {} without a known type)", out.display(), r.messages, r.untyped);
+            Ok(ExitCode::SUCCESS)
         }
         Cmd::CheckRig { manifest, rig, endpoint, seconds: s, json } => {
             seconds(s, "--seconds")?;

@@ -108,6 +108,9 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
     if let Some(z) = m.zenoh_config_path() {
         env.push(("REACT_ZENOH_CONFIG".to_string(), z.display().to_string()));
     }
+    // The logger records the manifest a run was started from.
+    let manifest_path = std::fs::canonicalize(&m.file).unwrap_or_else(|_| m.file.clone());
+    env.push(("REACT_MANIFEST".to_string(), manifest_path.display().to_string()));
     let grace = Duration::from_millis(m.supervisor.grace_ms);
     let width = launches.iter().map(|l| l.name.len()).max().unwrap_or(0);
     info!(manifest = %m.file.display(), graph = %m.name, host = host.as_deref().unwrap_or("(single host)"), nodes = launches.len(), "starting graph");

@@ -54,6 +54,10 @@ pub struct SimConfig {
     pub piv: PivConfig,
     /// Speak the tunnel's UDP protocol instead of the bus for frames and setpoints.
     pub pxi: Option<PxiEmulation>,
+    /// Nodes that must be alive before the first tick (e.g. the logger, so that a run is
+    /// recorded from frame 1); waited for up to `start_timeout_ms`.
+    pub start_after: Vec<String>,
+    pub start_timeout_ms: u64,
 }
 
 impl Default for SimConfig {
@@ -71,6 +75,8 @@ impl Default for SimConfig {
             model: WakeParams::default(),
             piv: PivConfig::default(),
             pxi: None,
+            start_after: Vec::new(),
+            start_timeout_ms: 60_000,
         }
     }
 }
@@ -91,6 +97,11 @@ impl NodeConfig for SimConfig {
         self.geometry.clone().validated().map_err(|e| FieldError::new(format!("geometry.{}", e.field), e.problem))?;
         if self.piv.nx == 0 || self.piv.nz == 0 || self.piv.nx * self.piv.nz > 100_000 {
             return Err(FieldError::new("piv.nx", "grid must have 1 to 100000 cells"));
+        }
+        if let Some((i, n)) =
+            self.start_after.iter().enumerate().find(|(_, n)| react_messages::NodeName::new(n.as_str()).is_err())
+        {
+            return Err(FieldError::new(format!("start_after[{i}]"), format!("{n:?} is not a node name")));
         }
         if let Some(p) = &self.pxi {
             p.validate().map_err(|(f, e)| FieldError::new(format!("pxi.{f}"), e))?;
@@ -127,6 +138,17 @@ pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Res
         Some(p) => Some(PxiLink::open(p).with_context(|| "opening the PXI emulation sockets")?),
         None => None,
     };
+    for n in &config.start_after {
+        let timeout = Duration::from_millis(config.start_timeout_ms);
+        info!(node = %n, "waiting for a node before the first tick");
+        bus.wait_for_node(n, timeout)
+            .await
+            .with_context(|| format!("start_after: {n} did not come up within {timeout:?}"))?;
+    }
+    if !config.start_after.is_empty() {
+        // Liveliness comes first in a node's start; its subscriptions follow within moments.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
     info!(rig = %rig, clock = ?config.clock, u = config.u_inf_mps, seed = config.seed, pxi = config.pxi.is_some(), "wake simulator ready");
 
     // Async side: forward setpoints and triggers to the tick thread, serve control queries.

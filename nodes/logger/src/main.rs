@@ -1,0 +1,44 @@
+//! `react-logger`: the recording node (default) and its benchmark.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use react_runtime::NodeArgs;
+
+#[derive(Debug, Parser)]
+#[command(name = "react-logger", version, about = "Records every topic to MCAP")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    node: NodeArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Sustained write rate and CPU per 100 Hz rig recorded (JSON lines).
+    Bench {
+        #[arg(long, default_value_t = 10)]
+        rigs: usize,
+        /// Rig time to record, s.
+        #[arg(long, default_value_t = 60)]
+        seconds: u64,
+        /// Accepted for symmetry with the other benches: output is always JSON lines.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.cmd {
+        None => react_runtime::run_node("logger", cli.node, react_logger::run),
+        Some(Cmd::Bench { rigs, seconds, json: _ }) => match react_logger::bench::run(rigs, seconds) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("bench: {e:#}");
+                ExitCode::from(1)
+            }
+        },
+    }
+}

@@ -1,0 +1,323 @@
+//! The logger node: subscribers on the async side, the MCAP writer on its own thread.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc as std_mpsc;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use react_messages::topics::{self, MessageKind};
+use react_messages::{decode, now_ns, PolicyRelease, SimControlReply, SimControlRequest};
+use react_recording::{RunWriter, WriterOptions};
+use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, Shutdown, StatsRecorder, SubscribeOptions};
+use serde::{Deserialize, Serialize};
+use tracing::{error, info, warn};
+
+/// The node's configuration (TOML). Every field has a default.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LoggerConfig {
+    /// Key expressions to record.
+    pub keys: Vec<String>,
+    /// Where runs go: `<dir>/<run>/<run>-000.mcap`, relative to the working directory.
+    pub dir: PathBuf,
+    /// Run name (empty: `run-<UTC date and time>`).
+    pub run: String,
+    /// Chunks are closed and handed to the OS at least this often, ms: a killed logger
+    /// loses at most this much.
+    pub flush_ms: u64,
+    /// Messages buffered between the subscribers and the writer thread.
+    pub queue: usize,
+    /// The deploy manifest to store in the run (default: the one `react up` started).
+    pub manifest: Option<PathBuf>,
+    /// Extra run metadata (operator, tunnel, notes).
+    pub metadata: BTreeMap<String, String>,
+    pub writer: WriterOptions,
+}
+
+impl Default for LoggerConfig {
+    fn default() -> Self {
+        Self {
+            keys: vec![topics::everything()],
+            dir: PathBuf::from("runs"),
+            run: String::new(),
+            flush_ms: 500,
+            queue: 200_000,
+            manifest: None,
+            metadata: BTreeMap::new(),
+            writer: WriterOptions::default(),
+        }
+    }
+}
+
+impl NodeConfig for LoggerConfig {
+    fn validate(&self) -> Result<(), FieldError> {
+        if self.keys.is_empty() {
+            return Err(FieldError::new("keys", "at least one key expression"));
+        }
+        if let Some(k) = self.keys.iter().find(|k| k.is_empty() || k.contains(' ')) {
+            return Err(FieldError::new("keys", format!("{k:?} is not a key expression")));
+        }
+        if !(50..=10_000).contains(&self.flush_ms) {
+            return Err(FieldError::new("flush_ms", format!("expected 50 to 10000, got {}", self.flush_ms)));
+        }
+        if !(1_000..=10_000_000).contains(&self.queue) {
+            return Err(FieldError::new("queue", format!("expected 1000 to 10000000, got {}", self.queue)));
+        }
+        if !self.run.is_empty() && (self.run.contains('/') || self.run.starts_with('.')) {
+            return Err(FieldError::new("run", format!("{:?} must be a plain folder name", self.run)));
+        }
+        Ok(())
+    }
+}
+
+/// What the writer thread is told.
+enum Item {
+    Message { key: String, payload: Vec<u8>, recv_ns: u64 },
+    Metadata { name: String, map: BTreeMap<String, String> },
+}
+
+/// `t_ns` of any message, without decoding the rest.
+#[derive(Deserialize)]
+struct Stamp {
+    #[serde(default)]
+    t_ns: u64,
+}
+
+/// The `t_ns` of a payload (0 when it has none), for the MCAP publish time.
+pub fn publish_time_of(payload: &[u8]) -> u64 {
+    publish_time(payload)
+}
+
+fn publish_time(payload: &[u8]) -> u64 {
+    rmp_serde::from_slice::<Stamp>(payload).map(|s| s.t_ns).unwrap_or(0)
+}
+
+/// `run-20261213T011400Z` from the wall clock.
+pub fn default_run_name() -> String {
+    let secs = now_ns() / 1_000_000_000;
+    let (days, rem) = (secs / 86_400, secs % 86_400);
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let d = doy - (153 * mp + 2) / 5 + 1;
+    let m = if mp < 10 { mp + 3 } else { mp - 9 };
+    let y = yoe + era * 400 + i64::from(m <= 2);
+    format!("run-{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+/// Runs the logger until shutdown, then finalises the recording.
+pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+    // Subscribe first: everything published from now on is recorded.
+    let mut subs = Vec::new();
+    for k in &config.keys {
+        subs.push(
+            bus.subscribe_raw(k, SubscribeOptions { capacity: 65_536 })
+                .await
+                .with_context(|| format!("subscribing {k}"))?,
+        );
+    }
+    let run_name = if config.run.is_empty() { default_run_name() } else { config.run.clone() };
+    let mut writer = RunWriter::create(&config.dir, &run_name, config.writer.clone())?;
+    let path = writer.current_path().map(|p| p.display().to_string()).unwrap_or_default();
+    info!(path, keys = ?config.keys, "recording");
+
+    let mut run_meta = config.metadata.clone();
+    run_meta.insert("run".into(), run_name.clone());
+    run_meta.insert("started_ns".into(), now_ns().to_string());
+    run_meta.insert("software".into(), concat!("react-rs ", env!("CARGO_PKG_VERSION")).into());
+    run_meta.insert("keys".into(), config.keys.join(","));
+    if let Ok(h) = nix::unistd::gethostname() {
+        run_meta.insert("host".into(), h.to_string_lossy().into_owned());
+    }
+    writer.run_metadata("run", run_meta)?;
+    let manifest = config.manifest.clone().or_else(|| std::env::var_os("REACT_MANIFEST").map(PathBuf::from));
+    if let Some(p) = manifest {
+        match std::fs::read_to_string(&p) {
+            Ok(text) => {
+                let mut m = BTreeMap::new();
+                m.insert("path".into(), p.display().to_string());
+                m.insert("toml".into(), text);
+                writer.run_metadata("deploy_manifest", m)?;
+            }
+            Err(e) => warn!(path = %p.display(), "cannot read the deploy manifest for the run metadata: {e}"),
+        }
+    }
+    writer.flush()?;
+
+    let (tx, rx) = std_mpsc::sync_channel::<Item>(config.queue);
+    let pending = Arc::new(AtomicUsize::new(0));
+    let stats = bus.stats().clone();
+    let flush = Duration::from_millis(config.flush_ms);
+    let writer_thread = {
+        let (pending, stats) = (pending.clone(), stats.clone());
+        std::thread::Builder::new()
+            .name("mcap-writer".into())
+            .spawn(move || write_loop(writer, rx, flush, pending, stats))?
+    };
+
+    // The simulators' state at start: seed, speed, flaps (an empty request changes nothing).
+    let sims = bus
+        .query_typed::<SimControlRequest, SimControlReply>(
+            "react/*/sim/control",
+            &SimControlRequest::default(),
+            Duration::from_secs(1),
+        )
+        .await
+        .unwrap_or_default();
+    for reply in sims.into_iter().flatten() {
+        let mut m = BTreeMap::new();
+        m.insert("seed".into(), reply.seed.to_string());
+        m.insert("u_inf_mps".into(), reply.u_inf_mps.to_string());
+        m.insert("no_flaps".into(), reply.no_flaps.to_string());
+        m.insert("seq".into(), reply.seq.to_string());
+        let _ = tx.try_send(Item::Metadata { name: "simulator".into(), map: m });
+    }
+
+    let (merged_tx, mut merged) = tokio::sync::mpsc::channel(65_536);
+    let mut forwarders = Vec::new();
+    for mut s in subs {
+        let (t, sd) = (merged_tx.clone(), shutdown.clone());
+        forwarders.push(tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = sd.wait() => break,
+                    m = s.recv() => match m {
+                        Some(m) => if t.send(m).await.is_err() { break },
+                        None => break,
+                    }
+                }
+            }
+        }));
+    }
+    drop(merged_tx);
+
+    let full_log = RateLimited::per_second();
+    let behind_log = RateLimited::new(Duration::from_secs(5));
+    let mut dropped = 0u64;
+    loop {
+        let sample = tokio::select! {
+            _ = shutdown.wait() => break,
+            s = merged.recv() => match s { Some(s) => s, None => break },
+        };
+        stats.received();
+        if MessageKind::of_key(&sample.key) == Some(MessageKind::PolicyRelease) {
+            if let Ok(r) = decode::<PolicyRelease>(&sample.payload) {
+                let mut m = BTreeMap::new();
+                m.insert("version".into(), r.version.to_string());
+                m.insert("sha256".into(), r.sha256.clone());
+                m.insert("bytes".into(), r.bytes.to_string());
+                m.insert("episode".into(), r.episode.to_string());
+                m.insert("config".into(), r.config.clone());
+                m.insert("checkpoint_key".into(), r.checkpoint_key.clone());
+                let _ = tx.try_send(Item::Metadata { name: format!("policy:v{}", r.version), map: m });
+            }
+        }
+        let item = Item::Message { key: sample.key, payload: sample.payload, recv_ns: sample.recv_ns };
+        pending.fetch_add(1, Ordering::Relaxed);
+        match tx.try_send(item) {
+            Ok(()) => {
+                let backlog = pending.load(Ordering::Relaxed);
+                if backlog > config.queue / 2 {
+                    if let Some(suppressed) = behind_log.allow() {
+                        warn!(backlog, queue = config.queue, suppressed, "the writer is falling behind");
+                    }
+                }
+            }
+            Err(e) => {
+                pending.fetch_sub(1, Ordering::Relaxed);
+                dropped += 1;
+                stats.dropped();
+                if let Some(suppressed) = full_log.allow() {
+                    let why =
+                        if matches!(e, std_mpsc::TrySendError::Full(_)) { "queue full" } else { "writer stopped" };
+                    error!(dropped, suppressed, "message NOT recorded: {why}");
+                }
+            }
+        }
+    }
+    for f in forwarders {
+        f.abort();
+    }
+    drop(tx);
+    let summary = tokio::task::spawn_blocking(move || writer_thread.join()).await;
+    match summary {
+        Ok(Ok(Ok((files, messages, bytes)))) => {
+            info!(messages, bytes, dropped, files = ?files, "recording closed");
+            Ok(())
+        }
+        Ok(Ok(Err(e))) => Err(anyhow::anyhow!("finishing the recording: {e}")),
+        Ok(Err(_)) => Err(anyhow::anyhow!("the writer thread panicked")),
+        Err(e) => Err(anyhow::anyhow!("joining the writer thread: {e}")),
+    }
+}
+
+type Finished = (Vec<PathBuf>, u64, u64);
+
+fn write_loop(
+    mut w: RunWriter,
+    rx: std_mpsc::Receiver<Item>,
+    flush: Duration,
+    pending: Arc<AtomicUsize>,
+    stats: Arc<StatsRecorder>,
+) -> Result<Finished, react_recording::WriteError> {
+    let mut last_flush = Instant::now();
+    let err_log = RateLimited::per_second();
+    loop {
+        let wait = flush.saturating_sub(last_flush.elapsed());
+        match rx.recv_timeout(wait) {
+            Ok(Item::Message { key, payload, recv_ns }) => {
+                pending.fetch_sub(1, Ordering::Relaxed);
+                let t = publish_time(&payload);
+                if let Err(e) = w.write(&key, &payload, recv_ns, t) {
+                    stats.dropped();
+                    if let Some(suppressed) = err_log.allow() {
+                        error!(key, suppressed, "message NOT recorded: {e}");
+                    }
+                } else {
+                    stats.published();
+                }
+            }
+            Ok(Item::Metadata { name, map }) => {
+                if let Err(e) = w.metadata(&name, map) {
+                    error!(name, "metadata NOT recorded: {e}");
+                }
+            }
+            Err(std_mpsc::RecvTimeoutError::Timeout) => {}
+            Err(std_mpsc::RecvTimeoutError::Disconnected) => break,
+        }
+        if last_flush.elapsed() >= flush {
+            if let Err(e) = w.flush() {
+                error!("flushing the recording: {e}");
+            }
+            last_flush = Instant::now();
+        }
+    }
+    let (messages, bytes) = (w.messages(), w.bytes());
+    let files = w.finish()?;
+    Ok((files, messages, bytes))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_names_are_utc_timestamps() {
+        let n = default_run_name();
+        assert!(n.starts_with("run-20") && n.ends_with('Z') && n.len() == "run-20261213T011400Z".len(), "{n}");
+    }
+
+    #[test]
+    fn the_publish_time_is_read_from_any_message() {
+        let f = react_messages::SensorFrame::zeroed(3, 12345, 15.0, 1.2, 1.5e-5);
+        assert_eq!(publish_time(&react_messages::encode(&f).unwrap_or_default()), 12345);
+        assert_eq!(publish_time(b"\xc0"), 0);
+    }
+}
