@@ -187,3 +187,66 @@ fn a_killed_logger_loses_at_most_the_last_second() {
     assert!(lost_ms <= 1000.0, "lost {lost_ms} ms before the kill");
     assert!(frames.windows(2).all(|w| w[1].seq == w[0].seq + 1), "no hole in what was recovered");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_triggered_piv_burst_arrives_from_the_simulator_and_is_recorded() {
+    let dir = tempfile::tempdir().unwrap();
+    let ep = free_endpoint();
+    let text = format!(
+        r#"
+name = "piv-test"
+[bus]
+connect = ["{ep}"]
+zenoh_config = {zc:?}
+router = {{ host = "local" }}
+[hosts.local]
+[[node]]
+name = "logger"
+bin = "react-logger"
+[node.config]
+dir = {runs:?}
+run = "piv-run"
+[[node]]
+name = "piv-trigger"
+bin = "react-piv-trigger"
+[node.config]
+rig = "pv0"
+[[node]]
+name = "wake-sim"
+bin = "react-wake-sim"
+[node.config]
+rig = "pv0"
+clock = "realtime"
+start_after = ["logger", "piv-trigger"]
+"#,
+        zc = repo_root().join("deploy/zenoh-local.json5").display().to_string(),
+        runs = dir.path().join("runs").display().to_string(),
+    );
+    let m = write_manifest(dir.path(), &text);
+    let mut up = Proc::spawn(Command::new(react_bin()).arg("up").arg(&m));
+    up.wait_for_line("wake simulator ready", Duration::from_secs(60));
+    let bus = react_runtime::Bus::open(&react_runtime::BusArgs {
+        mode: Some(react_runtime::Mode::Client),
+        connect: vec![ep.clone()],
+        ..Default::default()
+    })
+    .await
+    .unwrap();
+    let rig = RigName::new("pv0").unwrap();
+    let cmd = bus.publisher::<PivCommand>(&topics::piv_command(&rig)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    cmd.put(&PivCommand { t_ns: now_ns(), frames: 10, rate_hz: 15.0, bursts: 1, interval_s: 0.0 }).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    bus.close(Duration::from_secs(2)).await.unwrap();
+    up.signal(Signal::SIGINT);
+    assert!(tokio::task::spawn_blocking(move || up.wait_exit(Duration::from_secs(60)).success()).await.unwrap());
+
+    let c = react_recording::read_run(&dir.path().join("runs/piv-run")).unwrap();
+    let (triggers, _) = c.typed::<PivTrigger>(&topics::piv_trigger(&rig));
+    let (frames, bad) = c.typed::<PivFrame>(&topics::piv_frame(&rig));
+    assert_eq!(triggers.len(), 1, "one burst triggered");
+    assert_eq!((frames.len(), bad), (10, 0), "the whole burst recorded");
+    let t = &triggers[0];
+    assert!(frames.iter().all(|f| f.burst == t.burst && f.seq >= t.seq && f.seq <= t.seq + 70));
+    assert_eq!(frames.iter().map(|f| f.index).collect::<Vec<_>>(), (0..10).collect::<Vec<_>>());
+}

@@ -27,7 +27,7 @@ mod tunnel;
 pub use codec::{decode, encode, DecodeError, EncodeError, Message};
 pub use control::{ControlMode, EStop, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply, SimControlRequest};
 pub use learner::{PolicyCheckpoint, PolicyRelease};
-pub use piv::{PivFrame, PivTrigger};
+pub use piv::{PivCommand, PivFrame, PivTrigger};
 pub use sensor::{FlapCommand, FlapSetpoint, SensorFrame, SetpointReason, N_FLAPS, N_TAPS};
 pub use stats::{LatencySummary, NodeStats};
 pub use topics::{NodeName, RigName};

@@ -30,6 +30,44 @@ impl Message for PivTrigger {
     }
 }
 
+/// Request to the PIV trigger (anyone → piv-trigger): `bursts` bursts of `frames` images
+/// at `rate_hz`, `interval_s` apart, the first at the next tick.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct PivCommand {
+    pub t_ns: u64,
+    pub frames: u32,
+    pub rate_hz: f32,
+    #[serde(default = "one")]
+    pub bursts: u32,
+    #[serde(default)]
+    pub interval_s: f32,
+}
+
+fn one() -> u32 {
+    1
+}
+
+impl Message for PivCommand {
+    const TYPE_NAME: &'static str = "PivCommand";
+
+    fn stamp_ns(&self) -> Option<u64> {
+        Some(self.t_ns)
+    }
+
+    fn validate(&self) -> Result<(), String> {
+        if self.frames == 0 || self.bursts == 0 {
+            return Err("frames and bursts must be at least 1".into());
+        }
+        if !(self.rate_hz.is_finite() && self.rate_hz > 0.0 && self.rate_hz <= 100_000.0) {
+            return Err(format!("rate_hz must be in (0, 1e5], got {}", self.rate_hz));
+        }
+        if !(self.interval_s.is_finite() && self.interval_s >= 0.0) {
+            return Err(format!("interval_s must be >= 0, got {}", self.interval_s));
+        }
+        Ok(())
+    }
+}
+
 /// One two-component velocity field on an x–z grid behind the base, row-major
 /// (`index = ix * nz + iz`), velocities in m/s, coordinates in m from the base centre.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]

@@ -10,8 +10,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::codec::{decode, DecodeError, Message};
 use crate::{
-    ActuatorStatus, ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, FlowConditions, NodeStats, PivFrame,
-    PivTrigger, PolicyRelease, SensorFrame, SimControlReply, SimControlRequest,
+    ActuatorStatus, ControlMode, EStop, EpisodeEvent, FlapCommand, FlapSetpoint, FlowConditions, NodeStats, PivCommand,
+    PivFrame, PivTrigger, PolicyRelease, SensorFrame, SimControlReply, SimControlRequest,
 };
 
 /// First chunk of every key of the system.
@@ -117,6 +117,10 @@ pub fn estop(rig: &RigName) -> String {
 pub fn piv_trigger(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/piv/trigger")
 }
+/// `react/<rig>/piv/command`: PivCommand, on demand (start acquisition).
+pub fn piv_command(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/piv/command")
+}
 /// `react/<rig>/piv/frame`: PivFrame, burst rate.
 pub fn piv_frame(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/piv/frame")
@@ -190,10 +194,11 @@ pub enum MessageKind {
     SimControlReply,
     FlowConditions,
     ActuatorStatus,
+    PivCommand,
 }
 
 impl MessageKind {
-    pub const ALL: [MessageKind; 14] = [
+    pub const ALL: [MessageKind; 15] = [
         Self::SensorFrame,
         Self::FlapCommand,
         Self::FlapSetpoint,
@@ -208,6 +213,7 @@ impl MessageKind {
         Self::SimControlReply,
         Self::FlowConditions,
         Self::ActuatorStatus,
+        Self::PivCommand,
     ];
 
     /// The type's name, as in `Message::TYPE_NAME`.
@@ -227,6 +233,7 @@ impl MessageKind {
             Self::SimControlReply => SimControlReply::TYPE_NAME,
             Self::FlowConditions => FlowConditions::TYPE_NAME,
             Self::ActuatorStatus => ActuatorStatus::TYPE_NAME,
+            Self::PivCommand => PivCommand::TYPE_NAME,
         }
     }
 
@@ -250,6 +257,7 @@ impl MessageKind {
             [_, "estop"] => Some(Self::EStop),
             [_, "piv", "trigger"] => Some(Self::PivTrigger),
             [_, "piv", "frame"] => Some(Self::PivFrame),
+            [_, "piv", "command"] => Some(Self::PivCommand),
             [_, "tunnel", "flow"] => Some(Self::FlowConditions),
             _ => None,
         }
@@ -276,6 +284,7 @@ impl MessageKind {
             Self::SimControlReply => s::<SimControlReply>(),
             Self::FlowConditions => s::<FlowConditions>(),
             Self::ActuatorStatus => s::<ActuatorStatus>(),
+            Self::PivCommand => s::<PivCommand>(),
         }
     }
 
@@ -304,6 +313,7 @@ impl MessageKind {
             Self::SimControlReply => typed::<SimControlReply>(bytes),
             Self::FlowConditions => typed::<FlowConditions>(bytes),
             Self::ActuatorStatus => typed::<ActuatorStatus>(bytes),
+            Self::PivCommand => typed::<PivCommand>(bytes),
         }
     }
 
@@ -330,6 +340,7 @@ impl MessageKind {
             Self::SimControlReply => typed::<SimControlReply>(value),
             Self::FlowConditions => typed::<FlowConditions>(value),
             Self::ActuatorStatus => typed::<ActuatorStatus>(value),
+            Self::PivCommand => typed::<PivCommand>(value),
         }
     }
 }
@@ -385,6 +396,7 @@ mod tests {
             (piv_trigger(&r), MessageKind::PivTrigger),
             (piv_frame(&r), MessageKind::PivFrame),
             (tunnel_flow(&r), MessageKind::FlowConditions),
+            (piv_command(&r), MessageKind::PivCommand),
             (learner_policy(), MessageKind::PolicyRelease),
             (stats(&n), MessageKind::NodeStats),
         ];
