@@ -32,6 +32,7 @@ bench:
 	  ./target/release/react-wake-sim bench --json && \
 	  ./target/release/react-policy-server bench --json && \
 	  ./target/release/react bench tunnel --json && \
+	  ./target/release/react-logger bench --json && \
 	  ./target/release/react-rl-info
 
 # The main job: the simulated tunnel (see README).
