@@ -138,7 +138,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     line(with(json!({"impl": "tch-unfused-f32", "p50_us": unfused.p50, "p99_us": unfused.p99, "max_us": unfused.max})));
 
     let mut best: Option<(String, Percentiles)> = None;
-    for precision in [Precision::F32, Precision::Bf16] {
+    for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
         let p = prepare(&ck, precision, 0, "bench".into()).map_err(anyhow::Error::msg)?;
         let bytes = p.step.weight_bytes();
         let mut pc = PolicyController::new(p, false);
@@ -149,7 +149,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             let _ = std::hint::black_box(pc.act(&frames[(seq % 64) as usize]));
         });
         let fl = floor(bytes, args.ticks);
-        let name = format!("tch-fused-{}", if precision == Precision::F32 { "f32" } else { "bf16" });
+        let name = format!(
+            "tch-fused-{}",
+            match precision {
+                Precision::F32 => "f32",
+                Precision::Bf16 => "bf16",
+                Precision::Int8 => "int8-weights",
+            }
+        );
         line(with(json!({
             "impl": name, "p50_us": tick.p50, "p99_us": tick.p99, "max_us": tick.max,
             "weight_bytes": bytes, "floor_p50_us": fl.p50,

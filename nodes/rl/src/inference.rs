@@ -24,13 +24,66 @@ pub enum Precision {
     F32,
     /// bf16 weights and products, f32 LSTM state and heads: half the bytes per tick.
     Bf16,
+    /// int8 weights with one f32-derived scale per output row (weight-only quantisation),
+    /// bf16 activations, f32 LSTM state and heads: a quarter of the bytes. An
+    /// approximation: outputs differ from the f32 network by ~1 % (tested bound 0.05).
+    Int8,
 }
 
 impl Precision {
     fn kind(self) -> Kind {
         match self {
             Precision::F32 => Kind::Float,
-            Precision::Bf16 => Kind::BFloat16,
+            Precision::Bf16 | Precision::Int8 => Kind::BFloat16,
+        }
+    }
+}
+
+/// A weight matrix in the per-tick layout of its precision.
+#[derive(Debug)]
+enum Mat {
+    Dense(Tensor),
+    /// `w` int8 `[N, K]`, `scales` bf16 `[N]`: row i is `w[i] · scales[i]`.
+    Int8 {
+        w: Tensor,
+        scales: Tensor,
+    },
+}
+
+impl Mat {
+    fn new(t: Tensor, precision: Precision) -> Self {
+        match precision {
+            // f32 batch-1 products run fastest here from column-major storage (measured:
+            // `mv` on a transposed view streams ~15 % faster than row-major).
+            Precision::F32 => Mat::Dense(t.transpose(0, 1).contiguous().transpose(0, 1)),
+            // libtorch's bf16 kernel is fastest row-major.
+            Precision::Bf16 => Mat::Dense(t.to_kind(Kind::BFloat16).contiguous()),
+            // libtorch's int8 kernel wants whole 64-column blocks; the narrow input layer
+            // (obs + action columns) stays bf16.
+            Precision::Int8 if t.size().get(1).is_none_or(|k| k % 64 != 0) => {
+                Mat::Dense(t.to_kind(Kind::BFloat16).contiguous())
+            }
+            Precision::Int8 => {
+                let scales = t.abs().amax([1i64].as_slice(), false).clamp_min(1e-12) / 127.0;
+                let w = (&t / scales.unsqueeze(1)).round().clamp(-127, 127).to_kind(Kind::Int8).contiguous();
+                Mat::Int8 { w, scales: scales.to_kind(Kind::BFloat16) }
+            }
+        }
+    }
+
+    /// `bias + W x` for a 1-D `x` of the precision's activation kind.
+    fn affine(&self, bias: &Tensor, x: &Tensor) -> Tensor {
+        match self {
+            Mat::Dense(w) => bias.addmv(w, x),
+            Mat::Int8 { w, scales } => x.unsqueeze(0).internal_weight_int8pack_mm(w, scales).squeeze_dim(0) + bias,
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        let b = |t: &Tensor| t.numel() * t.kind().elt_size_in_bytes();
+        match self {
+            Mat::Dense(w) => b(w),
+            Mat::Int8 { w, scales } => b(w) + b(scales),
         }
     }
 }
@@ -49,13 +102,13 @@ pub struct StepOutput<const A: usize> {
 pub struct ActorStep {
     config: ActorConfig,
     precision: Precision,
-    w_in: Tensor,
+    w_in: Mat,
     b_in: Tensor,
-    w_gates: Tensor,
+    w_gates: Mat,
     b_gates: Tensor,
-    w_fc1: Tensor,
+    w_fc1: Mat,
     b_fc1: Tensor,
-    w_fc2: Tensor,
+    w_fc2: Mat,
     b_fc2: Tensor,
     w_head: Tensor,
     b_head: Tensor,
@@ -90,14 +143,8 @@ impl ActorStep {
             let w_head = Tensor::cat(&[cpu(&actor.mean.ws), cpu(&actor.log_std.ws)], 0);
             let b_head = Tensor::cat(&[cpu(bias(&actor.mean)?), cpu(bias(&actor.log_std)?)], 0);
             let k = |t: Tensor| t.to_kind(kind).contiguous();
-            // Matrices: f32 batch-1 products run fastest here from column-major storage
-            // (measured: `mv` on a transposed view streams ~15 % faster than row-major);
-            // libtorch's bf16 kernel is fastest row-major.
-            let m = |t: Tensor| match precision {
-                Precision::F32 => t.transpose(0, 1).contiguous().transpose(0, 1),
-                Precision::Bf16 => k(t),
-            };
-            Ok::<_, String>([
+            let m = |t: Tensor| Mat::new(t, precision);
+            Ok::<_, String>((
                 m(w_in),
                 k(b_in),
                 m(w_gates),
@@ -109,9 +156,9 @@ impl ActorStep {
                 // Heads in f32: two outputs, the precision is worth more than the bytes.
                 w_head.contiguous(),
                 b_head.contiguous(),
-            ])
+            ))
         })?;
-        let [w_in, b_in, w_gates, b_gates, w_fc1, b_fc1, w_fc2, b_fc2, w_head, b_head] = fused;
+        let (w_in, b_in, w_gates, b_gates, w_fc1, b_fc1, w_fc2, b_fc2, w_head, b_head) = fused;
         let l = cfg.lstm_hidden as i64;
         Ok(Self {
             precision,
@@ -144,21 +191,11 @@ impl ActorStep {
 
     /// Bytes of weights read per tick.
     pub fn weight_bytes(&self) -> usize {
-        [
-            &self.w_in,
-            &self.b_in,
-            &self.w_gates,
-            &self.b_gates,
-            &self.w_fc1,
-            &self.b_fc1,
-            &self.w_fc2,
-            &self.b_fc2,
-            &self.w_head,
-            &self.b_head,
-        ]
-        .iter()
-        .map(|t| t.numel() * t.kind().elt_size_in_bytes())
-        .sum()
+        let vecs: usize = [&self.b_in, &self.b_gates, &self.b_fc1, &self.b_fc2, &self.w_head, &self.b_head]
+            .iter()
+            .map(|t| t.numel() * t.kind().elt_size_in_bytes())
+            .sum();
+        vecs + [&self.w_in, &self.w_gates, &self.w_fc1, &self.w_fc2].iter().map(|m| m.bytes()).sum::<usize>()
     }
 
     /// Episode start: LSTM state and previous action to zero.
@@ -207,10 +244,10 @@ impl ActorStep {
         let kind = self.precision.kind();
         let h = self.config.hidden as i64;
         let x = Tensor::from_slice(&self.input).to_kind(kind);
-        let both = self.b_in.addmv(&self.w_in, &x).relu_();
+        let both = self.w_in.affine(&self.b_in, &x).relu_();
         let ff = both.narrow(0, 0, h);
         let r = both.narrow(0, h, h);
-        let gates = self.b_gates.addmv(&self.w_gates, &Tensor::cat(&[r, self.h.to_kind(kind)], 0));
+        let gates = self.w_gates.affine(&self.b_gates, &Tensor::cat(&[r, self.h.to_kind(kind)], 0));
         let gates = gates.to_kind(Kind::Float);
         let g = gates.chunk(4, 0);
         let (i, f, gg, o) = (g[0].sigmoid(), g[1].sigmoid(), g[2].tanh(), g[3].sigmoid());
@@ -219,8 +256,8 @@ impl ActorStep {
         self.c = c;
         self.h = hn;
         let z = Tensor::cat(&[ff, self.h.to_kind(kind)], 0);
-        let z = self.b_fc1.addmv(&self.w_fc1, &z).relu_();
-        let z = self.b_fc2.addmv(&self.w_fc2, &z).relu_().to_kind(Kind::Float);
+        let z = self.w_fc1.affine(&self.b_fc1, &z).relu_();
+        let z = self.w_fc2.affine(&self.b_fc2, &z).relu_().to_kind(Kind::Float);
         self.b_head.addmv(&self.w_head, &z)
     }
 }

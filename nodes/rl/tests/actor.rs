@@ -107,6 +107,19 @@ fn the_fused_tick_path_computes_the_training_network() {
     let o = values(&obs.narrow(1, 0, 1));
     let x = bf.step(&o, true).unwrap().mean;
     assert!((x[0] - reference[0]).abs() < 0.05 && (x[1] - reference[1]).abs() < 0.05, "{x:?} vs {reference:?}");
+
+    // int8 weights: a quarter of the bytes, still close over a whole sequence.
+    let mut q = ActorStep::new(&a, Precision::Int8, 0).unwrap();
+    assert!(q.weight_bytes() < step.weight_bytes() * 35 / 100, "{} vs {}", q.weight_bytes(), step.weight_bytes());
+    let mut worst = 0f32;
+    for t in 0..40 {
+        let o = values(&obs.narrow(1, t, 1));
+        let m = q.step(&o, true).unwrap().mean;
+        for i in 0..2 {
+            worst = worst.max((m[i] - means[t as usize * 2 + i]).abs());
+        }
+    }
+    assert!(worst < 0.05, "int8 path within 0.05 of f32 over 40 ticks: worst {worst}");
 }
 
 #[test]
