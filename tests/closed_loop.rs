@@ -11,27 +11,11 @@ use std::process::Command;
 use std::time::Duration;
 
 use react_messages::*;
-use react_runtime::{Bus, BusArgs, Mode};
 use sha2::Digest;
 use support::*;
 
 /// Ticks per controller phase (the issue: 10 000 ticks with each controller).
 const PHASE: u64 = 10_000;
-
-async fn router(ep: &str) -> Bus {
-    Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.to_string()], ..Default::default() }).await.unwrap()
-}
-
-fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
-    let cfg = dir.join(format!("{name}.toml"));
-    std::fs::write(&cfg, config).unwrap();
-    Proc::spawn(Command::new(workspace_bin(bin)).arg("--node-config").arg(&cfg).args([
-        "--connect",
-        ep,
-        "--node-name",
-        name,
-    ]))
-}
 
 fn init_checkpoint(dir: &Path, seed: i64, version: u64) -> std::path::PathBuf {
     let out = dir.join(format!("actor-v{version}.safetensors"));

@@ -5,29 +5,12 @@
 
 mod support;
 
-use std::path::Path;
-use std::process::Command;
 use std::time::Duration;
 
 use nix::sys::signal::Signal;
 use react_messages::*;
-use react_runtime::{Bus, BusArgs, Mode, Subscriber};
+use react_runtime::{Bus, Subscriber};
 use support::*;
-
-async fn router(ep: &str) -> Bus {
-    Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.to_string()], ..Default::default() }).await.unwrap()
-}
-
-fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
-    let cfg = dir.join(format!("{name}.toml"));
-    std::fs::write(&cfg, config).unwrap();
-    Proc::spawn(Command::new(workspace_bin(bin)).arg("--node-config").arg(&cfg).args([
-        "--connect",
-        ep,
-        "--node-name",
-        name,
-    ]))
-}
 
 async fn next(sp: &mut Subscriber<FlapSetpoint>) -> FlapSetpoint {
     tokio::time::timeout(Duration::from_secs(10), sp.recv()).await.expect("setpoint within 10 s").unwrap().msg

@@ -8,12 +8,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use react_messages::*;
-use react_runtime::{Bus, BusArgs, Mode};
 use support::*;
-
-async fn router(ep: &str) -> Bus {
-    Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.to_string()], ..Default::default() }).await.unwrap()
-}
 
 fn sim(dir: &std::path::Path, ep: &str, config: &str) -> Proc {
     let cfg = dir.join("sim.toml");

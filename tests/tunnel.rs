@@ -18,21 +18,6 @@ use react_runtime::{Bus, BusArgs, Mode, SubscribeOptions};
 use support::*;
 use tokio::net::UdpSocket;
 
-async fn router(ep: &str) -> Bus {
-    Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.to_string()], ..Default::default() }).await.unwrap()
-}
-
-fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
-    let cfg = dir.join(format!("{name}.toml"));
-    std::fs::write(&cfg, config).unwrap();
-    Proc::spawn(Command::new(workspace_bin(bin)).arg("--node-config").arg(&cfg).args([
-        "--connect",
-        ep,
-        "--node-name",
-        name,
-    ]))
-}
-
 fn free_udp() -> u16 {
     std::net::UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }

@@ -145,3 +145,26 @@ pub fn write_manifest(dir: &Path, text: &str) -> PathBuf {
     std::fs::write(&p, text).unwrap();
     p
 }
+
+/// A zenoh router on `ep`, served by the test process (the graph's nodes connect to it).
+pub async fn router(ep: &str) -> react_runtime::Bus {
+    let args = react_runtime::BusArgs {
+        mode: Some(react_runtime::Mode::Router),
+        listen: vec![ep.to_string()],
+        ..Default::default()
+    };
+    react_runtime::Bus::open(&args).await.unwrap()
+}
+
+/// Starts a workspace node binary as `name`, connected to `ep`, with `config` written to
+/// `<dir>/<name>.toml`.
+pub fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
+    let cfg = dir.join(format!("{name}.toml"));
+    std::fs::write(&cfg, config).unwrap();
+    Proc::spawn(Command::new(workspace_bin(bin)).arg("--node-config").arg(&cfg).args([
+        "--connect",
+        ep,
+        "--node-name",
+        name,
+    ]))
+}
