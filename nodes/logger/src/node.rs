@@ -95,21 +95,10 @@ fn publish_time(payload: &[u8]) -> u64 {
     rmp_serde::from_slice::<Stamp>(payload).map(|s| s.t_ns).unwrap_or(0)
 }
 
-/// `run-20261213T011400Z` from the wall clock.
+/// `run-20261213T011400Z` from the wall clock (UTC).
 pub fn default_run_name() -> String {
-    let secs = now_ns() / 1_000_000_000;
-    let (days, rem) = (secs / 86_400, secs % 86_400);
-    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
-    let z = days as i64 + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z.rem_euclid(146_097);
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("run-{y:04}{m:02}{d:02}T{:02}{:02}{:02}Z", rem / 3600, rem % 3600 / 60, rem % 60)
+    let stamp = humantime::format_rfc3339_seconds(std::time::SystemTime::now()).to_string();
+    format!("run-{}", stamp.replace(['-', ':'], ""))
 }
 
 /// Runs the logger until shutdown, then finalises the recording.
