@@ -53,9 +53,9 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
         .unwrap_or_else(|| PathBuf::from("."));
     let plan = m.plan(host.as_deref(), &react_dir)?;
     let serves_router = m.serves_router(host.as_deref());
-    if opts.check {
+    let check = opts.check;
+    if check {
         print_plan(&m, host.as_deref(), &plan, serves_router);
-        return Ok(ExitCode::SUCCESS);
     }
 
     let state = tempfile::Builder::new().prefix("react-up-").tempdir().context("creating the state directory")?;
@@ -72,6 +72,9 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
             (None, f) => f.clone(),
         };
         launches.push(LaunchSpec { config_file, ..l });
+    }
+    if check {
+        return Ok(if check_node_configs(&launches).await { ExitCode::SUCCESS } else { ExitCode::from(2) });
     }
 
     // Signals: the first stops the graph gracefully, a second kills it.
@@ -160,6 +163,50 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
         error!("graph failed: {}", failed_required.join(", "));
         Ok(ExitCode::FAILURE)
     }
+}
+
+/// Runs every REACT node binary of the plan with `--check-config` on the config it would
+/// get: a typo in a node's table is reported before anything starts. Other programs
+/// (`command = [...]`) are not checked.
+async fn check_node_configs(launches: &[LaunchSpec]) -> bool {
+    let mut ok = true;
+    // Node binaries are `react-<node>`; `react` itself (tools run as nodes) has no config.
+    let is_node = |l: &&LaunchSpec| {
+        l.spec.bin.is_some() && l.program.file_name().is_some_and(|f| f.to_string_lossy().starts_with("react-"))
+    };
+    for l in launches.iter().filter(is_node) {
+        let mut cmd = Command::new(&l.program);
+        cmd.args(&l.args).arg("--check-config").env("REACT_NODE_NAME", &l.name).env("RUST_LOG", "off");
+        match &l.config_file {
+            Some(cf) => cmd.env("REACT_NODE_CONFIG", cf),
+            None => cmd.env_remove("REACT_NODE_CONFIG"),
+        };
+        cmd.stdin(Stdio::null()).stdout(Stdio::piped()).stderr(Stdio::piped()).kill_on_drop(true);
+        let verdict = match tokio::time::timeout(Duration::from_secs(60), cmd.output()).await {
+            Err(_) => Err("did not answer --check-config within 60 s".to_string()),
+            Ok(Err(e)) => Err(format!("cannot run {}: {e}", l.program.display())),
+            Ok(Ok(out)) if out.status.success() => Ok(()),
+            Ok(Ok(out)) => {
+                // The node prints "<name>: <error>"; toml's errors span several lines.
+                let text = String::from_utf8_lossy(&out.stdout);
+                let text = text.trim();
+                let text = text.strip_prefix(&format!("{}: ", l.name)).unwrap_or(text);
+                Err(if text.is_empty() {
+                    format!("config check failed ({})", out.status)
+                } else {
+                    text.lines().collect::<Vec<_>>().join("\n    ")
+                })
+            }
+        };
+        match verdict {
+            Ok(()) => println!("node {}: config ok", l.name),
+            Err(e) => {
+                ok = false;
+                println!("node {}: CONFIG ERROR: {e}", l.name);
+            }
+        }
+    }
+    ok
 }
 
 fn print_plan(m: &Manifest, host: Option<&str>, plan: &[LaunchSpec], router: bool) {

@@ -227,3 +227,31 @@ fn check_prints_the_plan_of_each_shipped_manifest() {
         }
     }
 }
+
+#[test]
+fn check_validates_every_nodes_config_before_anything_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = write_manifest(
+        dir.path(),
+        r#"
+[[node]]
+name = "actuator-bridge"
+bin = "react-actuator-bridge"
+[node.config]
+rig = "t9"
+[node.config.envelope]
+max_step = 1.0
+hold_tics = 3
+[[node]]
+name = "wake-sim"
+bin = "react-wake-sim"
+[node.config]
+u_inf_mps = 500.0
+"#,
+    );
+    let out = Command::new(react_bin()).arg("up").arg(&m).arg("--check").output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(2), "{text}");
+    assert!(text.contains("node actuator-bridge: CONFIG ERROR") && text.contains("hold_tics"), "{text}");
+    assert!(text.contains("node wake-sim: CONFIG ERROR") && text.contains("u_inf_mps"), "{text}");
+}

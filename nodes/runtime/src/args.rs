@@ -152,6 +152,10 @@ pub struct NodeArgs {
     /// Node configuration file (TOML); `react up` writes the manifest's `[node.config]`.
     #[arg(long = "node-config", value_name = "FILE", env = "REACT_NODE_CONFIG")]
     pub node_config: Option<PathBuf>,
+    /// Load and validate the config, print the verdict and exit (0 valid, 2 invalid)
+    /// without joining the bus (`react up --check` runs every node this way).
+    #[arg(long = "check-config")]
+    pub check_config: bool,
     #[command(flatten)]
     pub bus: BusArgs,
 }

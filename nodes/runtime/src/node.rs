@@ -103,9 +103,16 @@ where
         Ok(c) => c,
         Err(e) => {
             error!("{e}");
+            if args.check_config {
+                println!("{name}: {e}");
+            }
             return ExitCode::from(2);
         }
     };
+    if args.check_config {
+        println!("{name}: config ok");
+        return ExitCode::SUCCESS;
+    }
     let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
         Ok(r) => r,
         Err(e) => {
