@@ -157,6 +157,7 @@ async fn the_emulated_pxi_passes_check_rig_and_gives_the_bus_simulators_frames()
         .unwrap();
     let rig = RigName::new("t2").unwrap();
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
+    let mut pxi_stats = bus.subscribe::<NodeStats>("react/stats/emulated-pxi").await.unwrap();
     let mut via_pxi = Vec::new();
     while via_pxi.len() < 400 {
         let f =
@@ -176,6 +177,22 @@ async fn the_emulated_pxi_passes_check_rig_and_gives_the_bus_simulators_frames()
         String::from_utf8_lossy(&check.stderr)
     );
     assert!(table.contains("all checks passed"));
+    // The emulated PXI's own counters: every observation it sent was answered by one valid
+    // action datagram (the lab mapping inverted to a command in [-1, 1]), none refused.
+    let mut last = None;
+    while let Ok(Some(s)) = tokio::time::timeout(Duration::from_millis(1500), pxi_stats.recv()).await {
+        last = Some(s.msg);
+        if last.as_ref().is_some_and(|s: &NodeStats| s.uptime_s > 4.0) {
+            break;
+        }
+    }
+    let st = last.expect("stats of the emulated PXI");
+    // `published` also counts its 1 Hz stats messages.
+    let observations = st.published.saturating_sub(st.uptime_s.ceil() as u64 + 1);
+    eprintln!("{}", serde_json::json!({"emulated_pxi_observations": observations, "actions": st.received}));
+    assert_eq!(st.decode_errors, 0, "no invalid action datagram: {st:?}");
+    assert!(st.received as f64 >= 0.98 * observations as f64, "one action per observation: {st:?}");
+    assert!(st.received <= st.published + 2, "never more actions than observations (+ start/stop neutral): {st:?}");
     up.signal(nix::sys::signal::Signal::SIGINT);
     let st = up.wait_exit(Duration::from_secs(30));
     assert!(st.success(), "{}", up.output());

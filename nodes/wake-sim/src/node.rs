@@ -129,7 +129,11 @@ pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Res
     let (trig_tx, trig_rx) = std_mpsc::sync_channel::<PivTrigger>(64);
     let (ctl_tx, ctl_rx) = std_mpsc::sync_channel::<ControlMsg>(16);
 
-    let mut setpoints = bus.subscribe::<FlapSetpoint>(&topics::setpoint(&rig)).await?;
+    // The emulated PXI takes its actions over UDP only, like the real one.
+    let mut setpoints = match config.pxi {
+        None => Some(bus.subscribe::<FlapSetpoint>(&topics::setpoint(&rig)).await?),
+        Some(_) => None,
+    };
     let mut triggers = bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig)).await?;
     let mut control = bus.queryable(&topics::sim_control(&rig)).await?;
     let sensors = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
@@ -158,7 +162,7 @@ pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Res
             loop {
                 tokio::select! {
                     _ = shutdown.wait() => break,
-                    Some(sp) = setpoints.recv() => { let _ = sp_tx.try_send(sp.msg); }
+                    Some(sp) = recv_opt(&mut setpoints) => { let _ = sp_tx.try_send(sp.msg); }
                     Some(t) = triggers.recv() => { let _ = trig_tx.try_send(t.msg); }
                     Some(q) = control.recv() => {
                         match q.decode::<SimControlRequest>() {
@@ -460,6 +464,16 @@ impl TickLoop {
         }
         bursts.retain(|b| b.next_index < b.trigger.frames);
         Ok(())
+    }
+}
+
+/// The next message of an optional subscriber (pending forever without one).
+async fn recv_opt<M: react_messages::Message>(
+    s: &mut Option<react_runtime::Subscriber<M>>,
+) -> Option<react_runtime::Received<M>> {
+    match s {
+        Some(s) => s.recv().await,
+        None => std::future::pending().await,
     }
 }
 
