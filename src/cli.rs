@@ -7,7 +7,7 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 use react_runtime::{BusArgs, Shutdown};
 
-use crate::{bench_bus, bench_tunnel, check_rig, inspect, supervisor};
+use crate::{bench_bus, bench_tunnel, check_rig, conductor, inspect, report, supervisor};
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
 #[derive(Debug, Parser)]
@@ -32,6 +32,33 @@ pub enum Cmd {
         #[arg(long)]
         check: bool,
     },
+    /// Run a scenario: start the graph, drive its phases on rig ticks, stop, write the report.
+    Run {
+        scenario: PathBuf,
+        /// The deploy manifest of the graph (its simulator, controller and bridge).
+        #[arg(long, default_value = "deploy/sim.toml")]
+        deploy: PathBuf,
+        /// Run folder [default: runs/<scenario>-<UTC time>].
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Base seed of the initial conditions (same as --set seed=S).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Override a scenario field, e.g. --set phase_seconds=60 --set controller=filtered.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// Replace every bus endpoint of the manifest (e.g. tcp/127.0.0.1:7501).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Check the scenario and the manifest and print the plan; start nothing.
+        #[arg(long)]
+        check: bool,
+        /// Skip the report at the end (`react report <run>` writes it later).
+        #[arg(long)]
+        no_report: bool,
+    },
+    /// Compute a run's benchmark table and figures into <run>/report.md.
+    Report { run: PathBuf },
     /// Print every sample on a key expression, decoded by its topic's type.
     Tap {
         /// Key expression, e.g. react/sim0/sensors or 'react/**'.
@@ -190,6 +217,15 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Cmd::Up { manifest, host, endpoint, check } => {
             supervisor::up(supervisor::UpOptions { manifest, host, endpoint, check }).await
+        }
+        Cmd::Run { scenario, deploy, out, seed, sets, endpoint, check, no_report } => {
+            let opts = conductor::RunOptions { scenario, deploy, out, seed, sets, endpoint, check, no_report };
+            conductor::run(opts).await
+        }
+        Cmd::Report { run } => {
+            let path = report::write_report(&run)?;
+            println!("wrote {}", path.display());
+            Ok(ExitCode::SUCCESS)
         }
         Cmd::Tap { keyexpr, json, count, timeout, bus } => {
             let timeout = timeout.map(|t| seconds(t, "--timeout")).transpose()?;

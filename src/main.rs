@@ -1,14 +1,21 @@
 //! `react`: start, supervise and inspect the REACT-rs node graph.
 //!
-//! The CLI is a thin layer: manifests and supervision (`up`), live monitoring (`tap`,
-//! `topics`, `nodes`, `pub`) and benchmarks (`bench`). It never links libtorch.
+//! The CLI is a thin layer: manifests and supervision (`up`), experiments (`run`, the
+//! conductor, and `report`), live monitoring (`tap`, `topics`, `nodes`, `pub`),
+//! recordings (`info`, `export`) and benchmarks (`bench`). It never links libtorch.
 
 mod bench_bus;
 mod bench_tunnel;
 mod check_rig;
 mod cli;
+mod conductor;
+mod derive;
 mod inspect;
 mod manifest;
+mod plan;
+mod progress;
+mod report;
+mod scenario;
 mod supervisor;
 
 use std::process::ExitCode;

@@ -33,6 +33,10 @@ pub struct Manifest {
     pub hosts: BTreeMap<String, HostSection>,
     #[serde(default, rename = "node")]
     pub nodes: Vec<NodeSpec>,
+    /// Resolve relative paths against this directory instead of the file's own (set by
+    /// `react run` in the copy it leaves in a run folder).
+    #[serde(default)]
+    pub base_dir: Option<PathBuf>,
     /// Directory of the manifest file (relative paths resolve against it).
     #[serde(skip)]
     pub dir: PathBuf,
@@ -183,6 +187,9 @@ impl Manifest {
         })?;
         m.file = path.to_path_buf();
         m.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
+        if let Some(b) = &m.base_dir {
+            m.dir = m.dir.join(b);
+        }
         m.validate()?;
         Ok(m)
     }

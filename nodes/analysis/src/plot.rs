@@ -1,4 +1,5 @@
-//! PNG figures with an embedded font (no system font libraries needed).
+//! Generic line-plot panels in a grid ([`panels_png`]), the simulator's figures; the report's
+//! figures are in [`crate::figures`]. PNG with an embedded font (no system font libraries).
 
 use plotters::prelude::*;
 
@@ -8,30 +9,46 @@ const FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
 #[derive(Debug, thiserror::Error)]
 #[error("plot {path}: {message}")]
 pub struct PlotError {
+    /// The file being drawn.
     pub path: String,
+    /// What the backend reported.
     pub message: String,
 }
 
-fn register_font() {
+impl From<PlotError> for crate::AnalysisError {
+    fn from(e: PlotError) -> Self {
+        crate::AnalysisError::Plot { path: e.path, message: e.message }
+    }
+}
+
+pub(crate) fn register_font() {
     // Registering twice is harmless; the first registration stays.
     let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
 }
 
 /// One named curve.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Series {
+    /// Legend text (empty: no legend entry in [`crate::figures`]).
     pub label: String,
+    /// `(x, y)` points in drawing order, units of the axes.
     pub points: Vec<(f64, f64)>,
 }
 
 /// A panel: title, axis labels, curves, optional log axes.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Panel {
+    /// Caption above the panel.
     pub title: String,
+    /// x-axis description (with units).
     pub x_label: String,
+    /// y-axis description (with units).
     pub y_label: String,
+    /// The curves.
     pub series: Vec<Series>,
+    /// Logarithmic x axis (points with x ≤ 0 are dropped).
     pub log_x: bool,
+    /// Logarithmic y axis (points with y ≤ 0 are dropped).
     pub log_y: bool,
 }
 
