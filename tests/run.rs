@@ -88,12 +88,14 @@ const QUICK: [&str; 2] = ["phase_seconds=12", "settle_seconds=1"];
 
 #[test]
 fn paired_benchmark_runs_and_reports() {
-    let (_d, run, out) = run_scenario("paired-benchmark.toml", &[QUICK[0], QUICK[1], "repeats=2"]);
+    let piv = "piv={frames=64, rate_hz=100.0, kinds=[\"reference\", \"control\"]}";
+    let (_d, run, out) = run_scenario("paired-benchmark.toml", &[QUICK[0], QUICK[1], "repeats=2", piv]);
     assert!(out.contains("run complete"), "{out}");
     for f in ["phases.json", "scenario.toml", "deploy.toml", "run-000.mcap"] {
         assert!(run.join(f).is_file(), "{f} missing in the run folder");
     }
     let report = check_report(&run);
+    assert!(report.contains("## PIV") && report.contains("piv-fields.png") && report.contains("pod-energy.png"), "{report}");
     let rows = check_tables(&report);
     let p = rows.iter().find(|r| r.controller.starts_with("proportional")).expect("a proportional row");
     assert_eq!(p.summary.n, 2);

@@ -149,6 +149,10 @@ pub fn learner_policy() -> String {
 pub fn learner_checkpoint(version: u64) -> String {
     format!("{ROOT}/learner/checkpoint/{version}")
 }
+/// `react/learner/checkpoint/*`: every version (what the learner's queryable declares).
+pub fn learner_checkpoint_all() -> String {
+    format!("{ROOT}/learner/checkpoint/*")
+}
 /// `react/stats/<node>`: NodeStats, 1 Hz.
 pub fn stats(node: &NodeName) -> String {
     format!("{ROOT}/stats/{node}")
