@@ -11,7 +11,7 @@ use react_analysis::spectra::{psd_records, segment_length};
 
 use super::{Compared, Group, Report};
 use crate::plan::TICKS_PER_S;
-use crate::scenario::PhaseKind;
+use crate::scenario::{PhaseKind, Protocol};
 
 /// File-name form of a label.
 pub(crate) fn slug(s: &str) -> String {
@@ -35,7 +35,14 @@ pub fn standard(r: &mut Report<'_>, compared: &[Compared], groups: &[Group]) {
     // The first speed's groups go into the PDF and PSD (the sweep has its own figure).
     let u0 = groups[0].u_inf_mps;
     let first: Vec<&Group> = groups.iter().filter(|g| g.u_inf_mps == u0).collect();
-    for g in first.iter().take(12) {
+    // A tuning run has dozens of candidates: draw the time series of the best three.
+    let mut shown = first.clone();
+    if r.data.log.protocol == Protocol::Tune {
+        let dd = |g: &Group| g.summary.delta_drag_pct.map_or(f64::INFINITY, |s| s.mean);
+        shown.sort_by(|a, b| dd(a).total_cmp(&dd(b)));
+        shown.truncate(3);
+    }
+    for g in shown.iter().take(12) {
         timeseries(r, compared, g);
     }
     cop_pdf_psd(r, compared, &first);

@@ -194,11 +194,16 @@ fn tables(r: &mut Report<'_>, groups: &[Group]) {
     speeds.sort_by(f64::total_cmp);
     speeds.dedup();
     for u in speeds {
-        let rows: Vec<TableRow> = groups
+        let mut rows: Vec<TableRow> = groups
             .iter()
             .filter(|g| g.u_inf_mps == u)
             .map(|g| TableRow { controller: g.label.clone(), summary: g.summary })
             .collect();
+        if r.data.log.protocol == crate::scenario::Protocol::Tune {
+            // Candidates ranked, largest drag reduction first.
+            let dd = |t: &TableRow| t.summary.delta_drag_pct.map_or(f64::INFINITY, |s| s.mean);
+            rows.sort_by(|a, b| dd(a).total_cmp(&dd(b)));
+        }
         let _ = writeln!(r.md, "### U = {u} m/s\n");
         r.md.push_str(&render_table(&rows));
         r.md.push('\n');
