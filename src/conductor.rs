@@ -420,6 +420,11 @@ impl Driver<'_> {
         while frame.seq <= floor {
             frame = self.next_frame().await?;
         }
+        if p.kind == PhaseKind::Interaction {
+            // Training data must come from the policy: the interaction starts once it
+            // answers (its first version may still be on its way to the policy server).
+            frame = self.wait_for_controller(&mode, s.update_timeout_s).await?;
+        }
         let start_seq = frame.seq;
         let event = |event: PhaseEvent, seq: u64| EpisodeEvent {
             t_ns: now_ns(),
@@ -519,6 +524,33 @@ impl Driver<'_> {
         }
         f.flush()?;
         Ok(path.to_string_lossy().into_owned())
+    }
+
+    /// Frames until a command from `mode`'s controller appears (mode re-sent every
+    /// [`SWITCH_RETRY_TICKS`]); returns the first frame after it.
+    async fn wait_for_controller(&mut self, mode: &ControlMode, timeout_s: f64) -> anyhow::Result<SensorFrame> {
+        let t0 = Instant::now();
+        let mut since_sent = 0u64;
+        loop {
+            let frame = self.next_frame().await?;
+            while let Some(c) = self.links.cmds.try_recv() {
+                if answered_by(&c.msg.controller, &mode.controller) {
+                    return self.next_frame().await;
+                }
+            }
+            since_sent += 1;
+            if since_sent >= SWITCH_RETRY_TICKS {
+                self.switch(&ControlMode { t_ns: now_ns(), ..mode.clone() }).await?;
+                since_sent = 0;
+            }
+            if t0.elapsed().as_secs_f64() > timeout_s {
+                bail!(
+                    "controller {} did not take over within {timeout_s} s (seq {}); see graph.log",
+                    mode.controller,
+                    frame.seq
+                );
+            }
+        }
     }
 
     /// In the tunnel the operator sets the speed: wait until the frames report it.

@@ -95,7 +95,10 @@ fn paired_benchmark_runs_and_reports() {
         assert!(run.join(f).is_file(), "{f} missing in the run folder");
     }
     let report = check_report(&run);
-    assert!(report.contains("## PIV") && report.contains("piv-fields.png") && report.contains("pod-energy.png"), "{report}");
+    assert!(
+        report.contains("## PIV") && report.contains("piv-fields.png") && report.contains("pod-energy.png"),
+        "{report}"
+    );
     let rows = check_tables(&report);
     let p = rows.iter().find(|r| r.controller.starts_with("proportional")).expect("a proportional row");
     assert_eq!(p.summary.n, 2);

@@ -213,6 +213,11 @@ pub async fn run(config: ServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
             }
             Some(r) = releases.recv() => {
                 let r = r.msg;
+                // Learners re-announce their latest version (so a server that joined late
+                // gets it): one already running is not fetched again.
+                if policy.as_ref().is_some_and(|p| p.version() == r.version && p.sha256() == r.sha256) {
+                    continue;
+                }
                 info!(version = r.version, key = %r.checkpoint_key, "policy release announced; fetching");
                 let (bus, tx) = (bus.clone(), ready_tx.clone());
                 let (timeout, precision, seed) = (Duration::from_millis(config.fetch_timeout_ms), config.precision, config.seed);

@@ -99,6 +99,11 @@ impl PolicyController {
         self.deterministic = d;
     }
 
+    /// SHA-256 of the running policy's weights.
+    pub fn sha256(&self) -> &str {
+        &self.policy.sha256
+    }
+
     pub fn version(&self) -> u64 {
         self.policy.version
     }

@@ -6,17 +6,40 @@
 //! - [`actor`]: the MLP + LSTM actor, its tanh-squashed Gaussian and log-prob;
 //! - [`inference`]: the fused batch-1 per-tick actor of the policy server;
 //! - [`checkpoint`]: safetensors + JSON sidecar, validated on load;
+//! - learning (used by the learner): [`scan`] (the chunked selective scan and its naive
+//!   reference), [`mamba`] (the Mamba block), [`critic`] (the Mamba, LSTM and MLP critics
+//!   behind one trait), [`ensemble`] (critics, targets, target aggregation), [`sac`] (the
+//!   SAC update, its config, the learner state on disk), [`replay`] (episodes within a
+//!   memory budget, batches, file), [`optim`] (Adam with saveable moments), [`store`]
+//!   (named tensors in safetensors files), [`bench`](mod@bench) (learning throughput), [`config`]
+//!   (the shared configuration error);
 //! - the device layer below: which device to run on and what libtorch sees.
 
 pub mod actor;
+pub mod bench;
 pub mod checkpoint;
+pub mod config;
+pub mod critic;
+pub mod ensemble;
 pub mod inference;
+pub mod mamba;
 pub mod obs;
+pub mod optim;
+pub mod replay;
+pub mod sac;
+pub mod scan;
+pub mod store;
 
 pub use actor::{Actor, ActorConfig, LstmState, Sample};
 pub use checkpoint::{Checkpoint, CheckpointError, Provenance, Sidecar};
 pub use inference::{ActorStep, Precision, StepOutput};
 pub use obs::{ObsError, ObservationSpec, OBS_DIM};
+
+pub use config::ConfigError;
+pub use critic::{Critic, CriticConfig, CriticKind};
+pub use ensemble::{Ensemble, EnsembleConfig, TargetAggregation};
+pub use replay::{Episode, EpisodeMeta, ReplayBuffer, ReplayError, SampleSpec};
+pub use sac::{Batch, Sac, SacConfig, SacError, UpdateStats};
 
 use serde::Serialize;
 use tch::{Cuda, Device};

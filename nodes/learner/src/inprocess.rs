@@ -1,0 +1,258 @@
+//! `react-learner train --in-process`: N simulator instances (the wake-sim library,
+//! different seeds and speeds) stepped in this process with the actor, no bus, the same
+//! episode protocol as the tunnel (baseline with neutral flaps, interaction with the
+//! stochastic policy, update) and the same episode assembly and reward code as the node.
+//! For CPU-only users who want a policy quickly.
+
+use std::io::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use react_messages::{EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, SensorFrame};
+use react_rl::checkpoint::Provenance;
+use react_rl::obs::{ObservationSpec, OBS_DIM};
+use react_wake_sim::WakeModel;
+use serde::Serialize;
+use tch::{Kind, Tensor};
+use tracing::info;
+
+use crate::episode::{Assembler, AssemblyConfig, RecordedEpisode};
+use crate::trainer::{Trainer, TrainerConfig};
+
+/// Options of an in-process training run.
+#[derive(Debug, Clone)]
+pub struct InProcessOptions {
+    pub trainer: TrainerConfig,
+    pub envs: usize,
+    /// Speeds, m/s: env i runs at `speeds[i % len]`.
+    pub speeds: Vec<f64>,
+    pub seed: u64,
+    pub episodes: usize,
+    /// Stop after this much wall time (whichever comes first with `episodes`).
+    pub max_minutes: Option<f64>,
+    pub baseline_ticks: u64,
+    pub interaction_ticks: u64,
+    pub updates_per_episode: usize,
+    /// Output folder: curve.jsonl, learning-curve.png, checkpoints.
+    pub out: PathBuf,
+    /// Save the learner state and a policy every this many episodes.
+    pub checkpoint_every: usize,
+}
+
+/// One point of the learning curve (curve.jsonl).
+#[derive(Debug, Clone, Serialize)]
+pub struct CurvePoint {
+    pub episode: usize,
+    pub wall_s: f64,
+    /// Mean over the envs of the episode return Σ r̃.
+    pub episode_return: f64,
+    /// Mean over the envs of the interaction's drag change against its baseline, %.
+    pub drag_change_pct: f64,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    /// Std of Q across the ensemble (critic disagreement).
+    pub disagreement: f64,
+    pub updates: u64,
+}
+
+struct Env {
+    model: WakeModel,
+    frame: SensorFrame,
+    assembler: Assembler,
+}
+
+fn event(episode: u64, phase: EpisodePhase, event: PhaseEvent, seq: u64, ticks: u64) -> EpisodeEvent {
+    EpisodeEvent { t_ns: 0, seq, episode, phase, event, phase_ticks: ticks, label: String::new() }
+}
+
+/// Runs the loop; returns the curve.
+pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
+    anyhow::ensure!(opts.envs >= 1 && opts.envs <= 64, "--envs must be 1 to 64, got {}", opts.envs);
+    anyhow::ensure!(!opts.speeds.is_empty(), "give at least one speed");
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    let mut trainer = Trainer::new(&opts.trainer)?;
+    info!(device = %trainer.device_name(), config = %trainer.describe(), envs = opts.envs, "in-process training");
+    let spec = ObservationSpec::default();
+    let mut envs = Vec::with_capacity(opts.envs);
+    for i in 0..opts.envs {
+        let mut model = WakeModel::paper(opts.seed + i as u64);
+        model.set_speed(opts.speeds[i % opts.speeds.len()]).map_err(|e| anyhow::anyhow!("speed: {e}"))?;
+        let area = model.rig().frontal_area_m2();
+        let assembly = AssemblyConfig {
+            reward: opts.trainer.reward,
+            max_gap_fraction: 0.0,
+            area_m2: area,
+            include_evaluation: false,
+        };
+        let frame = model.step([0.0; 2]);
+        envs.push(Env { model, frame, assembler: Assembler::new(spec.clone(), assembly) });
+    }
+    let bar = ProgressBar::with_draw_target(Some(opts.episodes as u64), ProgressDrawTarget::stderr_with_hz(4));
+    bar.set_style(
+        ProgressStyle::with_template("episode {pos}/{len} {wide_bar} {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let mut curve_file = std::fs::File::create(opts.out.join("curve.jsonl"))?;
+    let mut curve = Vec::new();
+    let t_start = Instant::now();
+    let deadline = opts.max_minutes.map(|m| t_start + Duration::from_secs_f64(m * 60.0));
+    for episode in 1..=opts.episodes {
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            info!(episode, "wall-time budget reached");
+            break;
+        }
+        let eps = run_episode(&mut envs, &trainer, episode as u64, opts)?;
+        let n = eps.len().max(1) as f64;
+        let ret = eps.iter().map(RecordedEpisode::episode_return).sum::<f64>() / n;
+        let dd = eps.iter().map(|e| e.drag_change_pct).sum::<f64>() / n;
+        for e in &eps {
+            trainer.add(e)?;
+        }
+        let s = trainer.train(opts.updates_per_episode)?;
+        let p = CurvePoint {
+            episode,
+            wall_s: t_start.elapsed().as_secs_f64(),
+            episode_return: ret,
+            drag_change_pct: dd,
+            critic_loss: s.critic_loss,
+            actor_loss: s.actor_loss,
+            alpha: s.alpha,
+            disagreement: s.disagreement,
+            updates: trainer.updates_done(),
+        };
+        writeln!(curve_file, "{}", serde_json::to_string(&p)?)?;
+        bar.set_position(episode as u64);
+        bar.set_message(format!(
+            "return {ret:+.3}  ΔD {dd:+.2} %  critic disagreement {:.3}  α {:.3}  {:.0} s",
+            p.disagreement, p.alpha, p.wall_s
+        ));
+        info!(
+            episode,
+            ret = format!("{ret:.3}"),
+            drag_change_pct = format!("{dd:+.2}"),
+            disagreement = format!("{:.4}", p.disagreement),
+            "episode"
+        );
+        curve.push(p);
+        if episode % opts.checkpoint_every.max(1) == 0 {
+            checkpoint(&trainer, &opts.out, episode)?;
+        }
+    }
+    bar.finish_and_clear();
+    checkpoint(&trainer, &opts.out, curve.len())?;
+    plot(&curve, &opts.out)?;
+    Ok(curve)
+}
+
+fn run_episode(
+    envs: &mut [Env],
+    trainer: &Trainer,
+    episode: u64,
+    opts: &InProcessOptions,
+) -> anyhow::Result<Vec<RecordedEpisode>> {
+    // Baseline: flaps neutral, ⟨|C_d0|⟩ of this episode.
+    for e in envs.iter_mut() {
+        let s0 = e.frame.seq;
+        e.assembler.on_event(&event(episode, EpisodePhase::Baseline, PhaseEvent::Start, s0, opts.baseline_ticks));
+        for _ in 0..opts.baseline_ticks {
+            e.assembler.on_frame(&e.frame);
+            e.model.step_into([0.0; 2], &mut e.frame);
+        }
+        e.assembler.on_event(&event(episode, EpisodePhase::Baseline, PhaseEvent::End, e.frame.seq, 0));
+        e.assembler.on_event(&event(
+            episode,
+            EpisodePhase::Interaction,
+            PhaseEvent::Start,
+            e.frame.seq,
+            opts.interaction_ticks,
+        ));
+    }
+    // Interaction: the stochastic policy, all envs in one batch, LSTM state carried.
+    let actor = trainer.actor();
+    let n = envs.len() as i64;
+    let mut state = actor.zero_state(n);
+    let mut prev = vec![0.0f32; 2 * envs.len()];
+    let spec = ObservationSpec::default();
+    let mut obs = vec![0.0f32; OBS_DIM * envs.len()];
+    for _ in 0..=opts.interaction_ticks {
+        for (i, e) in envs.iter().enumerate() {
+            let o = spec.observe(&e.frame).map_err(|err| anyhow::anyhow!("env {i}: {err}"))?;
+            obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&o);
+        }
+        let actions: Vec<f32> = tch::no_grad(|| -> anyhow::Result<Vec<f32>> {
+            let o = Tensor::from_slice(&obs).reshape([n, 1, OBS_DIM as i64]).to_device(actor.device());
+            let p = Tensor::from_slice(&prev).reshape([n, 1, 2]).to_device(actor.device());
+            let (mean, log_std, next) = actor.forward(&o, &p, &state);
+            state = next;
+            let a = react_rl::actor::squashed_sample(&mean, &log_std).action;
+            Ok(Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1))?)
+        })?;
+        for (i, e) in envs.iter_mut().enumerate() {
+            let a = [actions[2 * i], actions[2 * i + 1]];
+            let cmd = FlapCommand {
+                seq: e.frame.seq,
+                t_ns: 0,
+                action: a,
+                controller: "react".into(),
+                policy_version: 0,
+                compute_us: 0.0,
+            };
+            e.assembler.on_frame(&e.frame);
+            e.assembler.on_command(&cmd);
+            e.model.step_into(a, &mut e.frame);
+        }
+        prev.copy_from_slice(&actions);
+    }
+    let mut out = Vec::new();
+    for (i, e) in envs.iter_mut().enumerate() {
+        // The frame after the last action closes the last step.
+        let end = e.frame.seq - 1;
+        e.assembler.on_event(&event(episode, EpisodePhase::Interaction, PhaseEvent::End, end, 0));
+        match e.assembler.take_ready(u64::MAX, true) {
+            Some(Ok(ep)) => out.push(ep),
+            Some(Err(err)) => anyhow::bail!("env {i}: {err}"),
+            None => anyhow::bail!("env {i}: the interaction produced no episode"),
+        }
+    }
+    Ok(out)
+}
+
+fn checkpoint(trainer: &Trainer, out: &std::path::Path, episode: usize) -> anyhow::Result<()> {
+    trainer.save(&out.join("learner"))?;
+    let provenance = Provenance {
+        source: "in-process".into(),
+        episodes: episode as u64,
+        updates: trainer.updates_done(),
+        data: vec!["react-wake-sim (in-process)".into()],
+        software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
+    };
+    trainer.policy_checkpoint(episode as u64, provenance)?.save(&out.join("policy.safetensors"))?;
+    Ok(())
+}
+
+fn plot(curve: &[CurvePoint], out: &std::path::Path) -> anyhow::Result<()> {
+    if curve.is_empty() {
+        return Ok(());
+    }
+    use react_analysis::figures::{learning_curve_png, LearningCurve};
+    use react_analysis::plot::Series;
+    let c = LearningCurve {
+        title: "In-process training: return and drag change per episode".into(),
+        x_label: "episode".into(),
+        y_label: "return (Σ r̃, mean over envs)".into(),
+        primary: Series {
+            label: "return".into(),
+            points: curve.iter().map(|p| (p.episode as f64, p.episode_return)).collect(),
+        },
+        secondary_y_label: "ΔD (%)".into(),
+        secondary: Some(Series {
+            label: "ΔD".into(),
+            points: curve.iter().map(|p| (p.episode as f64, p.drag_change_pct)).collect(),
+        }),
+    };
+    learning_curve_png(out.join("learning-curve.png"), &c)?;
+    Ok(())
+}

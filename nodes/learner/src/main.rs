@@ -1,0 +1,133 @@
+//! `react-learner`: the node (default), in-process and offline training, the benchmark.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+use react_learner::trainer::TrainerConfig;
+use react_runtime::NodeArgs;
+
+#[derive(Debug, Parser)]
+#[command(name = "react-learner", version, about = "SAC with the selective-SSM critic ensemble")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Option<Cmd>,
+    #[command(flatten)]
+    node: NodeArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Train without the bus: in-process simulators (--in-process) or recordings (--from).
+    Train {
+        /// Step simulator instances in this process.
+        #[arg(long, conflicts_with = "from")]
+        in_process: bool,
+        /// Recordings (MCAP files or run folders) to learn from offline.
+        #[arg(long, num_args = 1.., value_name = "RUN")]
+        from: Vec<PathBuf>,
+        #[arg(long, default_value = "small", value_parser = ["paper", "small"])]
+        preset: String,
+        /// Critic family: mamba (the paper's), lstm or mlp (ablations).
+        #[arg(long, default_value = "mamba", value_parser = ["mamba", "lstm", "mlp"])]
+        critic: String,
+        #[arg(long, default_value_t = 2)]
+        envs: usize,
+        /// Speeds, m/s (env i runs at speeds[i % n]).
+        #[arg(long, num_args = 1.., default_value = "15")]
+        speeds: Vec<f64>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 300)]
+        episodes: usize,
+        /// Stop after this many minutes of wall time.
+        #[arg(long)]
+        minutes: Option<f64>,
+        #[arg(long, default_value_t = 1000)]
+        baseline_ticks: u64,
+        #[arg(long, default_value_t = 4096)]
+        interaction_ticks: u64,
+        /// SAC updates after each episode (default: the preset's); offline: the total.
+        #[arg(long)]
+        updates: Option<usize>,
+        /// Offline: also learn from benchmark evaluation phases.
+        #[arg(long)]
+        evaluation: bool,
+        #[arg(long, default_value = "runs/train")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        checkpoint_every: usize,
+    },
+    /// Critic-ensemble update throughput (chunked vs naive scan) and actor batch inference (JSON lines).
+    Bench {
+        #[arg(long, default_value = "paper", value_parser = ["paper", "small"])]
+        preset: String,
+        /// Accepted for symmetry with the other benches: output is always JSON lines.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let Some(cmd) = cli.cmd else {
+        return react_runtime::run_node("learner", cli.node, react_learner::run);
+    };
+    react_runtime::init_tracing("react-learner");
+    let r = match cmd {
+        Cmd::Train {
+            in_process,
+            from,
+            preset,
+            critic,
+            envs,
+            speeds,
+            seed,
+            episodes,
+            minutes,
+            baseline_ticks,
+            interaction_ticks,
+            updates,
+            evaluation,
+            out,
+            checkpoint_every,
+        } => TrainerConfig::preset(&preset, &critic, seed).and_then(|trainer| {
+            if in_process {
+                let opts = react_learner::inprocess::InProcessOptions {
+                    updates_per_episode: updates.unwrap_or(trainer.updates_per_episode()),
+                    trainer,
+                    envs,
+                    speeds,
+                    seed,
+                    episodes,
+                    max_minutes: minutes,
+                    baseline_ticks,
+                    interaction_ticks,
+                    out,
+                    checkpoint_every,
+                };
+                react_learner::inprocess::train(&opts).map(|_| ())
+            } else if !from.is_empty() {
+                let opts = react_learner::offline::OfflineOptions {
+                    trainer,
+                    runs: from,
+                    updates: updates.unwrap_or(1000),
+                    include_evaluation: evaluation,
+                    out,
+                    max_gap_fraction: 0.02,
+                };
+                react_learner::offline::train(&opts)
+            } else {
+                Err(anyhow::anyhow!("say --in-process or --from <runs>"))
+            }
+        }),
+        Cmd::Bench { preset, json: _ } => react_learner::trainer::bench(&preset),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("react-learner: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

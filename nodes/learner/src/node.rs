@@ -1,0 +1,294 @@
+//! The learner node, online on the bus: episodes assembled from `sensors`, `cmd` and
+//! `episode`; training in the update phase the conductor announces; each new policy
+//! version published on `react/learner/policy` and served by the checkpoint queryable;
+//! `Ready` reported on `episode` when the update is done.
+
+use std::collections::VecDeque;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+use react_messages::rig::RigGeometry;
+use react_messages::{
+    encode, now_ns, topics, EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, PolicyCheckpoint, PolicyRelease,
+    RigName, SensorFrame,
+};
+use react_rl::checkpoint::Provenance;
+use react_runtime::{Bus, FieldError, NodeConfig, Publisher, Shutdown};
+use serde::Deserialize;
+use tracing::{error, info, warn};
+
+use crate::episode::{Assembler, AssemblyConfig, RecordedEpisode};
+use crate::trainer::{Trainer, TrainerConfig};
+
+/// `[node.config]` of the learner.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LearnerConfig {
+    pub rig: String,
+    /// Networks, SAC and replay settings (`preset = "small" | "paper"` plus overrides).
+    pub trainer: TrainerConfig,
+    /// SAC updates after each episode (paper: 40).
+    pub updates_per_episode: usize,
+    /// Where checkpoints go: `<dir>/learner/` (the full state) and `<dir>/policy-vN.*`.
+    pub checkpoint_dir: PathBuf,
+    /// Save the full learner state every this many updates (and on shutdown).
+    pub checkpoint_every: u64,
+    /// Resume from `<checkpoint_dir>/learner` when it exists.
+    pub resume: bool,
+    /// Largest share of an episode's ticks that may miss a frame or a command.
+    pub max_gap_fraction: f64,
+    /// How many released versions the checkpoint queryable keeps.
+    pub keep_versions: usize,
+    pub geometry: RigGeometry,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            rig: "sim0".into(),
+            trainer: TrainerConfig::default(),
+            updates_per_episode: 40,
+            checkpoint_dir: PathBuf::from("checkpoints"),
+            checkpoint_every: 200,
+            resume: true,
+            max_gap_fraction: 0.02,
+            keep_versions: 4,
+            geometry: RigGeometry::default(),
+        }
+    }
+}
+
+impl NodeConfig for LearnerConfig {
+    fn validate(&self) -> Result<(), FieldError> {
+        RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
+        self.trainer.validate().map_err(|e| FieldError::new(format!("trainer.{}", e.field), e.problem))?;
+        if !(1..=100_000).contains(&self.updates_per_episode) {
+            return Err(FieldError::new(
+                "updates_per_episode",
+                format!("expected 1 to 100000, got {}", self.updates_per_episode),
+            ));
+        }
+        if self.checkpoint_every == 0 {
+            return Err(FieldError::new("checkpoint_every", "must be at least 1"));
+        }
+        if !(0.0..=0.5).contains(&self.max_gap_fraction) {
+            return Err(FieldError::new(
+                "max_gap_fraction",
+                format!("expected 0 to 0.5, got {}", self.max_gap_fraction),
+            ));
+        }
+        if !(1..=100).contains(&self.keep_versions) {
+            return Err(FieldError::new("keep_versions", format!("expected 1 to 100, got {}", self.keep_versions)));
+        }
+        self.geometry.clone().validated().map_err(|e| FieldError::new(format!("geometry.{}", e.field), e.problem))?;
+        Ok(())
+    }
+}
+
+/// Released versions, newest last, as the queryable serves them.
+struct Releases {
+    keep: usize,
+    served: VecDeque<(u64, Vec<u8>)>,
+}
+
+impl Releases {
+    fn bytes_of(&self, version: u64) -> Option<&[u8]> {
+        self.served.iter().find(|(v, _)| *v == version).map(|(_, b)| b.as_slice())
+    }
+}
+
+async fn release(
+    publisher: &Publisher<PolicyRelease>,
+    trainer: &Trainer,
+    version: u64,
+    episode: u64,
+    cfg: &LearnerConfig,
+    releases: &mut Releases,
+) -> anyhow::Result<PolicyRelease> {
+    let provenance = Provenance {
+        source: "online".into(),
+        episodes: episode,
+        updates: trainer.updates_done(),
+        data: vec![format!("rig {}", cfg.rig)],
+        software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
+    };
+    let ck = trainer.policy_checkpoint(version, provenance)?;
+    std::fs::create_dir_all(&cfg.checkpoint_dir)
+        .with_context(|| format!("creating {}", cfg.checkpoint_dir.display()))?;
+    ck.save(&cfg.checkpoint_dir.join(format!("policy-v{version}.safetensors")))?;
+    let msg: PolicyCheckpoint = ck.to_message()?;
+    let bytes = encode(&msg)?;
+    let r = PolicyRelease {
+        t_ns: now_ns(),
+        version,
+        checkpoint_key: topics::learner_checkpoint(version),
+        sha256: ck.sidecar.sha256.clone(),
+        bytes: msg.weights.len() as u64,
+        episode,
+        config: trainer.describe(),
+    };
+    releases.served.push_back((version, bytes));
+    while releases.served.len() > releases.keep {
+        releases.served.pop_front();
+    }
+    publisher.put(&r).await?;
+    info!(version, episode, sha256 = %r.sha256, "policy version released");
+    Ok(r)
+}
+
+pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+    let rig = RigName::new(config.rig.clone()).map_err(|e| anyhow::anyhow!("rig: {e}"))?;
+    let state_dir = config.checkpoint_dir.join("learner");
+    let cfg = config.clone();
+    let trainer = tokio::task::spawn_blocking(move || -> anyhow::Result<Trainer> {
+        if cfg.resume && Trainer::exists(&state_dir) {
+            let t = Trainer::load(&state_dir)?;
+            info!(dir = %state_dir.display(), updates = t.updates_done(), episodes = t.buffered_episodes(), "resumed");
+            Ok(t)
+        } else {
+            Trainer::new(&cfg.trainer)
+        }
+    })
+    .await??;
+    info!(device = %trainer.device_name(), config = %trainer.describe(), "learner ready");
+    let assembly = AssemblyConfig {
+        reward: config.trainer.reward,
+        max_gap_fraction: config.max_gap_fraction,
+        area_m2: config.geometry.frontal_area_m2(),
+        include_evaluation: false,
+    };
+    let mut assembler = Assembler::new(react_rl::obs::ObservationSpec::default(), assembly);
+    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
+    let mut cmds = bus.subscribe::<FlapCommand>(&topics::cmd(&rig)).await?;
+    let mut events = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    let mut queries = bus.queryable(&topics::learner_checkpoint_all()).await?;
+    let mut releases = Releases { keep: config.keep_versions, served: VecDeque::new() };
+    let publisher = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await?;
+    let mut version = trainer.policy_version();
+    // Version `version` is the policy the next interaction runs. It is announced again
+    // every second, so a policy server that joins later still gets it (servers skip a
+    // version they already run).
+    let mut latest = release(&publisher, &trainer, version, 0, &config, &mut releases).await?;
+    let mut announce = tokio::time::interval(std::time::Duration::from_secs(1));
+    announce.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut latest_seq = 0u64;
+    let mut last_saved = trainer.updates_done();
+    // The trainer is away (on a blocking thread) while it trains; the loop keeps draining
+    // the bus meanwhile, and episodes recorded then wait in `waiting`.
+    let mut idle: Option<Trainer> = Some(trainer);
+    let mut training: Option<tokio::task::JoinHandle<TrainOutcome>> = None;
+    let mut pending_update: Option<u64> = None;
+    let mut waiting: Vec<RecordedEpisode> = Vec::new();
+    loop {
+        tokio::select! {
+            biased;
+            _ = shutdown.wait() => break,
+            done = async { training.as_mut().expect("guarded").await }, if training.is_some() => {
+                training = None;
+                let (mut t, summary, episode, t0) = done?;
+                match summary {
+                    Ok(s) => info!(episode, updates = s.updates, critic_loss = format!("{:.4}", s.critic_loss), actor_loss = format!("{:.4}", s.actor_loss), alpha = format!("{:.4}", s.alpha), disagreement = format!("{:.4}", s.disagreement), seconds = format!("{:.2}", t0.elapsed().as_secs_f64()), "update done"),
+                    Err(e) => warn!(episode, "no update: {e:#}"),
+                }
+                if t.updates_done() >= last_saved + config.checkpoint_every {
+                    save(&t, &config)?;
+                    last_saved = t.updates_done();
+                }
+                version += 1;
+                t.set_policy_version(version);
+                latest = release(&publisher, &t, version, episode, &config, &mut releases).await?;
+                for ep in waiting.drain(..) {
+                    add(&mut t, &ep);
+                }
+                idle = Some(t);
+                let msg = EpisodeEvent { t_ns: now_ns(), seq: latest_seq, episode, phase: EpisodePhase::Update, event: PhaseEvent::Ready, phase_ticks: 0, label: format!("v{version}") };
+                ready.put(&msg).await?;
+            }
+            _ = announce.tick() => {
+                if let Err(e) = publisher.put(&PolicyRelease { t_ns: now_ns(), ..latest.clone() }).await {
+                    warn!("re-announcing version {}: {e}", latest.version);
+                }
+            }
+            Some(q) = queries.recv() => {
+                let v = q.key().rsplit('/').next().and_then(|v| v.parse::<u64>().ok());
+                match v.and_then(|v| releases.bytes_of(v)) {
+                    Some(b) => { let b = b.to_vec(); if let Err(e) = q.reply(b).await { warn!("checkpoint reply: {e}"); } }
+                    None => warn!(key = %q.key(), "checkpoint query for a version not served"),
+                }
+            }
+            Some(e) = events.recv() => {
+                let e = e.msg;
+                assembler.on_event(&e);
+                if e.phase == EpisodePhase::Update && e.event == PhaseEvent::Start {
+                    pending_update = Some(e.episode);
+                }
+            }
+            Some(c) = cmds.recv() => assembler.on_command(&c.msg),
+            Some(f) = frames.recv() => {
+                latest_seq = latest_seq.max(f.msg.seq);
+                assembler.on_frame(&f.msg);
+            }
+            else => break,
+        }
+        // An update starting before the settle ticks passed takes what arrived (a missing
+        // last frame or command counts as a gap).
+        let force = pending_update.is_some();
+        if let Some(r) = assembler.take_ready(latest_seq, force) {
+            match r {
+                Ok(ep) => {
+                    info!(
+                        episode = ep.episode,
+                        ticks = ep.len(),
+                        gaps = ep.gaps,
+                        ret = format!("{:.3}", ep.episode_return()),
+                        drag_change_pct = format!("{:+.2}", ep.drag_change_pct),
+                        "episode recorded"
+                    );
+                    match &mut idle {
+                        Some(t) => add(t, &ep),
+                        None => waiting.push(ep),
+                    }
+                }
+                Err(e) => warn!("episode dropped: {e}"),
+            }
+        }
+        if let (Some(episode), true) = (pending_update, training.is_none()) {
+            if let Some(mut t) = idle.take() {
+                pending_update = None;
+                let updates = config.updates_per_episode;
+                training = Some(tokio::task::spawn_blocking(move || {
+                    let t0 = Instant::now();
+                    let s = t.train(updates);
+                    (t, s, episode, t0)
+                }));
+            }
+        }
+    }
+    if let Some(h) = training.take() {
+        // Finish the update in progress: its state is worth saving.
+        let (t, _, _, _) = h.await?;
+        idle = Some(t);
+    }
+    if let Some(t) = &idle {
+        save(t, &config)?;
+        info!(updates = t.updates_done(), version, "learner stopped");
+    }
+    Ok(())
+}
+
+type TrainOutcome = (Trainer, anyhow::Result<crate::trainer::TrainSummary>, u64, Instant);
+
+fn add(t: &mut Trainer, ep: &RecordedEpisode) {
+    if let Err(e) = t.add(ep) {
+        error!("episode {} not added to the replay buffer: {e:#}", ep.episode);
+    }
+}
+
+fn save(trainer: &Trainer, config: &LearnerConfig) -> anyhow::Result<()> {
+    let dir = config.checkpoint_dir.join("learner");
+    trainer.save(&dir).with_context(|| format!("saving the learner state to {}", dir.display()))?;
+    info!(dir = %dir.display(), updates = trainer.updates_done(), "learner state saved");
+    Ok(())
+}

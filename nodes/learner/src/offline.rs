@@ -1,0 +1,113 @@
+//! `react-learner train --from <runs…>`: offline learning from MCAP recordings (LEARNING.md,
+//! "Offline learning"). Every recorded interaction phase (and, with `--evaluation`, every
+//! benchmark evaluation phase against the baseline just before it) of every run, at any
+//! speed, becomes an episode through the same assembly and observation code as online;
+//! then the offline SAC update (behaviour cloning term, fixed α) runs.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use react_messages::rig::RigGeometry;
+use react_messages::{EpisodeEvent, FlapCommand, SensorFrame};
+use react_rl::checkpoint::Provenance;
+use react_rl::obs::ObservationSpec;
+use tracing::{info, warn};
+
+use crate::episode::{Assembler, AssemblyConfig, RecordedEpisode};
+use crate::trainer::{Trainer, TrainerConfig};
+
+#[derive(Debug, Clone)]
+pub struct OfflineOptions {
+    pub trainer: TrainerConfig,
+    pub runs: Vec<PathBuf>,
+    pub updates: usize,
+    pub include_evaluation: bool,
+    pub out: PathBuf,
+    pub max_gap_fraction: f64,
+}
+
+/// The episodes of one recording (file or run folder), in recording order.
+pub fn episodes_of(run: &Path, config: AssemblyConfig) -> anyhow::Result<Vec<RecordedEpisode>> {
+    let contents = react_recording::read_run(run)?;
+    for w in &contents.warnings {
+        warn!(run = %run.display(), "{w}");
+    }
+    let mut a = Assembler::new(ObservationSpec::default(), config);
+    let mut out = Vec::new();
+    let mut latest = 0u64;
+    let take = |a: &mut Assembler, latest: u64, force: bool, out: &mut Vec<RecordedEpisode>| {
+        if let Some(r) = a.take_ready(latest, force) {
+            match r {
+                Ok(e) => out.push(e),
+                Err(e) => warn!(run = %run.display(), "episode dropped: {e}"),
+            }
+        }
+    };
+    for m in &contents.messages {
+        let t = &*m.topic;
+        if t.ends_with("/sensors") {
+            if let Ok(f) = m.decode::<SensorFrame>() {
+                latest = latest.max(f.seq);
+                a.on_frame(&f);
+            }
+        } else if t.ends_with("/cmd") {
+            if let Ok(c) = m.decode::<FlapCommand>() {
+                a.on_command(&c);
+            }
+        } else if t.ends_with("/episode") {
+            if let Ok(e) = m.decode::<EpisodeEvent>() {
+                a.on_event(&e);
+            }
+        }
+        take(&mut a, latest, false, &mut out);
+    }
+    take(&mut a, latest, true, &mut out);
+    Ok(out)
+}
+
+pub fn train(opts: &OfflineOptions) -> anyhow::Result<()> {
+    let area = RigGeometry::default().frontal_area_m2();
+    let config = AssemblyConfig {
+        reward: opts.trainer.reward,
+        max_gap_fraction: opts.max_gap_fraction,
+        area_m2: area,
+        include_evaluation: opts.include_evaluation,
+    };
+    let mut trainer = Trainer::new_offline(&opts.trainer)?;
+    let mut total = 0;
+    for run in &opts.runs {
+        let eps = episodes_of(run, config).with_context(|| format!("reading {}", run.display()))?;
+        let speeds: Vec<String> = eps.iter().map(|e| format!("{:.0}", e.u_inf_mps)).collect();
+        info!(run = %run.display(), episodes = eps.len(), speeds = %speeds.join(","), "episodes from the recording");
+        for e in &eps {
+            trainer.add(e)?;
+        }
+        total += eps.len();
+    }
+    anyhow::ensure!(
+        total > 0,
+        "no usable episode in {:?} (runs of protocol \"episodes\", or --evaluation for benchmark runs)",
+        opts.runs
+    );
+    let s = trainer.train(opts.updates)?;
+    info!(
+        updates = s.updates,
+        critic_loss = s.critic_loss,
+        actor_loss = s.actor_loss,
+        bc_loss = s.bc_loss,
+        "offline training done"
+    );
+    std::fs::create_dir_all(&opts.out)?;
+    trainer.save(&opts.out.join("learner"))?;
+    let provenance = Provenance {
+        source: "offline".into(),
+        episodes: total as u64,
+        updates: trainer.updates_done(),
+        data: opts.runs.iter().map(|r| r.display().to_string()).collect(),
+        software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
+    };
+    let path = opts.out.join("policy.safetensors");
+    trainer.policy_checkpoint(0, provenance)?.save(&path)?;
+    println!("{total} episodes, {} updates; policy written to {}", trainer.updates_done(), path.display());
+    Ok(())
+}

@@ -1,0 +1,361 @@
+//! The learner's state in one place: the SAC learner of `react-rl` (actor, critic ensemble,
+//! targets, temperature, optimisers), the replay buffer of whole episodes, the released
+//! policy version; configuration by preset with overrides, save and resume.
+
+use std::path::Path;
+
+use anyhow::Context;
+use react_messages::reward::RewardConfig;
+use react_rl::bench::BenchConfig;
+use react_rl::checkpoint::{Checkpoint, Provenance};
+use react_rl::critic::{CriticConfig, CriticKind};
+use react_rl::obs::OBS_DIM;
+use react_rl::replay::{Episode, EpisodeMeta, ReplayBuffer};
+use react_rl::{Actor, ActorConfig, Sac, SacConfig};
+use serde::{Deserialize, Serialize};
+use tch::Device;
+use tracing::info;
+
+use crate::episode::RecordedEpisode;
+
+/// A config error naming the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {problem}")]
+pub struct TrainerConfigError {
+    pub field: String,
+    pub problem: String,
+}
+
+/// Networks, SAC and replay: a preset, then any section given in full replaces the
+/// preset's (`[node.config.trainer.sac]` takes every SacConfig field).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainerConfig {
+    /// `small` (CPU, CI) or `paper` (LEARNING.md sizes).
+    pub preset: String,
+    /// `mamba` (the paper's), `lstm` or `mlp` (ablations).
+    pub critic_kind: String,
+    pub actor: Option<ActorConfig>,
+    pub critic: Option<CriticConfig>,
+    pub sac: Option<SacConfig>,
+    /// Replay buffer memory budget, MiB (oldest episodes are evicted beyond it).
+    pub replay_budget_mib: u64,
+    /// `auto` (CUDA when available), `cpu` or `cuda`.
+    pub device: String,
+    /// Seeds libtorch (weights, sampling) and the learner's RNG.
+    pub seed: u64,
+    /// libtorch intra-op threads on the CPU (small networks train several times faster
+    /// on one thread than on two that the OS shares with the loop).
+    pub threads: usize,
+    pub reward: RewardConfig,
+}
+
+impl Default for TrainerConfig {
+    fn default() -> Self {
+        Self {
+            preset: "small".into(),
+            critic_kind: "mamba".into(),
+            actor: None,
+            critic: None,
+            sac: None,
+            replay_budget_mib: 2048,
+            device: "auto".into(),
+            seed: 1,
+            threads: 1,
+            reward: RewardConfig::default(),
+        }
+    }
+}
+
+fn kind(name: &str) -> Result<CriticKind, TrainerConfigError> {
+    match name {
+        "mamba" => Ok(CriticKind::Mamba),
+        "lstm" => Ok(CriticKind::Lstm),
+        "mlp" => Ok(CriticKind::Mlp),
+        other => Err(TrainerConfigError {
+            field: "critic_kind".into(),
+            problem: format!("unknown {other:?} (mamba, lstm or mlp)"),
+        }),
+    }
+}
+
+impl TrainerConfig {
+    pub fn preset(preset: &str, critic: &str, seed: u64) -> anyhow::Result<Self> {
+        let c = Self { preset: preset.into(), critic_kind: critic.into(), seed, ..Self::default() };
+        c.validate()?;
+        Ok(c)
+    }
+
+    fn err(field: &str, e: impl std::fmt::Display) -> TrainerConfigError {
+        TrainerConfigError { field: field.into(), problem: e.to_string() }
+    }
+
+    pub fn actor_config(&self) -> Result<ActorConfig, TrainerConfigError> {
+        match &self.actor {
+            Some(a) => Ok(a.clone()),
+            None => ActorConfig::preset(&self.preset).map_err(|e| Self::err("preset", e)),
+        }
+    }
+
+    pub fn critic_config(&self) -> Result<CriticConfig, TrainerConfigError> {
+        match &self.critic {
+            Some(c) => Ok(c.clone()),
+            None => CriticConfig::preset(&self.preset, kind(&self.critic_kind)?).map_err(|e| Self::err("preset", e)),
+        }
+    }
+
+    pub fn sac_config(&self) -> Result<SacConfig, TrainerConfigError> {
+        let mut s = match &self.sac {
+            Some(s) => s.clone(),
+            None => SacConfig::preset(&self.preset).map_err(|e| Self::err("preset", e))?,
+        };
+        s.seed = self.seed;
+        Ok(s)
+    }
+
+    pub fn updates_per_episode(&self) -> usize {
+        self.sac_config().map_or(40, |s| s.updates_per_episode)
+    }
+
+    pub fn device(&self) -> Result<Device, TrainerConfigError> {
+        match self.device.as_str() {
+            "auto" => Ok(Device::cuda_if_available()),
+            "cpu" => Ok(Device::Cpu),
+            "cuda" if tch::Cuda::is_available() => Ok(Device::Cuda(0)),
+            "cuda" => Err(Self::err("device", "cuda requested but libtorch sees no CUDA device")),
+            other => Err(Self::err("device", format!("unknown {other:?} (auto, cpu or cuda)"))),
+        }
+    }
+
+    pub fn validate(&self) -> Result<(), TrainerConfigError> {
+        let a = self.actor_config()?;
+        a.validate().map_err(|e| Self::err("actor", e))?;
+        let c = self.critic_config()?;
+        c.validate().map_err(|e| Self::err("critic", e))?;
+        self.sac_config()?.validate().map_err(|e| Self::err("sac", e))?;
+        if c.io() != (a.obs_dim, a.act_dim) {
+            return Err(Self::err(
+                "critic",
+                format!("sizes {:?} do not match the actor's ({}, {})", c.io(), a.obs_dim, a.act_dim),
+            ));
+        }
+        if a.obs_dim != OBS_DIM {
+            return Err(Self::err(
+                "actor.obs_dim",
+                format!("the observation pipeline gives {OBS_DIM} values, got {}", a.obs_dim),
+            ));
+        }
+        if !(16..=1_048_576).contains(&self.replay_budget_mib) {
+            return Err(Self::err(
+                "replay_budget_mib",
+                format!("expected 16 to 1048576, got {}", self.replay_budget_mib),
+            ));
+        }
+        self.device()?;
+        if !(1..=256).contains(&self.threads) {
+            return Err(Self::err("threads", format!("expected 1 to 256, got {}", self.threads)));
+        }
+        if self.reward.window_ticks == 0 {
+            return Err(Self::err("reward.window_ticks", "must be at least 1"));
+        }
+        Ok(())
+    }
+}
+
+/// Means over one training call.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct TrainSummary {
+    pub updates: usize,
+    pub critic_loss: f64,
+    pub actor_loss: f64,
+    pub alpha: f64,
+    pub entropy: f64,
+    pub mean_q: f64,
+    /// Std of Q across the critics (their disagreement).
+    pub disagreement: f64,
+    /// Offline: the behaviour-cloning loss (NaN online).
+    pub bc_loss: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainerMeta {
+    policy_version: u64,
+    config: TrainerConfig,
+}
+
+/// The learner's whole state.
+#[derive(Debug)]
+pub struct Trainer {
+    sac: Sac,
+    replay: ReplayBuffer,
+    config: TrainerConfig,
+    policy_version: u64,
+}
+
+impl Trainer {
+    fn build(config: &TrainerConfig, offline: bool) -> anyhow::Result<Trainer> {
+        config.validate()?;
+        let device = config.device()?;
+        if device == Device::Cpu {
+            tch::set_num_threads(config.threads as i32);
+        }
+        tch::manual_seed(config.seed as i64);
+        let mut sac_cfg = config.sac_config()?;
+        if offline {
+            sac_cfg = sac_cfg.offline();
+        }
+        let sac = Sac::new(&config.actor_config()?, &config.critic_config()?, sac_cfg, device)?;
+        let replay = ReplayBuffer::new(config.replay_budget_mib * 1024 * 1024);
+        Ok(Trainer { sac, replay, config: config.clone(), policy_version: 0 })
+    }
+
+    /// A fresh online learner.
+    pub fn new(config: &TrainerConfig) -> anyhow::Result<Trainer> {
+        Self::build(config, false)
+    }
+
+    /// A fresh offline learner (behaviour cloning term, fixed α; LEARNING.md).
+    pub fn new_offline(config: &TrainerConfig) -> anyhow::Result<Trainer> {
+        Self::build(config, true)
+    }
+
+    pub fn exists(dir: &Path) -> bool {
+        dir.join("learner.json").is_file() && dir.join("trainer.json").is_file()
+    }
+
+    /// Resumes a state written by [`Trainer::save`] (networks, optimisers, buffer).
+    pub fn load(dir: &Path) -> anyhow::Result<Trainer> {
+        let meta_path = dir.join("trainer.json");
+        let text = std::fs::read_to_string(&meta_path).with_context(|| format!("reading {}", meta_path.display()))?;
+        let meta: TrainerMeta =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", meta_path.display()))?;
+        let device = meta.config.device()?;
+        let sac = Sac::load(dir, device)?;
+        let budget = meta.config.replay_budget_mib * 1024 * 1024;
+        let replay_path = dir.join("replay.safetensors");
+        let replay = if replay_path.is_file() {
+            let (r, evicted) = ReplayBuffer::load(&replay_path, budget)?;
+            if !evicted.is_empty() {
+                info!(evicted = evicted.len(), "resumed buffer is over the budget: oldest episodes evicted");
+            }
+            r
+        } else {
+            ReplayBuffer::new(budget)
+        };
+        Ok(Trainer { sac, replay, config: meta.config, policy_version: meta.policy_version })
+    }
+
+    /// Writes the state into `dir`: the SAC learner (its actor is a policy checkpoint the
+    /// policy server loads), the replay buffer and this trainer's settings.
+    pub fn save(&self, dir: &Path) -> anyhow::Result<()> {
+        let provenance = Provenance {
+            source: "learner-state".into(),
+            episodes: self.sac.episodes,
+            updates: self.sac.updates,
+            data: Vec::new(),
+            software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
+        };
+        self.sac.save(dir, self.policy_version, provenance)?;
+        self.replay.save(&dir.join("replay.safetensors"))?;
+        let meta = TrainerMeta { policy_version: self.policy_version, config: self.config.clone() };
+        std::fs::write(dir.join("trainer.json"), serde_json::to_vec_pretty(&meta)?)?;
+        Ok(())
+    }
+
+    pub fn actor(&self) -> &Actor {
+        &self.sac.actor
+    }
+
+    pub fn device_name(&self) -> String {
+        react_rl::device_name(self.sac.device())
+    }
+
+    pub fn describe(&self) -> String {
+        let s = &self.sac.config;
+        let seq = s
+            .seq_len
+            .map_or("whole episodes".to_string(), |l| format!("{l}-tick sub-sequences (burn-in {})", s.burn_in));
+        format!(
+            "{} preset, {} critics ×{}, batch {} × {seq}, {} updates/episode",
+            self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch, s.updates_per_episode
+        )
+    }
+
+    pub fn updates_done(&self) -> u64 {
+        self.sac.updates
+    }
+
+    pub fn buffered_episodes(&self) -> usize {
+        self.replay.len()
+    }
+
+    pub fn policy_version(&self) -> u64 {
+        self.policy_version
+    }
+
+    pub fn set_policy_version(&mut self, v: u64) {
+        self.policy_version = v;
+    }
+
+    /// Appends an episode to the replay buffer (evicting the oldest beyond the budget).
+    pub fn add(&mut self, e: &RecordedEpisode) -> anyhow::Result<()> {
+        let obs: Vec<f32> = e.obs.iter().flatten().copied().collect();
+        let act: Vec<f32> = e.actions.iter().flatten().copied().collect();
+        let meta = EpisodeMeta {
+            id: e.episode,
+            speed_mps: e.u_inf_mps,
+            policy_version: self.policy_version,
+            source: String::new(),
+            terminal: false,
+        };
+        let ep = Episode::new(&obs, &act, &e.rewards, (OBS_DIM, 2), meta)?;
+        let evicted = self.replay.push(ep)?;
+        if !evicted.is_empty() {
+            info!(
+                evicted = evicted.len(),
+                budget_mib = self.config.replay_budget_mib,
+                "replay buffer full: oldest episodes evicted"
+            );
+        }
+        self.sac.episodes += 1;
+        Ok(())
+    }
+
+    /// `updates` SAC updates on batches from the buffer; their mean statistics.
+    pub fn train(&mut self, updates: usize) -> anyhow::Result<TrainSummary> {
+        anyhow::ensure!(!self.replay.is_empty(), "the replay buffer is empty");
+        let stats = self.sac.update_from(&self.replay, updates)?;
+        let n = stats.len().max(1) as f64;
+        let mean = |f: &dyn Fn(&react_rl::UpdateStats) -> f64| stats.iter().map(f).sum::<f64>() / n;
+        Ok(TrainSummary {
+            updates: stats.len(),
+            critic_loss: mean(&|s| s.critic_loss),
+            actor_loss: mean(&|s| s.actor_loss),
+            alpha: mean(&|s| s.alpha),
+            entropy: mean(&|s| s.entropy),
+            mean_q: mean(&|s| s.mean_q),
+            disagreement: mean(&|s| s.q_std),
+            bc_loss: if stats.iter().all(|s| s.bc_loss.is_some()) {
+                mean(&|s| s.bc_loss.unwrap_or(f64::NAN))
+            } else {
+                f64::NAN
+            },
+        })
+    }
+
+    /// The current actor as a policy checkpoint (what the policy server loads).
+    pub fn policy_checkpoint(&self, version: u64, provenance: Provenance) -> anyhow::Result<Checkpoint> {
+        Ok(Checkpoint::from_actor(&self.sac.actor, version, provenance)?)
+    }
+}
+
+/// `react-learner bench`: prints the benchmark's records as JSON lines.
+pub fn bench(preset: &str) -> anyhow::Result<()> {
+    let cfg = BenchConfig::preset(preset)?;
+    let device = Device::cuda_if_available();
+    eprintln!("react-learner bench: preset {preset} on {}", react_rl::device_name(device));
+    for r in react_rl::bench::run(&cfg, device)? {
+        println!("{}", serde_json::to_string(&r)?);
+    }
+    Ok(())
+}

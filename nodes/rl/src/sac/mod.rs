@@ -1,0 +1,337 @@
+//! Soft actor-critic over batches of whole sequences (LEARNING.md): the LSTM actor, an
+//! ensemble of sequence critics with target copies, automatic or fixed temperature, and
+//! the offline behaviour-cloning term.
+//!
+//! One [`Sac::update`] on a [`Batch`] of `B` sequences of `S` transitions:
+//!
+//! 1. the actor runs once over all `S + 1` observations (zero LSTM state at the sequence
+//!    start), giving `ã_t ~ π(·|h_t)` and `log π(ã_t|h_t)` for `t = 0..=S`;
+//! 2. target: the target critics run over the same `S + 1` positions with the recorded
+//!    previous actions, so the value at position `t + 1` is `Q̃(s_{t+1}, ã_{t+1})` after
+//!    the recorded history up to `t` (the sequence branch only ever sees recorded actions;
+//!    only the instant branch sees `ã_{t+1}`). `y_t = r̂_t + γ(1 − d_t)[agg_i Q̃_i −
+//!    α log π(ã_{t+1})]`, no gradient;
+//! 3. critics: `Q_i(s_t, a_t)` over positions `0..S−1`, loss the mean over critics of the
+//!    masked MSE to `y`; one Adam step per critic;
+//! 4. actor: the updated critics' sequence contexts (no gradient; they do not depend on
+//!    the current action) and their heads at `ã_t`: loss `E[α log π − min_i Q_i] +
+//!    w_bc·E[(tanh μ − a_data)²]`;
+//! 5. temperature (when not fixed): loss `−log α · E[log π + H̄]`, `H̄ = −|A|` by default;
+//! 6. Polyak step of the targets.
+//!
+//! `r̂` is the reward standardised over the batch's loss positions (when on) times the
+//! reward scale. Every expectation is over the loss positions (`mask`): burn-in and
+//! padding are excluded, though their inputs still shape the recurrent state.
+
+mod batch;
+mod config;
+mod state;
+
+pub use batch::Batch;
+pub use config::SacConfig;
+pub use state::{LearnerMeta, LEARNER_FORMAT};
+
+use rand::SeedableRng;
+use rand_xoshiro::Xoshiro256PlusPlus;
+use serde::Serialize;
+use tch::nn::{self, Init};
+use tch::{Device, Kind, Tensor};
+
+use crate::actor::{squashed_sample, Actor, ActorConfig};
+use crate::checkpoint::CheckpointError;
+use crate::config::ConfigError;
+use crate::critic::CriticConfig;
+use crate::ensemble::{masked_mean, Ensemble};
+use crate::optim::Adam;
+use crate::replay::{ReplayBuffer, ReplayError, SampleSpec};
+use crate::store::StoreError;
+
+/// Why an update or a learner state was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum SacError {
+    #[error("config: {0}")]
+    Config(#[from] ConfigError),
+    #[error("batch: {0}")]
+    Batch(String),
+    #[error("replay: {0}")]
+    Replay(#[from] ReplayError),
+    #[error("{0}")]
+    Store(#[from] StoreError),
+    #[error("actor checkpoint: {0}")]
+    Checkpoint(#[from] CheckpointError),
+    #[error("learner state: {0}")]
+    State(String),
+}
+
+/// What one update did (one JSON object per update for the learner's log).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UpdateStats {
+    /// Updates done, this one included.
+    pub update: u64,
+    /// Mean over critics of the masked MSE to the target.
+    pub critic_loss: f64,
+    /// The actor loss, behaviour cloning included.
+    pub actor_loss: f64,
+    /// α used in this update's losses.
+    pub alpha: f64,
+    /// `−E[log π]` over the loss positions.
+    pub entropy: f64,
+    /// Mean `Q_i(s_t, a_t)` over critics and loss positions.
+    pub mean_q: f64,
+    /// Disagreement: the standard deviation across critics, averaged over positions.
+    pub q_std: f64,
+    /// Mean target `y`.
+    pub target_mean: f64,
+    /// The behaviour-cloning term (before its weight), when on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bc_loss: Option<f64>,
+    /// Target critics that entered the aggregation.
+    pub target_critics: Vec<usize>,
+    /// Transitions in the losses.
+    pub transitions: u64,
+}
+
+/// The learner: actor, critics, targets, temperature, optimisers, counters.
+#[derive(Debug)]
+pub struct Sac {
+    pub actor: Actor,
+    pub ensemble: Ensemble,
+    /// Holds `log_alpha` `[1]`.
+    pub temperature: nn::VarStore,
+    log_alpha: Tensor,
+    pub config: SacConfig,
+    actor_opt: Adam,
+    critic_opts: Vec<Adam>,
+    alpha_opt: Option<Adam>,
+    rng: Xoshiro256PlusPlus,
+    /// Gradient updates done.
+    pub updates: u64,
+    /// Episodes the caller reported learning from (bookkeeping for checkpoints).
+    pub episodes: u64,
+}
+
+impl Sac {
+    /// A fresh learner on `device` (call `tch::manual_seed` first for reproducible
+    /// weights; `config.seed` seeds the learner's own RNG).
+    pub fn new(
+        actor: &ActorConfig,
+        critic: &CriticConfig,
+        config: SacConfig,
+        device: Device,
+    ) -> Result<Self, SacError> {
+        actor.validate().map_err(|e| ConfigError::new("actor", e))?;
+        let actor = Actor::new(actor.clone(), device).map_err(|e| ConfigError::new("actor", e))?;
+        Self::with_actor(actor, critic, config)
+    }
+
+    /// A learner around an existing actor (e.g. one loaded from a checkpoint for offline
+    /// fine-tuning), with fresh critics on the actor's device.
+    pub fn with_actor(actor: Actor, critic: &CriticConfig, config: SacConfig) -> Result<Self, SacError> {
+        config.validate().map_err(|e| e.within("sac"))?;
+        critic.validate().map_err(|e| e.within("critic"))?;
+        let (o, a) = critic.io();
+        if (o, a) != (actor.config.obs_dim, actor.config.act_dim) {
+            return Err(ConfigError::new(
+                "critic.obs_dim",
+                format!(
+                    "critic takes {o} observations and {a} actions, the actor {} and {}",
+                    actor.config.obs_dim, actor.config.act_dim
+                ),
+            )
+            .into());
+        }
+        let device = actor.device();
+        let ensemble = Ensemble::new(critic, config.ensemble.critics, device).map_err(|e| e.within("critic"))?;
+        let temperature = nn::VarStore::new(device);
+        let init = config.fixed_alpha.unwrap_or(config.init_alpha).max(1e-12).ln();
+        let log_alpha = temperature.root().var("log_alpha", &[1], Init::Const(init));
+        let mut actor_opt = Adam::new(&[&actor.vs], config.lr_actor);
+        actor_opt.max_grad_norm = config.max_grad_norm;
+        let critic_opts = ensemble
+            .critics
+            .iter()
+            .map(|c| {
+                let mut o = Adam::new(&[c.var_store()], config.lr_critic);
+                o.max_grad_norm = config.max_grad_norm;
+                o
+            })
+            .collect();
+        let alpha_opt = config.fixed_alpha.is_none().then(|| Adam::new(&[&temperature], config.lr_alpha));
+        let rng = Xoshiro256PlusPlus::seed_from_u64(config.seed);
+        Ok(Self {
+            actor,
+            ensemble,
+            temperature,
+            log_alpha,
+            config,
+            actor_opt,
+            critic_opts,
+            alpha_opt,
+            rng,
+            updates: 0,
+            episodes: 0,
+        })
+    }
+
+    pub fn device(&self) -> Device {
+        self.actor.device()
+    }
+
+    /// The current temperature.
+    pub fn alpha(&self) -> f64 {
+        match self.config.fixed_alpha {
+            Some(a) => a,
+            None => self.log_alpha.double_value(&[0]).exp(),
+        }
+    }
+
+    pub fn target_entropy(&self) -> f64 {
+        self.config.target_entropy.unwrap_or(-(self.actor.config.act_dim as f64))
+    }
+
+    /// The learner's RNG (subset draws; [`Sac::update_from`] samples with it too).
+    pub fn rng_mut(&mut self) -> &mut Xoshiro256PlusPlus {
+        &mut self.rng
+    }
+
+    /// How [`Sac::update_from`] samples: the config's batch, sub-sequence and burn-in.
+    pub fn sample_spec(&self) -> SampleSpec {
+        SampleSpec { batch: self.config.batch, seq_len: self.config.seq_len, burn_in: self.config.burn_in }
+    }
+
+    /// `updates` updates, each on a fresh batch sampled from `replay` with the learner's
+    /// RNG onto the learner's device.
+    pub fn update_from(&mut self, replay: &ReplayBuffer, updates: usize) -> Result<Vec<UpdateStats>, SacError> {
+        let spec = self.sample_spec();
+        let device = self.device();
+        let mut out = Vec::with_capacity(updates);
+        for _ in 0..updates {
+            let batch = replay.sample(&spec, &mut self.rng, device)?;
+            out.push(self.update(&batch)?);
+        }
+        Ok(out)
+    }
+
+    /// `r̂`: standardised over the loss positions (when on), times the reward scale.
+    fn scaled_reward(&self, reward: &Tensor, mask: &Tensor) -> Tensor {
+        let r = if self.config.standardise_rewards {
+            let mean = masked_mean(reward, mask);
+            let var = masked_mean(&(reward - &mean).square(), mask);
+            (reward - mean) / (var.sqrt() + 1e-8)
+        } else {
+            reward.shallow_clone()
+        };
+        r * self.config.reward_scale
+    }
+
+    /// One SAC update on `batch` (see the module doc). The batch is moved to the
+    /// learner's device if it is elsewhere.
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats, SacError> {
+        let (obs_dim, act_dim) = (self.actor.config.obs_dim, self.actor.config.act_dim);
+        batch.validate(obs_dim, act_dim).map_err(SacError::Batch)?;
+        let moved;
+        let batch = if batch.device() == self.device() {
+            batch
+        } else {
+            moved = batch.to_device(self.device());
+            &moved
+        };
+        let (b, s) = batch.dims();
+        let transitions = batch.mask.sum(Kind::Double).double_value(&[]);
+        if transitions < 0.5 {
+            return Err(SacError::Batch("no transition has mask 1".into()));
+        }
+        let mask = batch.mask.unsqueeze(-1);
+        let (obs_t, prev_t) = (batch.obs.narrow(1, 0, s), batch.prev_action.narrow(1, 0, s));
+        let obs_next = batch.obs.narrow(1, 1, s);
+        let alpha = self.alpha();
+        let gamma = self.config.gamma;
+
+        // 1. The policy over all S + 1 positions.
+        let (mean, log_std, _) = self.actor.forward(&batch.obs, &batch.prev_action, &self.actor.zero_state(b));
+        let pi = squashed_sample(&mean, &log_std);
+
+        // 2. The target.
+        let (y, target_critics) = {
+            let _g = tch::no_grad_guard();
+            let reward = self.scaled_reward(&batch.reward, &batch.mask).unsqueeze(-1);
+            let not_done = (batch.done.ones_like() - &batch.done).unsqueeze(-1);
+            let a_next = pi.action.narrow(1, 1, s).detach();
+            let logp_next = pi.log_prob.narrow(1, 1, s).detach();
+            let q: Vec<Tensor> = self
+                .ensemble
+                .targets
+                .iter()
+                .map(|t| t.head(&obs_next, &a_next, &t.context(&batch.obs, &batch.prev_action).narrow(1, 1, s)))
+                .collect();
+            let (agg, chosen) = self.config.ensemble.target.aggregate(&q, &mask, &mut self.rng);
+            (reward + not_done * gamma * (agg - logp_next * alpha), chosen)
+        };
+
+        // 3. The critics, one backward each (their parameters are disjoint, so this is
+        // the gradient of the mean loss, with a peak memory of one critic's graph).
+        let n = self.ensemble.len() as f64;
+        let mut critic_loss = 0.0;
+        let mut qs = Vec::with_capacity(self.ensemble.len());
+        for (critic, opt) in self.ensemble.critics.iter().zip(&mut self.critic_opts) {
+            let q = critic.forward(&obs_t, &batch.action, &prev_t);
+            let loss = masked_mean(&(&q - &y).square(), &mask);
+            opt.zero_grad();
+            (&loss / n).backward();
+            opt.step();
+            critic_loss += loss.double_value(&[]) / n;
+            qs.push(q.detach());
+        }
+
+        // 4. The actor against the updated critics.
+        let contexts: Vec<Tensor> = {
+            let _g = tch::no_grad_guard();
+            self.ensemble.critics.iter().map(|c| c.context(&obs_t, &prev_t)).collect()
+        };
+        let a_pi = pi.action.narrow(1, 0, s);
+        let logp = pi.log_prob.narrow(1, 0, s);
+        let q_pi: Vec<Tensor> =
+            self.ensemble.critics.iter().zip(&contexts).map(|(c, ctx)| c.head(&obs_t, &a_pi, ctx)).collect();
+        let min_q = Tensor::stack(&q_pi, 0).amin(0, false);
+        let mut actor_loss = masked_mean(&(&logp * alpha - min_q), &mask);
+        let bc_loss = (self.config.bc_weight > 0.0).then(|| {
+            let bc = masked_mean(&(mean.narrow(1, 0, s).tanh() - &batch.action).square(), &mask);
+            actor_loss = &actor_loss + &bc * self.config.bc_weight;
+            bc.double_value(&[])
+        });
+        self.actor_opt.zero_grad();
+        actor_loss.backward();
+        self.actor_opt.step();
+
+        // 5. The temperature.
+        let mean_logp = masked_mean(&logp.detach(), &mask);
+        if let Some(opt) = &mut self.alpha_opt {
+            let target = self.config.target_entropy.unwrap_or(-(act_dim as f64));
+            let loss = -(&self.log_alpha * (&mean_logp + target)).sum(Kind::Float);
+            opt.zero_grad();
+            loss.backward();
+            opt.step();
+        }
+
+        // 6. The targets.
+        self.ensemble.soft_update(self.config.tau);
+        self.updates += 1;
+
+        let stack = Tensor::stack(&qs, 0);
+        let q_std =
+            if qs.len() > 1 { masked_mean(&stack.std_dim(0, false, false), &mask).double_value(&[]) } else { 0.0 };
+        Ok(UpdateStats {
+            update: self.updates,
+            critic_loss,
+            actor_loss: actor_loss.double_value(&[]),
+            alpha,
+            entropy: -mean_logp.double_value(&[]),
+            mean_q: masked_mean(&stack.mean_dim(0, false, Kind::Float), &mask).double_value(&[]),
+            q_std,
+            target_mean: masked_mean(&y, &mask).double_value(&[]),
+            bc_loss,
+            target_critics,
+            transitions: transitions as u64,
+        })
+    }
+}

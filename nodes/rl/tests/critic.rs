@@ -1,0 +1,142 @@
+//! Critics: strict causality, configs (presets, serde, validation naming the field),
+//! target copies and safetensors round trips. Small preset, CPU.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use react_rl::critic::{copy_of, CriticConfig, CriticKind};
+use react_rl::mamba::ScanImpl;
+use react_rl::store;
+use tch::{Device, Kind, Tensor};
+
+fn inputs(b: i64, l: i64) -> (Tensor, Tensor, Tensor) {
+    let o = (Kind::Float, Device::Cpu);
+    (Tensor::randn([b, l, 65], o), Tensor::rand([b, l, 2], o) * 2 - 1, Tensor::rand([b, l, 2], o) * 2 - 1)
+}
+
+fn max_abs(a: &Tensor) -> f64 {
+    a.abs().max().double_value(&[])
+}
+
+/// Perturbing every input after τ leaves Q at 0..=τ unchanged; perturbing the input at τ
+/// changes Q at τ (the test would pass vacuously for a constant network otherwise).
+fn check_causal(cfg: &CriticConfig) {
+    tch::manual_seed(3);
+    let critic = cfg.build(Device::Cpu).unwrap();
+    let (l, tau) = (150, 97);
+    let (obs, act, prev) = inputs(2, l);
+    let q = critic.forward(&obs, &act, &prev);
+    assert_eq!(q.size(), [2, l, 1]);
+    let bump = |x: &Tensor, from: i64| {
+        let y = x.copy();
+        let _ = y
+            .narrow(1, from, l - from)
+            .g_add_(&(Tensor::randn([2, l - from, x.size()[2]], (Kind::Float, Device::Cpu)) * 3.0));
+        y
+    };
+    let q2 = critic.forward(&bump(&obs, tau + 1), &bump(&act, tau + 1), &bump(&prev, tau + 1));
+    let before = max_abs(&(q2.narrow(1, 0, tau + 1) - q.narrow(1, 0, tau + 1)));
+    assert!(before == 0.0, "{:?}: Q before τ moved by {before}", cfg.kind());
+    let after = max_abs(&(q2.narrow(1, tau + 1, l - tau - 1) - q.narrow(1, tau + 1, l - tau - 1)));
+    assert!(after > 1e-4, "{:?}: Q after τ did not move ({after})", cfg.kind());
+    // The previous action at τ + 1 reaches Q at τ + 1 through the sequence branch only.
+    let q3 = critic.forward(&obs, &act, &bump(&prev, tau + 1));
+    let seq = max_abs(&(q3.narrow(1, tau + 1, 1) - q.narrow(1, tau + 1, 1)));
+    assert!(seq > 1e-5, "{:?}: a_prev does not reach Q ({seq})", cfg.kind());
+}
+
+#[test]
+fn mamba_critic_is_strictly_causal() {
+    // L = 150 with chunk 64: three chunks, the last one partial.
+    check_causal(&CriticConfig::small(CriticKind::Mamba));
+}
+
+#[test]
+fn lstm_critic_is_strictly_causal() {
+    check_causal(&CriticConfig::small(CriticKind::Lstm));
+}
+
+#[test]
+fn mlp_critic_ignores_the_sequence() {
+    tch::manual_seed(4);
+    let c = CriticConfig::small(CriticKind::Mlp).build(Device::Cpu).unwrap();
+    let (obs, act, prev) = inputs(2, 20);
+    let q = c.forward(&obs, &act, &prev);
+    let q_shifted = c.forward(&obs.narrow(1, 10, 10), &act.narrow(1, 10, 10), &prev.narrow(1, 10, 10));
+    assert!(max_abs(&(q.narrow(1, 10, 10) - q_shifted)) < 1e-6);
+}
+
+#[test]
+fn mamba_critic_with_chunked_and_naive_scans_agree() {
+    let mut cfg = CriticConfig::small(CriticKind::Mamba);
+    tch::manual_seed(5);
+    let a = cfg.build(Device::Cpu).unwrap();
+    if let CriticConfig::Mamba(m) = &mut cfg {
+        m.mamba.scan = ScanImpl::Naive;
+    }
+    let mut b = cfg.build(Device::Cpu).unwrap();
+    b.var_store_mut().copy(a.var_store()).unwrap();
+    let (obs, act, prev) = inputs(2, 130);
+    let d = max_abs(&(a.forward(&obs, &act, &prev) - b.forward(&obs, &act, &prev)));
+    assert!(d < 1e-4, "{d}");
+}
+
+#[test]
+fn presets_have_the_papers_sizes_and_configs_round_trip_through_json() {
+    let paper = CriticConfig::paper(CriticKind::Mamba);
+    let CriticConfig::Mamba(m) = &paper else { panic!() };
+    assert_eq!((m.hidden, m.mamba.d_model, m.mamba.d_state, m.mamba.d_conv, m.mamba.expand), (512, 512, 64, 4, 2));
+    assert_eq!((m.obs_dim, m.act_dim), (65, 2));
+    for kind in [CriticKind::Mamba, CriticKind::Lstm, CriticKind::Mlp] {
+        for cfg in [CriticConfig::paper(kind), CriticConfig::small(kind)] {
+            cfg.validate().unwrap();
+            let json = serde_json::to_string(&cfg).unwrap();
+            assert_eq!(serde_json::from_str::<CriticConfig>(&json).unwrap(), cfg, "{json}");
+        }
+    }
+    let json = serde_json::to_string(&CriticConfig::small(CriticKind::Mamba)).unwrap();
+    assert!(json.contains(r#""kind":"mamba""#), "{json}");
+}
+
+#[test]
+fn unknown_fields_are_refused_and_validation_names_the_field() {
+    let bad = r#"{"kind":"lstm","obs_dim":65,"act_dim":2,"hidden":64,"lstm_hidden":32,"dropout":0.1}"#;
+    let e = serde_json::from_str::<CriticConfig>(bad).unwrap_err().to_string();
+    assert!(e.contains("dropout"), "{e}");
+    let bad = r#"{"kind":"mamba","obs_dim":65,"act_dim":2,"hidden":64,"mamba":{"d_model":32,"d_state":8,"d_conv":4,"expand":2,"d_stat":3}}"#;
+    let e = serde_json::from_str::<CriticConfig>(bad).unwrap_err().to_string();
+    assert!(e.contains("d_stat"), "{e}");
+    let mut cfg = CriticConfig::small(CriticKind::Mamba);
+    if let CriticConfig::Mamba(m) = &mut cfg {
+        m.mamba.d_state = 0;
+    }
+    let e = cfg.validate().unwrap_err();
+    assert_eq!(e.field, "mamba.d_state", "{e}");
+    assert!(cfg.build(Device::Cpu).is_err());
+}
+
+#[test]
+fn target_copies_and_safetensors_files_reproduce_the_critic() {
+    let dir = tempfile::tempdir().unwrap();
+    for kind in [CriticKind::Mamba, CriticKind::Lstm, CriticKind::Mlp] {
+        tch::manual_seed(6);
+        let cfg = CriticConfig::small(kind);
+        let c = cfg.build(Device::Cpu).unwrap();
+        let (obs, act, prev) = inputs(1, 30);
+        let q = c.forward(&obs, &act, &prev);
+        let t = copy_of(c.as_ref()).unwrap();
+        assert_eq!(max_abs(&(t.forward(&obs, &act, &prev) - &q)), 0.0);
+        let path = dir.path().join(format!("{kind:?}.safetensors"));
+        store::save_vars(c.var_store(), &path).unwrap();
+        let mut fresh = cfg.build(Device::Cpu).unwrap();
+        assert!(max_abs(&(fresh.forward(&obs, &act, &prev) - &q)) > 0.0);
+        store::load_vars(fresh.var_store_mut(), &path).unwrap();
+        assert_eq!(max_abs(&(fresh.forward(&obs, &act, &prev) - &q)), 0.0);
+        // Another architecture's file is refused by name, and changes nothing.
+        let mut other = CriticConfig::small(if kind == CriticKind::Mlp { CriticKind::Lstm } else { CriticKind::Mlp })
+            .build(Device::Cpu)
+            .unwrap();
+        let before = other.forward(&obs, &act, &prev);
+        let e = store::load_vars(other.var_store_mut(), &path).unwrap_err().to_string();
+        assert!(e.contains("tensor"), "{e}");
+        assert_eq!(max_abs(&(other.forward(&obs, &act, &prev) - before)), 0.0);
+    }
+}

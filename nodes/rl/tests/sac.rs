@@ -1,0 +1,187 @@
+//! The SAC update: temperature direction, the behaviour-cloning value, configs, and the
+//! learner state's round trip (a resumed learner continues exactly). Small preset, CPU.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use react_rl::actor::{Actor, ActorConfig};
+use react_rl::critic::{CriticConfig, CriticKind};
+use react_rl::{Episode, EpisodeMeta, Provenance, ReplayBuffer, Sac, SacConfig, SacError};
+use tch::{Device, Kind, Tensor};
+
+fn replay(episodes: u64, l: usize, seed: i64) -> ReplayBuffer {
+    tch::manual_seed(seed);
+    let mut buf = ReplayBuffer::new(1 << 26);
+    for id in 0..episodes {
+        let obs = Vec::<f32>::try_from(Tensor::randn([(l as i64 + 1) * 65], (Kind::Float, Device::Cpu))).unwrap();
+        let act = Vec::<f32>::try_from(Tensor::rand([l as i64 * 2], (Kind::Float, Device::Cpu)) * 2 - 1).unwrap();
+        let rew = Vec::<f32>::try_from(Tensor::randn([l as i64], (Kind::Float, Device::Cpu))).unwrap();
+        let meta = EpisodeMeta { id, speed_mps: 15.0, policy_version: 0, source: "test".into(), terminal: false };
+        buf.push(Episode::new(&obs, &act, &rew, (65, 2), meta).unwrap()).unwrap();
+    }
+    buf
+}
+
+/// libtorch's RNG is global and the tests of a file run on parallel threads: every test
+/// that draws holds this, so each sees only its own draws.
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    let guard = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    // Small tensors: one libtorch thread is faster than two (and far faster on a busy
+    // machine).
+    tch::set_num_threads(1);
+    guard
+}
+
+fn small_sac(cfg: SacConfig, kind: CriticKind) -> Sac {
+    tch::manual_seed(11);
+    Sac::new(&ActorConfig::small(), &CriticConfig::small(kind), cfg, Device::Cpu).unwrap()
+}
+
+fn config() -> SacConfig {
+    SacConfig { batch: 3, seq_len: Some(24), burn_in: 4, ..SacConfig::small() }
+}
+
+/// Sets the actor's heads to constants: mean `mu`, log-std `log_std`, everywhere.
+fn pin_policy(actor: &Actor, mu: f64, log_std: f64) {
+    tch::no_grad(|| {
+        for (lin, v) in [(&actor.mean, mu), (&actor.log_std, log_std)] {
+            let _ = lin.ws.shallow_clone().zero_();
+            let _ = lin.bs.as_ref().unwrap().shallow_clone().fill_(v);
+        }
+    });
+}
+
+#[test]
+fn temperature_rises_when_entropy_is_below_target_and_falls_above() {
+    let _serial = serial();
+    let buf = replay(2, 30, 1);
+    // log σ = −5: entropy ≈ 2·(−5 + 1.42) ≪ −|A| = −2.
+    let mut sac = small_sac(config(), CriticKind::Mlp);
+    pin_policy(&sac.actor, 0.0, -5.0);
+    let a0 = sac.alpha();
+    let s = sac.update_from(&buf, 1).unwrap().remove(0);
+    assert!(s.entropy < -2.0, "{s:?}");
+    assert!(sac.alpha() > a0, "α {a0} → {}", sac.alpha());
+    // σ = 1, μ = 0: a tanh-Gaussian close to uniform, entropy ≈ 2·0.7 > −2.
+    let mut sac = small_sac(config(), CriticKind::Mlp);
+    pin_policy(&sac.actor, 0.0, 0.0);
+    let s = sac.update_from(&buf, 1).unwrap().remove(0);
+    assert!(s.entropy > -2.0, "{s:?}");
+    assert!(sac.alpha() < a0, "α {a0} → {}", sac.alpha());
+    // Fixed α does not move.
+    let mut sac = small_sac(config().offline(), CriticKind::Mlp);
+    sac.update_from(&buf, 2).unwrap();
+    assert_eq!(sac.alpha(), 0.1);
+}
+
+#[test]
+fn offline_behaviour_cloning_term_has_the_hand_computed_value() {
+    let _serial = serial();
+    let buf = replay(1, 16, 2);
+    let mut sac = small_sac(SacConfig { batch: 1, seq_len: None, ..config().offline() }, CriticKind::Mlp);
+    pin_policy(&sac.actor, 0.5, -1.0);
+    let s = sac.update_from(&buf, 1).unwrap().remove(0);
+    // mean((tanh 0.5 − a)²) over the episode's recorded actions.
+    let a = &buf.episodes().next().unwrap().action;
+    let want = (a - 0.5f64.tanh()).square().mean(Kind::Double).double_value(&[]);
+    let got = s.bc_loss.expect("bc on offline");
+    assert!((got - want).abs() < 1e-6, "bc {got}, hand {want}");
+    assert_eq!(s.alpha, 0.1);
+    // Online: no BC term.
+    let mut online = small_sac(config(), CriticKind::Mlp);
+    assert!(online.update_from(&buf, 1).unwrap()[0].bc_loss.is_none());
+}
+
+#[test]
+fn updates_report_finite_stats_for_every_critic_kind_and_aggregation() {
+    let _serial = serial();
+    let buf = replay(3, 40, 3);
+    for kind in [CriticKind::Mamba, CriticKind::Lstm, CriticKind::Mlp] {
+        let mut cfg = config();
+        cfg.ensemble.critics = 3;
+        cfg.ensemble.target = react_rl::TargetAggregation::Redq { subset: 2 };
+        let mut sac = small_sac(cfg, kind);
+        let stats = sac.update_from(&buf, 2).unwrap();
+        let s = &stats[1];
+        assert_eq!(s.update, 2);
+        assert_eq!(s.target_critics.len(), 2);
+        assert!(s.q_std > 0.0, "{kind:?}: independently initialised critics disagree");
+        // 3 windows of 24 transitions, 4 of burn-in unless a window starts at step 0.
+        assert!([60, 64, 68, 72].contains(&s.transitions), "{}", s.transitions);
+        for v in [s.critic_loss, s.actor_loss, s.alpha, s.entropy, s.mean_q, s.q_std, s.target_mean] {
+            assert!(v.is_finite(), "{kind:?}: {s:?}");
+        }
+    }
+}
+
+#[test]
+fn configs_validate_with_the_field_named() {
+    let _serial = serial();
+    SacConfig::paper().validate().unwrap();
+    SacConfig::small().validate().unwrap();
+    let p = SacConfig::paper();
+    assert_eq!((p.batch, p.seq_len, p.updates_per_episode, p.gamma, p.tau), (6, None, 40, 0.99, 0.05));
+    assert_eq!((p.lr_actor, p.reward_scale, p.ensemble.critics), (3e-4, 10.0, 2));
+    let e = SacConfig { tau: 1.5, ..SacConfig::paper() }.validate().unwrap_err();
+    assert_eq!(e.field, "tau");
+    let mut c = SacConfig::paper();
+    c.ensemble.critics = 11;
+    assert_eq!(c.validate().unwrap_err().field, "ensemble.critics");
+    let e = Sac::new(&ActorConfig::small(), &CriticConfig::small(CriticKind::Mlp), c, Device::Cpu).unwrap_err();
+    assert!(e.to_string().contains("sac.ensemble.critics"), "{e}");
+    let mut critic = CriticConfig::small(CriticKind::Lstm);
+    if let CriticConfig::Lstm(l) = &mut critic {
+        l.obs_dim = 64;
+    }
+    let e = Sac::new(&ActorConfig::small(), &critic, SacConfig::small(), Device::Cpu).unwrap_err();
+    assert!(matches!(e, SacError::Config(_)) && e.to_string().contains("obs_dim"), "{e}");
+    let json = serde_json::to_string(&SacConfig::small().offline()).unwrap();
+    assert_eq!(serde_json::from_str::<SacConfig>(&json).unwrap(), SacConfig::small().offline());
+    assert!(serde_json::from_str::<SacConfig>(&json.replace("\"gamma\"", "\"gama\"")).is_err());
+}
+
+#[test]
+fn learner_state_round_trips_and_resumes_exactly() {
+    let _serial = serial();
+    let buf = replay(3, 40, 4);
+    let dir = tempfile::tempdir().unwrap();
+    let mut sac = small_sac(config(), CriticKind::Mamba);
+    sac.update_from(&buf, 3).unwrap();
+    sac.episodes = 7;
+    sac.save(dir.path(), 3, Provenance { source: "test".into(), ..Default::default() }).unwrap();
+    let mut back = Sac::load(dir.path(), Device::Cpu).unwrap();
+    assert_eq!((back.updates, back.episodes, back.alpha()), (3, 7, sac.alpha()));
+    let same = |a: &tch::nn::VarStore, b: &tch::nn::VarStore| {
+        let (a, b) = (a.variables(), b.variables());
+        assert_eq!(a.len(), b.len());
+        for (k, v) in &a {
+            assert_eq!((v - &b[k]).abs().max().double_value(&[]), 0.0, "{k}");
+        }
+    };
+    same(&sac.actor.vs, &back.actor.vs);
+    for i in 0..2 {
+        same(sac.ensemble.critics[i].var_store(), back.ensemble.critics[i].var_store());
+        same(sac.ensemble.targets[i].var_store(), back.ensemble.targets[i].var_store());
+    }
+    // The actor is a policy checkpoint the policy server loads as it is.
+    let ckpt = react_rl::Checkpoint::load(&dir.path().join("actor")).unwrap();
+    assert_eq!(ckpt.sidecar.version, 3);
+    // Same RNG, moments and weights: the next updates are identical.
+    tch::manual_seed(99);
+    let a = sac.update_from(&buf, 2).unwrap();
+    tch::manual_seed(99);
+    let b = back.update_from(&buf, 2).unwrap();
+    assert_eq!(a, b);
+    // A missing file is an error naming it.
+    std::fs::remove_file(dir.path().join("target1.safetensors")).unwrap();
+    let e = Sac::load(dir.path(), Device::Cpu).unwrap_err().to_string();
+    assert!(e.contains("target1"), "{e}");
+}
+
+#[test]
+fn the_learner_can_move_to_another_thread() {
+    fn send<T: Send>() {}
+    send::<Sac>();
+    send::<ReplayBuffer>();
+    send::<Box<dyn react_rl::Critic>>();
+}
