@@ -33,6 +33,7 @@ bench:
 	  ./target/release/react-policy-server bench --json && \
 	  ./target/release/react bench tunnel --json && \
 	  ./target/release/react-logger bench --json && \
+	  ./target/release/react-learner bench --preset small && \
 	  ./target/release/react-rl-info
 
 # The main job: the simulated tunnel (see README).

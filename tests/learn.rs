@@ -52,4 +52,20 @@ fn online_training_releases_versions_that_reach_the_policy_server() {
     for f in ["learner.json", "trainer.json", "replay.safetensors"] {
         assert!(state.join(f).is_file(), "{f} missing in {}", state.display());
     }
+
+    // Offline: the same recording becomes training data for the offline update.
+    let offline = dir.path().join("offline");
+    let o = Command::new(workspace_bin("react-learner"))
+        .args(["train", "--from"])
+        .arg(&out)
+        .args(["--updates", "3", "--out"])
+        .arg(&offline)
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success(), "{text}");
+    assert!(text.contains("3 episodes, 3 updates"), "{text}");
+    assert!(offline.join("policy.safetensors").is_file() && offline.join("policy.json").is_file());
+    let sidecar = std::fs::read_to_string(offline.join("policy.json")).unwrap();
+    assert!(sidecar.contains("\"offline\""), "{sidecar}");
 }

@@ -60,8 +60,18 @@ enum Cmd {
     },
     /// Critic-ensemble update throughput (chunked vs naive scan) and actor batch inference (JSON lines).
     Bench {
-        #[arg(long, default_value = "paper", value_parser = ["paper", "small"])]
+        #[arg(long, default_value = "small", value_parser = ["paper", "small"])]
         preset: String,
+        /// Sequences per batch [default: 6, the lab's].
+        #[arg(long)]
+        batch: Option<usize>,
+        /// Sequence length [default: 4096]. The paper networks at 6 × 4096 need ~30 GB per
+        /// critic for autograd: use e.g. --batch 1 --seq-len 1024 on a CPU machine.
+        #[arg(long)]
+        seq_len: Option<usize>,
+        /// Skip the naive scan (minutes at paper size on a CPU).
+        #[arg(long)]
+        no_naive: bool,
         /// Accepted for symmetry with the other benches: output is always JSON lines.
         #[arg(long)]
         json: bool,
@@ -121,7 +131,9 @@ fn main() -> ExitCode {
                 Err(anyhow::anyhow!("say --in-process or --from <runs>"))
             }
         }),
-        Cmd::Bench { preset, json: _ } => react_learner::trainer::bench(&preset),
+        Cmd::Bench { preset, batch, seq_len, no_naive, json: _ } => {
+            react_learner::trainer::bench(&preset, batch, seq_len, !no_naive)
+        }
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

@@ -350,8 +350,11 @@ impl Trainer {
 }
 
 /// `react-learner bench`: prints the benchmark's records as JSON lines.
-pub fn bench(preset: &str) -> anyhow::Result<()> {
-    let cfg = BenchConfig::preset(preset)?;
+pub fn bench(preset: &str, batch: Option<usize>, seq_len: Option<usize>, naive: bool) -> anyhow::Result<()> {
+    let mut cfg = BenchConfig::preset(preset)?;
+    cfg.batch = batch.unwrap_or(cfg.batch);
+    cfg.seq_len = seq_len.unwrap_or(cfg.seq_len);
+    cfg.naive = naive;
     let device = Device::cuda_if_available();
     eprintln!("react-learner bench: preset {preset} on {}", react_rl::device_name(device));
     for r in react_rl::bench::run(&cfg, device)? {

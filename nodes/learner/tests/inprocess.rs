@@ -1,0 +1,39 @@
+//! In-process training end to end on the small preset: simulators stepped with the actor,
+//! the episode protocol, updates, the curve, the figure and the checkpoints.
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use react_learner::inprocess::{train, InProcessOptions};
+use react_learner::trainer::{Trainer, TrainerConfig};
+
+#[test]
+fn in_process_training_writes_curve_figure_and_resumable_state() {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = InProcessOptions {
+        trainer: TrainerConfig::preset("small", "mamba", 3).unwrap(),
+        envs: 2,
+        speeds: vec![12.0, 18.0],
+        seed: 3,
+        episodes: 2,
+        max_minutes: None,
+        baseline_ticks: 100,
+        interaction_ticks: 300,
+        updates_per_episode: 2,
+        out: dir.path().to_path_buf(),
+        checkpoint_every: 1,
+    };
+    let curve = train(&opts).unwrap();
+    assert_eq!(curve.len(), 2);
+    for p in &curve {
+        assert!(p.episode_return.is_finite() && p.drag_change_pct.is_finite() && p.critic_loss.is_finite(), "{p:?}");
+        assert!(p.disagreement.is_finite() && p.disagreement >= 0.0);
+    }
+    assert_eq!(curve[1].updates, 4);
+    let lines = std::fs::read_to_string(dir.path().join("curve.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 2);
+    let png = std::fs::read(dir.path().join("learning-curve.png")).unwrap();
+    assert!(png.starts_with(b"\x89PNG") && png.len() > 5000);
+    // Both envs' episodes are in the buffer of the saved state, and it resumes.
+    let t = Trainer::load(&dir.path().join("learner")).unwrap();
+    assert_eq!((t.updates_done(), t.buffered_episodes()), (4, 4));
+    react_rl::Checkpoint::load(&dir.path().join("policy.safetensors")).unwrap();
+}
