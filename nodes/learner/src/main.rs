@@ -57,6 +57,12 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value_t = 10)]
         checkpoint_every: usize,
+        /// Target entropy of the automatic temperature [default: −|A| = −2].
+        #[arg(long, allow_negative_numbers = true)]
+        target_entropy: Option<f64>,
+        /// A fixed temperature α instead of the automatic one.
+        #[arg(long)]
+        alpha: Option<f64>,
     },
     /// Critic-ensemble update throughput (chunked vs naive scan) and actor batch inference (JSON lines).
     Bench {
@@ -101,36 +107,40 @@ fn main() -> ExitCode {
             evaluation,
             out,
             checkpoint_every,
-        } => TrainerConfig::preset(&preset, &critic, seed).and_then(|trainer| {
-            if in_process {
-                let opts = react_learner::inprocess::InProcessOptions {
-                    updates_per_episode: updates.unwrap_or(trainer.updates_per_episode()),
-                    trainer,
-                    envs,
-                    speeds,
-                    seed,
-                    episodes,
-                    max_minutes: minutes,
-                    baseline_ticks,
-                    interaction_ticks,
-                    out,
-                    checkpoint_every,
-                };
-                react_learner::inprocess::train(&opts).map(|_| ())
-            } else if !from.is_empty() {
-                let opts = react_learner::offline::OfflineOptions {
-                    trainer,
-                    runs: from,
-                    updates: updates.unwrap_or(1000),
-                    include_evaluation: evaluation,
-                    out,
-                    max_gap_fraction: 0.02,
-                };
-                react_learner::offline::train(&opts)
-            } else {
-                Err(anyhow::anyhow!("say --in-process or --from <runs>"))
-            }
-        }),
+            target_entropy,
+            alpha,
+        } => TrainerConfig::preset(&preset, &critic, seed)
+            .and_then(|t| t.with_temperature(target_entropy, alpha))
+            .and_then(|trainer| {
+                if in_process {
+                    let opts = react_learner::inprocess::InProcessOptions {
+                        updates_per_episode: updates.unwrap_or(trainer.updates_per_episode()),
+                        trainer,
+                        envs,
+                        speeds,
+                        seed,
+                        episodes,
+                        max_minutes: minutes,
+                        baseline_ticks,
+                        interaction_ticks,
+                        out,
+                        checkpoint_every,
+                    };
+                    react_learner::inprocess::train(&opts).map(|_| ())
+                } else if !from.is_empty() {
+                    let opts = react_learner::offline::OfflineOptions {
+                        trainer,
+                        runs: from,
+                        updates: updates.unwrap_or(1000),
+                        include_evaluation: evaluation,
+                        out,
+                        max_gap_fraction: 0.02,
+                    };
+                    react_learner::offline::train(&opts)
+                } else {
+                    Err(anyhow::anyhow!("say --in-process or --from <runs>"))
+                }
+            }),
         Cmd::Bench { preset, batch, seq_len, no_naive, json: _ } => {
             react_learner::trainer::bench(&preset, batch, seq_len, !no_naive)
         }

@@ -86,6 +86,23 @@ impl TrainerConfig {
         Ok(c)
     }
 
+    /// The preset's SAC settings with another target entropy and/or a fixed α.
+    pub fn with_temperature(mut self, target_entropy: Option<f64>, fixed_alpha: Option<f64>) -> anyhow::Result<Self> {
+        if target_entropy.is_none() && fixed_alpha.is_none() {
+            return Ok(self);
+        }
+        let mut s = self.sac_config()?;
+        if let Some(h) = target_entropy {
+            s.target_entropy = Some(h);
+        }
+        if let Some(a) = fixed_alpha {
+            s.fixed_alpha = Some(a);
+        }
+        self.sac = Some(s);
+        self.validate()?;
+        Ok(self)
+    }
+
     fn err(field: &str, e: impl std::fmt::Display) -> TrainerConfigError {
         TrainerConfigError { field: field.into(), problem: e.to_string() }
     }
