@@ -278,7 +278,15 @@ async fn conduct(
         complete: false,
     };
     let progress = Progress::new(phases.len());
-    let mut driver = Driver { links: &mut links, derived, last_seq: None, progress: &progress, shutdown, run_dir };
+    let mut driver = Driver {
+        links: &mut links,
+        derived,
+        last_seq: None,
+        progress: &progress,
+        shutdown,
+        run_dir,
+        expected_policy: None,
+    };
     let t_run = Instant::now();
     for phase in phases {
         if shutdown.is_triggered() {
@@ -348,6 +356,9 @@ struct Driver<'a> {
     progress: &'a Progress,
     shutdown: &'a Shutdown,
     run_dir: &'a Path,
+    /// The policy version the learner's last `Ready` announced (label `v<N>`): the next
+    /// interaction waits until the policy server runs it.
+    expected_policy: Option<u64>,
 }
 
 impl Driver<'_> {
@@ -475,6 +486,9 @@ impl Driver<'_> {
                 let e = e.msg;
                 if e.event == PhaseEvent::Ready && e.episode == p.episode {
                     ready = true;
+                    if let Some(v) = e.label.strip_prefix('v').and_then(|v| v.parse::<u64>().ok()) {
+                        self.expected_policy = Some(v);
+                    }
                 }
             }
             if switched.is_none() && !retried && seq >= start_seq + SWITCH_RETRY_TICKS {
@@ -526,15 +540,18 @@ impl Driver<'_> {
         Ok(path.to_string_lossy().into_owned())
     }
 
-    /// Frames until a command from `mode`'s controller appears (mode re-sent every
-    /// [`SWITCH_RETRY_TICKS`]); returns the first frame after it.
+    /// Frames until a command from `mode`'s controller appears (for `policy`: running the
+    /// version the learner last announced), the mode re-sent every [`SWITCH_RETRY_TICKS`];
+    /// returns the first frame after it.
     async fn wait_for_controller(&mut self, mode: &ControlMode, timeout_s: f64) -> anyhow::Result<SensorFrame> {
         let t0 = Instant::now();
         let mut since_sent = 0u64;
         loop {
             let frame = self.next_frame().await?;
             while let Some(c) = self.links.cmds.try_recv() {
-                if answered_by(&c.msg.controller, &mode.controller) {
+                let current =
+                    mode.controller != "policy" || self.expected_policy.is_none_or(|v| c.msg.policy_version >= v);
+                if answered_by(&c.msg.controller, &mode.controller) && current {
                     return self.next_frame().await;
                 }
             }
