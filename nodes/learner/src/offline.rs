@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use react_messages::rig::RigGeometry;
+use react_messages::topics::MessageKind;
 use react_messages::{EpisodeEvent, FlapCommand, SensorFrame};
 use react_rl::checkpoint::Provenance;
 use react_rl::obs::ObservationSpec;
@@ -44,20 +45,24 @@ pub fn episodes_of(run: &Path, config: AssemblyConfig) -> anyhow::Result<Vec<Rec
         }
     };
     for m in &contents.messages {
-        let t = &*m.topic;
-        if t.ends_with("/sensors") {
-            if let Ok(f) = m.decode::<SensorFrame>() {
-                latest = latest.max(f.seq);
-                a.on_frame(&f);
+        match MessageKind::of_key(&m.topic) {
+            Some(MessageKind::SensorFrame) => {
+                if let Ok(f) = m.decode::<SensorFrame>() {
+                    latest = latest.max(f.seq);
+                    a.on_frame(&f);
+                }
             }
-        } else if t.ends_with("/cmd") {
-            if let Ok(c) = m.decode::<FlapCommand>() {
-                a.on_command(&c);
+            Some(MessageKind::FlapCommand) => {
+                if let Ok(c) = m.decode::<FlapCommand>() {
+                    a.on_command(&c);
+                }
             }
-        } else if t.ends_with("/episode") {
-            if let Ok(e) = m.decode::<EpisodeEvent>() {
-                a.on_event(&e);
+            Some(MessageKind::EpisodeEvent) => {
+                if let Ok(e) = m.decode::<EpisodeEvent>() {
+                    a.on_event(&e);
+                }
             }
+            _ => {}
         }
         take(&mut a, latest, false, &mut out);
     }
