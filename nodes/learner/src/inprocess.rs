@@ -74,7 +74,12 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
     anyhow::ensure!(!opts.speeds.is_empty(), "give at least one speed");
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut trainer = Trainer::new(&opts.trainer)?;
-    info!(device = %trainer.device_name(), config = %trainer.describe(), envs = opts.envs, "in-process training");
+    info!(
+        device = %trainer.device_name(),
+        config = %trainer.describe_with(opts.updates_per_episode),
+        envs = opts.envs,
+        "in-process training"
+    );
     let spec = ObservationSpec::default();
     let mut envs = Vec::with_capacity(opts.envs);
     for i in 0..opts.envs {

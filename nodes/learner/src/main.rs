@@ -57,27 +57,31 @@ enum Cmd {
         out: PathBuf,
         #[arg(long, default_value_t = 10)]
         checkpoint_every: usize,
-        /// Target entropy of the automatic temperature [default: −|A| = −2].
+        /// Target entropy of the automatic temperature [default: the preset's, small −6, paper −|A| = −2].
         #[arg(long, allow_negative_numbers = true)]
         target_entropy: Option<f64>,
         /// A fixed temperature α instead of the automatic one.
         #[arg(long)]
         alpha: Option<f64>,
     },
-    /// Critic-ensemble update throughput (chunked vs naive scan) and actor batch inference (JSON lines).
+    /// Critic-ensemble update and scan throughput (fused, chunked, naive scan) and actor batch inference (JSON lines).
     Bench {
         #[arg(long, default_value = "small", value_parser = ["paper", "small"])]
         preset: String,
         /// Sequences per batch [default: 6, the lab's].
         #[arg(long)]
         batch: Option<usize>,
-        /// Sequence length [default: 4096]. The paper networks at 6 × 4096 need ~30 GB per
-        /// critic for autograd: use e.g. --batch 1 --seq-len 1024 on a CPU machine.
+        /// Sequence length [default: 4096]. With the chunked scan the paper networks at
+        /// 6 × 4096 need ~30 GB per critic for autograd: on a CPU machine add --no-chunked
+        /// (the fused scan keeps no per-step state) or use e.g. --batch 1 --seq-len 1024.
         #[arg(long)]
         seq_len: Option<usize>,
         /// Skip the naive scan (minutes at paper size on a CPU).
         #[arg(long)]
         no_naive: bool,
+        /// Skip the chunked scan on a CPU (on CUDA it is the critics' scan: always timed).
+        #[arg(long)]
+        no_chunked: bool,
         /// Accepted for symmetry with the other benches: output is always JSON lines.
         #[arg(long)]
         json: bool,
@@ -141,8 +145,8 @@ fn main() -> ExitCode {
                     Err(anyhow::anyhow!("say --in-process or --from <runs>"))
                 }
             }),
-        Cmd::Bench { preset, batch, seq_len, no_naive, json: _ } => {
-            react_learner::trainer::bench(&preset, batch, seq_len, !no_naive)
+        Cmd::Bench { preset, batch, seq_len, no_naive, no_chunked, json: _ } => {
+            react_learner::trainer::bench(&preset, batch, seq_len, !no_naive, !no_chunked)
         }
     };
     match r {

@@ -287,15 +287,26 @@ impl Trainer {
         react_rl::device_name(self.sac.device())
     }
 
-    pub fn describe(&self) -> String {
+    /// The settings a run is defined by, for its log and Ready label (updates per episode
+    /// as `updates`, which callers may override).
+    pub fn describe_with(&self, updates: usize) -> String {
         let s = &self.sac.config;
         let seq = s
             .seq_len
             .map_or("whole episodes".to_string(), |l| format!("{l}-tick sub-sequences (burn-in {})", s.burn_in));
+        let temperature = match s.fixed_alpha {
+            Some(a) => format!("fixed α {a}"),
+            None => format!("target entropy {}", self.sac.target_entropy()),
+        };
         format!(
-            "{} preset, {} critics ×{}, batch {} × {seq}, {} updates/episode",
-            self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch, s.updates_per_episode
+            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}",
+            self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch
         )
+    }
+
+    /// [`Trainer::describe_with`] the preset's updates per episode.
+    pub fn describe(&self) -> String {
+        self.describe_with(self.sac.config.updates_per_episode)
     }
 
     pub fn updates_done(&self) -> u64 {
@@ -367,11 +378,18 @@ impl Trainer {
 }
 
 /// `react-learner bench`: prints the benchmark's records as JSON lines.
-pub fn bench(preset: &str, batch: Option<usize>, seq_len: Option<usize>, naive: bool) -> anyhow::Result<()> {
+pub fn bench(
+    preset: &str,
+    batch: Option<usize>,
+    seq_len: Option<usize>,
+    naive: bool,
+    chunked: bool,
+) -> anyhow::Result<()> {
     let mut cfg = BenchConfig::preset(preset)?;
     cfg.batch = batch.unwrap_or(cfg.batch);
     cfg.seq_len = seq_len.unwrap_or(cfg.seq_len);
     cfg.naive = naive;
+    cfg.chunked = chunked;
     let device = Device::cuda_if_available();
     eprintln!("react-learner bench: preset {preset} on {}", react_rl::device_name(device));
     for r in react_rl::bench::run(&cfg, device)? {

@@ -1,9 +1,13 @@
 //! Learning throughput, as numbers (the learner exposes it as `react-learner bench`):
 //!
 //! - `critic_update`: one critic-ensemble update (forward, backward and Adam step of each
-//!   of `N` Mamba critics on a `[B, L]` batch) with the chunked scan and, in the same run,
-//!   with the naive per-step scan; sequence steps per second = `B·L / seconds`;
-//! - `scan_speedup`: their ratio;
+//!   of `N` Mamba critics on a `[B, L]` batch) with each scan: `fused` (CPU only: on CUDA
+//!   the critics' fused scan is the chunked one), `chunked` and, in the same run, the
+//!   naive per-step reference; sequence steps per second = `B·L / seconds`;
+//! - `scan`: the selective scan alone (forward and backward) on the critic block's shapes
+//!   `[B, L, d_inner, d_state]`, each implementation;
+//! - `scan_speedup`: naive seconds / each implementation's seconds, for the update
+//!   (`of: critic_update`) and for the scan alone (`of: scan`);
 //! - `actor_inference`: the actor over `[B, L]` sequences without autograd.
 //!
 //! Timings are the median of `repeats` runs after one warm-up. The inputs are random:
@@ -19,6 +23,7 @@ use crate::config::{check_count, ConfigError};
 use crate::critic::{Critic, CriticConfig, MambaCriticConfig};
 use crate::mamba::ScanImpl;
 use crate::optim::Adam;
+use crate::scan::ScanInputs;
 
 /// What to measure.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -34,12 +39,15 @@ pub struct BenchConfig {
     pub repeats: usize,
     /// Also time the naive scan (slow: minutes at paper size on a CPU).
     pub naive: bool,
+    /// Also time the chunked scan (on a CPU at paper size its per-step tensors need tens
+    /// of GB for autograd; on CUDA it is the critics' scan and always timed).
+    pub chunked: bool,
 }
 
 impl BenchConfig {
     /// The lab's batch: 6 sequences of 4096 ticks, 2 critics, paper networks.
     pub fn paper() -> Self {
-        Self { preset: "paper".into(), batch: 6, seq_len: 4096, critics: 2, chunk: 64, repeats: 3, naive: true }
+        Self { preset: "paper".into(), batch: 6, seq_len: 4096, critics: 2, chunk: 64, repeats: 3, naive: true, chunked: true }
     }
 
     /// The same batch with the small networks (CPU, CI).
@@ -71,12 +79,16 @@ impl BenchConfig {
 /// One measured figure.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct BenchRecord {
-    /// `critic_update`, `scan_speedup` or `actor_inference`.
+    /// `critic_update`, `scan`, `scan_speedup` or `actor_inference`.
     pub bench: String,
     pub preset: String,
-    /// `chunked` or `naive` (critic records).
+    /// `fused`, `chunked` or `naive` (critic and scan records; for a ratio, the
+    /// implementation compared with naive).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub scan: Option<String>,
+    /// What a ratio compares: `critic_update` or `scan`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub of: Option<String>,
     pub batch: usize,
     pub seq_len: usize,
     pub critics: usize,
@@ -145,31 +157,92 @@ fn critic_update_seconds(cfg: &BenchConfig, scan: ScanImpl, device: Device) -> R
     }))
 }
 
+/// Seconds per forward + backward of the scan alone, on the critic block's shapes.
+fn scan_seconds(cfg: &BenchConfig, scan: ScanImpl, device: Device) -> f64 {
+    let mc = if cfg.preset == "paper" { MambaCriticConfig::paper() } else { MambaCriticConfig::small() };
+    let (b, l) = (cfg.batch as i64, cfg.seq_len as i64);
+    let (d, n) = (mc.mamba.d_inner() as i64, mc.mamba.d_state as i64);
+    let o = (Kind::Float, device);
+    tch::manual_seed(0);
+    let leaf = |t: Tensor| t.set_requires_grad(true);
+    let u = leaf(Tensor::randn([b, l, d], o));
+    let delta = leaf((Tensor::randn([b, l, d], o) - 3.0).softplus());
+    let a_log = leaf(Tensor::arange_start(1, n + 1, o).log().repeat([d, 1]));
+    let (bm, c, dd) =
+        (leaf(Tensor::randn([b, l, n], o)), leaf(Tensor::randn([b, l, n], o)), leaf(Tensor::ones([d], o)));
+    let w = Tensor::randn([b, l, d], o);
+    time(cfg.repeats, device, || {
+        let a = -a_log.exp();
+        let s = ScanInputs { u: &u, delta: &delta, a: &a, b: &bm, c: &c, d: &dd };
+        let y = match scan {
+            ScanImpl::Fused => s.fused(),
+            ScanImpl::Chunked => s.chunked(cfg.chunk),
+            ScanImpl::Naive => s.naive(),
+        };
+        let _ = crate::scan::grad(&(y * &w).sum(Kind::Float), &[&u, &delta, &a_log, &bm, &c, &dd]);
+    })
+}
+
+fn scan_name(scan: ScanImpl) -> &'static str {
+    match scan {
+        ScanImpl::Fused => "fused",
+        ScanImpl::Chunked => "chunked",
+        ScanImpl::Naive => "naive",
+    }
+}
+
 /// Runs the benchmark on `device` and returns its records.
 pub fn run(cfg: &BenchConfig, device: Device) -> Result<Vec<BenchRecord>, ConfigError> {
     cfg.validate()?;
     let steps = (cfg.batch * cfg.seq_len) as f64;
-    let record = |bench: &str, scan: Option<&str>, seconds: Option<f64>, speedup: Option<f64>| BenchRecord {
-        bench: bench.into(),
-        preset: cfg.preset.clone(),
-        scan: scan.map(Into::into),
-        batch: cfg.batch,
-        seq_len: cfg.seq_len,
-        critics: cfg.critics,
-        chunk: cfg.chunk,
-        device: crate::device_name(device),
-        threads: tch::get_num_threads(),
-        seconds,
-        steps_per_s: seconds.map(|s| steps / s),
-        speedup,
+    let record = |bench: &str, scan: Option<ScanImpl>, of: Option<&str>, seconds: Option<f64>, speedup: Option<f64>| {
+        BenchRecord {
+            bench: bench.into(),
+            preset: cfg.preset.clone(),
+            scan: scan.map(|s| scan_name(s).into()),
+            of: of.map(Into::into),
+            batch: cfg.batch,
+            seq_len: cfg.seq_len,
+            critics: cfg.critics,
+            chunk: cfg.chunk,
+            device: crate::device_name(device),
+            threads: tch::get_num_threads(),
+            seconds,
+            steps_per_s: seconds.map(|s| steps / s),
+            speedup,
+        }
     };
     let mut out = Vec::new();
-    let chunked = critic_update_seconds(cfg, ScanImpl::Chunked, device)?;
-    out.push(record("critic_update", Some("chunked"), Some(chunked), None));
+    // On CUDA the fused scan is the chunked one: measured once.
+    let mut scans = Vec::new();
+    let fused = crate::scan::runs_fused(device, Kind::Float);
+    if fused {
+        scans.push(ScanImpl::Fused);
+    }
+    if cfg.chunked || !fused {
+        scans.push(ScanImpl::Chunked);
+    }
     if cfg.naive {
-        let naive = critic_update_seconds(cfg, ScanImpl::Naive, device)?;
-        out.push(record("critic_update", Some("naive"), Some(naive), None));
-        out.push(record("scan_speedup", None, None, Some(naive / chunked)));
+        scans.push(ScanImpl::Naive);
+    }
+    for (bench, seconds) in [
+        (
+            "critic_update",
+            &(|s| critic_update_seconds(cfg, s, device)) as &dyn Fn(ScanImpl) -> Result<f64, ConfigError>,
+        ),
+        ("scan", &|s| Ok(scan_seconds(cfg, s, device))),
+    ] {
+        let mut timed = Vec::new();
+        for &scan in &scans {
+            let secs = seconds(scan)?;
+            out.push(record(bench, Some(scan), None, Some(secs), None));
+            timed.push((scan, secs));
+        }
+        if let Some(&(_, naive)) = timed.iter().find(|(s, _)| *s == ScanImpl::Naive) {
+            for &(scan, secs) in timed.iter().filter(|(s, _)| *s != ScanImpl::Naive) {
+                out.push(record("scan_speedup", Some(scan), Some(bench), None, Some(naive / secs)));
+            }
+        }
     }
     let acfg = if cfg.preset == "paper" { ActorConfig::paper() } else { ActorConfig::small() };
     let actor = Actor::new(acfg.clone(), device).map_err(|e| ConfigError::new("actor", e))?;
@@ -180,6 +253,32 @@ pub fn run(cfg: &BenchConfig, device: Device) -> Result<Vec<BenchRecord>, Config
         let _g = tch::no_grad_guard();
         let _ = actor.forward(&obs, &prev, &actor.zero_state(b));
     });
-    out.push(record("actor_inference", None, Some(secs), None));
+    out.push(record("actor_inference", None, None, Some(secs), None));
     Ok(out)
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    /// A tiny run gives one record per scan and measure, and the ratios against naive.
+    #[test]
+    fn a_tiny_run_reports_every_scan_and_the_ratios() {
+        let cfg = BenchConfig { batch: 1, seq_len: 16, repeats: 1, ..BenchConfig::small() };
+        let records = run(&cfg, Device::Cpu).unwrap();
+        let names = |bench: &str| -> Vec<String> {
+            records.iter().filter(|r| r.bench == bench).filter_map(|r| r.scan.clone()).collect()
+        };
+        assert_eq!(names("critic_update"), ["fused", "chunked", "naive"]);
+        assert_eq!(names("scan"), ["fused", "chunked", "naive"]);
+        let ratios: Vec<_> = records.iter().filter(|r| r.bench == "scan_speedup").collect();
+        assert_eq!(ratios.len(), 4);
+        assert!(ratios.iter().all(|r| r.speedup.is_some_and(|s| s.is_finite() && s > 0.0)));
+        assert!(records.iter().any(|r| r.bench == "actor_inference"));
+        let without = run(&BenchConfig { naive: false, chunked: false, ..cfg }, Device::Cpu).unwrap();
+        assert_eq!(without.iter().filter(|r| r.bench == "critic_update").count(), 1);
+        assert!(without.iter().all(|r| r.bench != "scan_speedup"));
+        assert!(BenchConfig { chunk: 0, ..BenchConfig::small() }.validate().is_err());
+    }
 }

@@ -24,8 +24,11 @@ use crate::scan::{ScanInputs, DEFAULT_CHUNK};
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ScanImpl {
-    /// [`ScanInputs::chunked`] with chunks of [`MambaConfig::chunk`] steps.
+    /// [`ScanInputs::fused`]: the fused kernel on a CPU, the chunked scan on CUDA. Losses
+    /// through it are back-propagated with [`crate::scan::backward`].
     #[default]
+    Fused,
+    /// [`ScanInputs::chunked`] with chunks of [`MambaConfig::chunk`] steps.
     Chunked,
     /// [`ScanInputs::naive`], the per-step reference (tests and benchmarks).
     Naive,
@@ -75,7 +78,7 @@ impl MambaConfig {
             dt_min: default_dt_min(),
             dt_max: default_dt_max(),
             chunk: DEFAULT_CHUNK,
-            scan: ScanImpl::Chunked,
+            scan: ScanImpl::Fused,
         }
     }
 
@@ -191,6 +194,7 @@ impl MambaBlock {
         let a = -self.a_log.exp();
         let s = ScanInputs { u: &u, delta: &delta, a: &a, b: &b.contiguous(), c: &c.contiguous(), d: &self.d };
         let y = match self.config.scan {
+            ScanImpl::Fused => s.fused(),
             ScanImpl::Chunked => s.chunked(self.config.chunk),
             ScanImpl::Naive => s.naive(),
         };

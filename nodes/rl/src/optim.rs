@@ -94,10 +94,10 @@ impl Adam {
         });
     }
 
-    /// Zero the gradients, back-propagate `loss`, step.
+    /// Zero the gradients, back-propagate `loss` (through fused scans too), step.
     pub fn backward_step(&mut self, loss: &Tensor) {
         self.zero_grad();
-        loss.backward();
+        crate::scan::backward(loss);
         self.step();
     }
 

@@ -64,19 +64,39 @@ fn mlp_critic_ignores_the_sequence() {
     assert!(max_abs(&(q.narrow(1, 10, 10) - q_shifted)) < 1e-6);
 }
 
+/// The same critic with each scan: equal Q values, and equal gradients of every
+/// parameter (the fused scan's derivative enters through `scan::backward`).
 #[test]
-fn mamba_critic_with_chunked_and_naive_scans_agree() {
-    let mut cfg = CriticConfig::small(CriticKind::Mamba);
+fn mamba_critic_with_fused_chunked_and_naive_scans_agree_in_values_and_gradients() {
     tch::manual_seed(5);
-    let a = cfg.build(Device::Cpu).unwrap();
-    if let CriticConfig::Mamba(m) = &mut cfg {
-        m.mamba.scan = ScanImpl::Naive;
-    }
-    let mut b = cfg.build(Device::Cpu).unwrap();
-    b.var_store_mut().copy(a.var_store()).unwrap();
     let (obs, act, prev) = inputs(2, 130);
-    let d = max_abs(&(a.forward(&obs, &act, &prev) - b.forward(&obs, &act, &prev)));
-    assert!(d < 1e-4, "{d}");
+    let mut reference: Option<(Tensor, Vec<(String, Tensor)>)> = None;
+    for scan in [ScanImpl::Naive, ScanImpl::Chunked, ScanImpl::Fused] {
+        let mut cfg = CriticConfig::small(CriticKind::Mamba);
+        if let CriticConfig::Mamba(m) = &mut cfg {
+            m.mamba.scan = scan;
+        }
+        tch::manual_seed(5);
+        let critic = cfg.build(Device::Cpu).unwrap();
+        let q = critic.forward(&obs, &act, &prev);
+        react_rl::scan::backward(&q.square().mean(tch::Kind::Float));
+        let mut grads: Vec<(String, Tensor)> =
+            critic.var_store().variables().into_iter().map(|(name, v)| (name, v.grad().copy())).collect();
+        grads.sort_by(|a, b| a.0.cmp(&b.0));
+        match &reference {
+            None => reference = Some((q.detach(), grads)),
+            Some((q0, g0)) => {
+                let d = max_abs(&(q.detach() - q0));
+                assert!(d < 1e-4, "{scan:?}: Q differs by {d}");
+                for ((name, g), (_, g_ref)) in grads.iter().zip(g0) {
+                    assert!(g.defined(), "{scan:?}: {name} has no gradient");
+                    let scale = max_abs(g_ref).max(1e-6);
+                    let d = max_abs(&(g - g_ref)) / scale;
+                    assert!(d < 2e-3, "{scan:?}: gradient of {name} differs by {d} (relative)");
+                }
+            }
+        }
+    }
 }
 
 #[test]

@@ -55,18 +55,20 @@ fn pin_policy(actor: &Actor, mu: f64, log_std: f64) {
 fn temperature_rises_when_entropy_is_below_target_and_falls_above() {
     let _serial = serial();
     let buf = replay(2, 30, 1);
-    // log σ = −5: entropy ≈ 2·(−5 + 1.42) ≪ −|A| = −2.
+    // log σ = −6: entropy ≈ 2·(−6 + 1.42) ≈ −9.2, below the target (−6 on the small preset).
     let mut sac = small_sac(config(), CriticKind::Mlp);
-    pin_policy(&sac.actor, 0.0, -5.0);
+    let target = sac.target_entropy();
+    assert!(target > -9.0 && target < 1.0, "{target}");
+    pin_policy(&sac.actor, 0.0, -6.0);
     let a0 = sac.alpha();
     let s = sac.update_from(&buf, 1).unwrap().remove(0);
-    assert!(s.entropy < -2.0, "{s:?}");
+    assert!(s.entropy < target, "{s:?}");
     assert!(sac.alpha() > a0, "α {a0} → {}", sac.alpha());
-    // σ = 1, μ = 0: a tanh-Gaussian close to uniform, entropy ≈ 2·0.7 > −2.
+    // σ = 1, μ = 0: a tanh-Gaussian close to uniform, entropy ≈ 2·0.7, above the target.
     let mut sac = small_sac(config(), CriticKind::Mlp);
     pin_policy(&sac.actor, 0.0, 0.0);
     let s = sac.update_from(&buf, 1).unwrap().remove(0);
-    assert!(s.entropy > -2.0, "{s:?}");
+    assert!(s.entropy > target, "{s:?}");
     assert!(sac.alpha() < a0, "α {a0} → {}", sac.alpha());
     // Fixed α does not move.
     let mut sac = small_sac(config().offline(), CriticKind::Mlp);

@@ -14,6 +14,10 @@
 //! computed once.
 //!
 //! All three are strictly causal: `Q_τ` depends on inputs up to `τ` only (tested).
+//!
+//! Back-propagate critic losses with [`crate::scan::backward`] (or [`crate::optim::Adam::
+//! backward_step`], which uses it): on a CPU the Mamba critic's scan is the fused kernel,
+//! whose gradient a plain `loss.backward()` does not reach.
 
 mod lstm;
 mod mamba;

@@ -73,9 +73,19 @@ impl SacConfig {
     }
 
     /// CPU/CI: batch 4 sub-sequences of 256 transitions with 32 of burn-in, 4 updates
-    /// per episode.
+    /// per episode, target entropy −6 (= −3 per flap). With the paper's −|A| = −2 the
+    /// in-process runs on the simulator kept raising α (0.9 → 3.4 in 45 min) and gave
+    /// back their drag reduction; −6 held α near 0.2 and kept improving (README,
+    /// "In-process training on the simulator").
     pub fn small() -> Self {
-        Self { batch: 4, seq_len: Some(256), burn_in: 32, updates_per_episode: 4, ..Self::paper() }
+        Self {
+            batch: 4,
+            seq_len: Some(256),
+            burn_in: 32,
+            updates_per_episode: 4,
+            target_entropy: Some(-6.0),
+            ..Self::paper()
+        }
     }
 
     /// `paper` or `small`.

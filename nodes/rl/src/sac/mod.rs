@@ -277,7 +277,8 @@ impl Sac {
             let q = critic.forward(&obs_t, &batch.action, &prev_t);
             let loss = masked_mean(&(&q - &y).square(), &mask);
             opt.zero_grad();
-            (&loss / n).backward();
+            // Through the fused scans too (scan::fused's doc).
+            crate::scan::backward(&(&loss / n));
             opt.step();
             critic_loss += loss.double_value(&[]) / n;
             qs.push(q.detach());
@@ -300,7 +301,7 @@ impl Sac {
             bc.double_value(&[])
         });
         self.actor_opt.zero_grad();
-        actor_loss.backward();
+        crate::scan::backward(&actor_loss);
         self.actor_opt.step();
 
         // 5. The temperature.

@@ -6,9 +6,15 @@
 //! y_t[d]   = Σ_n C_t[n]·x_t[d,n] + D[d]·u_t[d]
 //! ```
 //!
-//! Two implementations of the same function, both plain tensor ops differentiable through
-//! autograd: [`ScanInputs::chunked`], what the critics run, and [`ScanInputs::naive`], the
-//! per-step reference used by the tests and the benchmark.
+//! Three implementations of the same function:
+//!
+//! - [`ScanInputs::fused`], what the critics run on a CPU: a fused kernel in plain Rust
+//!   ([`kernel`]) that keeps each channel's `N` states in registers, with its exact
+//!   derivative brought into autograd by [`backward`] / [`grad`] (see [`fused`]'s doc: a
+//!   loss through a fused scan must be back-propagated with those);
+//! - [`ScanInputs::chunked`], tensor ops only (so it runs on CUDA, where `fused` falls back
+//!   to it), described below;
+//! - [`ScanInputs::naive`], the per-step reference used by the tests and the benchmark.
 //!
 //! The chunked scan splits the sequence into `K = ⌈L/T⌉` chunks of `T` steps, laid out so
 //! that one step of all chunks is one tensor `[B·K, D, N]`:
@@ -31,6 +37,11 @@
 //! Mamba-1's decay per `(d, n)` (not per head as in Mamba-2) that matrix exists per
 //! `(d, n)`, `T` times the recurrence's memory; prototyped, it was several times slower
 //! than the naive scan here.
+
+pub mod fused;
+pub mod kernel;
+
+pub use fused::{backward, grad, pending, runs_fused, MAX_PENDING};
 
 use tch::Tensor;
 
@@ -142,7 +153,7 @@ impl ScanInputs<'_> {
     }
 }
 
-fn dims3(t: &Tensor) -> (i64, i64, i64) {
+pub(crate) fn dims3(t: &Tensor) -> (i64, i64, i64) {
     let s = t.size();
     (s[0], s[1], s[2])
 }
@@ -170,15 +181,24 @@ mod tests {
         .collect()
     }
 
+    #[derive(Clone, Copy)]
+    enum Impl {
+        Naive,
+        Chunked(usize),
+        Fused,
+    }
+
     /// `y` and the gradients of a random projection of `y` w.r.t. every leaf.
-    fn run(x: &[Tensor], chunk: Option<usize>, w: &Tensor) -> (Tensor, Vec<Tensor>) {
+    fn run(x: &[Tensor], scan: Impl, w: &Tensor) -> (Tensor, Vec<Tensor>) {
         let a = -x[2].exp();
         let s = ScanInputs { u: &x[0], delta: &x[1], a: &a, b: &x[3], c: &x[4], d: &x[5] };
-        let y = match chunk {
-            Some(t) => s.chunked(t),
-            None => s.naive(),
+        let y = match scan {
+            Impl::Chunked(t) => s.chunked(t),
+            Impl::Naive => s.naive(),
+            Impl::Fused => s.fused(),
         };
-        let grads = Tensor::run_backward(&[(&y * w).sum(Kind::Double)], x, false, false);
+        let leaves: Vec<&Tensor> = x.iter().collect();
+        let grads = grad(&(&y * w).sum(Kind::Double), &leaves);
         (y.detach(), grads)
     }
 
@@ -188,24 +208,83 @@ mod tests {
     }
 
     #[test]
-    fn chunked_scan_equals_the_naive_scan_in_values_and_gradients() {
+    fn chunked_and_fused_scans_equal_the_naive_scan_in_values_and_gradients() {
         tch::manual_seed(7);
         // L a multiple of the chunk, not a multiple, shorter than a chunk, and 1.
         for (l, chunk) in [(64, 16), (50, 16), (10, 16), (37, 5), (1, 8)] {
             let x = leaves(2, l, 6, 4);
             let w = Tensor::randn([2, l, 6], (Kind::Double, Device::Cpu));
-            let (y0, g0) = run(&x, None, &w);
-            let (y1, g1) = run(&x, Some(chunk), &w);
-            assert!(max_rel(&y1, &y0) < 1e-10, "L {l} chunk {chunk}: y differs by {}", max_rel(&y1, &y0));
-            for (name, (a, b)) in ["u", "delta", "A_log", "B", "C", "D"].iter().zip(g1.iter().zip(&g0)) {
-                let e = max_rel(a, b);
-                assert!(e < 1e-10, "L {l} chunk {chunk}: d/d{name} differs by {e}");
+            let (y0, g0) = run(&x, Impl::Naive, &w);
+            for (name, scan) in [("chunked", Impl::Chunked(chunk)), ("fused", Impl::Fused)] {
+                let (y1, g1) = run(&x, scan, &w);
+                let e = max_rel(&y1, &y0);
+                assert!(e < 1e-10, "{name} L {l} chunk {chunk}: y differs by {e}");
+                for (leaf, (a, b)) in ["u", "delta", "A_log", "B", "C", "D"].iter().zip(g1.iter().zip(&g0)) {
+                    let e = max_rel(a, b);
+                    assert!(e < 1e-10, "{name} L {l} chunk {chunk}: d/d{leaf} differs by {e}");
+                }
             }
+        }
+        assert_eq!(pending(), 0, "every fused scan was back-propagated");
+    }
+
+    /// In single precision (what the critics run) the fused kernel's polynomial exp and
+    /// summation order stay within float rounding of the naive scan.
+    #[test]
+    fn fused_scan_matches_the_naive_scan_in_single_precision() {
+        tch::manual_seed(11);
+        let x: Vec<Tensor> =
+            leaves(3, 200, 8, 6).iter().map(|t| t.detach().to_kind(Kind::Float).set_requires_grad(true)).collect();
+        let w = Tensor::randn([3, 200, 8], (Kind::Float, Device::Cpu));
+        let (y0, g0) = run(&x, Impl::Naive, &w);
+        let (y1, g1) = run(&x, Impl::Fused, &w);
+        assert!(max_rel(&y1, &y0) < 1e-5, "y differs by {}", max_rel(&y1, &y0));
+        for (leaf, (a, b)) in ["u", "delta", "A_log", "B", "C", "D"].iter().zip(g1.iter().zip(&g0)) {
+            assert!(max_rel(a, b) < 1e-4, "d/d{leaf} differs by {}", max_rel(a, b));
         }
     }
 
+    /// Two fused scans stacked (the second's input is the first's output): the gradient
+    /// of the first's operands must include the path through the second.
     #[test]
-    fn chunked_scan_stays_finite_under_extreme_decays() {
+    fn stacked_fused_scans_back_propagate_through_each_other() {
+        tch::manual_seed(3);
+        let x = leaves(2, 30, 4, 3);
+        let w = Tensor::randn([2, 30, 4], (Kind::Double, Device::Cpu));
+        let two = |fused: bool| {
+            let a = -x[2].exp();
+            let s1 = ScanInputs { u: &x[0], delta: &x[1], a: &a, b: &x[3], c: &x[4], d: &x[5] };
+            let y1 = if fused { s1.fused() } else { s1.naive() };
+            let u2 = y1.tanh();
+            let s2 = ScanInputs { u: &u2, ..s1 };
+            let y2 = if fused { s2.fused() } else { s2.naive() };
+            let leaves: Vec<&Tensor> = x.iter().collect();
+            grad(&(&y2 * &w).sum(Kind::Double), &leaves)
+        };
+        for (leaf, (a, b)) in ["u", "delta", "A_log", "B", "C", "D"].iter().zip(two(true).iter().zip(&two(false))) {
+            assert!(max_rel(a, b) < 1e-10, "d/d{leaf} differs by {}", max_rel(a, b));
+        }
+    }
+
+    /// A forward nobody back-propagates leaves a pending scan; the next backward of an
+    /// unrelated loss drops it without error, and forwards without gradient record nothing.
+    #[test]
+    fn stale_and_gradient_free_scans_leave_nothing_behind() {
+        let x = leaves(1, 12, 3, 2);
+        let a = -x[2].exp();
+        let s = ScanInputs { u: &x[0], delta: &x[1], a: &a, b: &x[3], c: &x[4], d: &x[5] };
+        let _ = tch::no_grad(|| s.fused());
+        assert_eq!(pending(), 0);
+        let _stale = s.fused();
+        assert_eq!(pending(), 1);
+        let other = (&x[0] * 2.0).sum(Kind::Double);
+        let g = grad(&other, &[&x[0]]);
+        assert_eq!(pending(), 0);
+        assert!((g[0].mean(Kind::Double).double_value(&[]) - 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn chunked_and_fused_scans_stay_finite_under_extreme_decays() {
         // Δ·A down to −1e4 per step: the factorised form would compute exp(+1e5).
         let o = (Kind::Float, Device::Cpu);
         let (b, l, d, n) = (1, 300, 3, 4);
@@ -214,8 +293,10 @@ mod tests {
         let a = -Tensor::arange_start(1, n + 1, o).repeat([d, 1]) * 25.0;
         let (bm, c, dd) = (Tensor::randn([b, l, n], o), Tensor::randn([b, l, n], o), Tensor::ones([d], o));
         let s = ScanInputs { u: &u, delta: &delta, a: &a, b: &bm, c: &c, d: &dd };
-        let (y0, y1) = (s.naive(), s.chunked(64));
-        assert_eq!(y1.isfinite().logical_not().sum(Kind::Int64).int64_value(&[]), 0);
-        assert!(max_rel(&y1.to_kind(Kind::Double), &y0.to_kind(Kind::Double)) < 1e-5);
+        let y0 = s.naive();
+        for y1 in [s.chunked(64), s.fused()] {
+            assert_eq!(y1.isfinite().logical_not().sum(Kind::Int64).int64_value(&[]), 0);
+            assert!(max_rel(&y1.to_kind(Kind::Double), &y0.to_kind(Kind::Double)) < 1e-5);
+        }
     }
 }
