@@ -47,7 +47,16 @@ pub struct BenchConfig {
 impl BenchConfig {
     /// The lab's batch: 6 sequences of 4096 ticks, 2 critics, paper networks.
     pub fn paper() -> Self {
-        Self { preset: "paper".into(), batch: 6, seq_len: 4096, critics: 2, chunk: 64, repeats: 3, naive: true, chunked: true }
+        Self {
+            preset: "paper".into(),
+            batch: 6,
+            seq_len: 4096,
+            critics: 2,
+            chunk: 64,
+            repeats: 3,
+            naive: true,
+            chunked: true,
+        }
     }
 
     /// The same batch with the small networks (CPU, CI).

@@ -44,8 +44,8 @@ impl Real for f32 {
 }
 
 /// `wide`'s vector: AVX where the build enables it, two SSE halves otherwise. Its `exp`
-/// is a degree-5 polynomial after range reduction (≤ 2 ulp on `[−87, 0]`, tested), and
-/// 0 below −87.3.
+/// is a degree-5 polynomial after range reduction (≤ 2 ulp on `[−87, 0]`, tested), 0
+/// below −87.3, NaN for NaN.
 impl Lanes<f32> for f32x8 {
     #[inline(always)]
     fn splat(s: f32) -> Self {
@@ -78,7 +78,8 @@ impl Lanes<f32> for f32x8 {
 
     #[inline(always)]
     fn exp_nonpos(self) -> Self {
-        self.exp()
+        // `wide`'s exp maps NaN to 0, which would hide a NaN exponent: keep it NaN.
+        self.is_nan().blend(self, self.exp())
     }
 
     #[inline(always)]
@@ -441,6 +442,7 @@ mod tests {
         assert!(worst < 2.5e-7, "worst relative error {worst}");
         assert_eq!(f32x8::splat(0.0).exp_nonpos().to_array(), [1.0; LANES]);
         assert_eq!(f32x8::splat(-1e4).exp_nonpos().to_array(), [0.0; LANES]);
+        assert!(f32x8::splat(f32::NAN).exp_nonpos().to_array().iter().all(|v| v.is_nan()));
     }
 
     fn rng(mut seed: u64) -> impl FnMut() -> f64 {
