@@ -54,14 +54,14 @@ impl Lanes<f32> for f32x8 {
 
     #[inline(always)]
     fn load(s: &[f32], width: usize) -> Self {
+        // The full block as one fixed-size array: a variable-length copy is a `memcpy`
+        // call per load (and the compiler folds two copies of different lengths into one).
+        if let Some(full) = s.first_chunk::<LANES>().filter(|_| width == LANES) {
+            return f32x8::from(*full);
+        }
         let mut out = [0.0; LANES];
-        if width == LANES {
-            // A fixed-size copy: a variable-length one is a `memmove` call per load.
-            out.copy_from_slice(&s[..LANES]);
-        } else {
-            for (o, &v) in out.iter_mut().zip(&s[..width]) {
-                *o = v;
-            }
+        for (o, &v) in out.iter_mut().zip(&s[..width]) {
+            *o = v;
         }
         f32x8::from(out)
     }
@@ -70,9 +70,13 @@ impl Lanes<f32> for f32x8 {
     fn store(self, s: &mut [f32], width: usize) {
         let v = self.to_array();
         if width == LANES {
-            s[..LANES].copy_from_slice(&v);
-        } else {
-            s[..width].copy_from_slice(&v[..width]);
+            if let Some(full) = s.first_chunk_mut::<LANES>() {
+                *full = v;
+                return;
+            }
+        }
+        for (o, v) in s[..width].iter_mut().zip(v) {
+            *o = v;
         }
     }
 
