@@ -54,8 +54,8 @@ impl Lanes<f32> for f32x8 {
 
     #[inline(always)]
     fn load(s: &[f32], width: usize) -> Self {
-        // The full block as one fixed-size array: a variable-length copy is a `memcpy`
-        // call per load (and the compiler folds two copies of different lengths into one).
+        // Full blocks as fixed-size arrays, here and in `store`: a variable-length copy is a
+        // `memcpy` call per step (and LLVM folds two copies of different lengths into one).
         if let Some(full) = s.first_chunk::<LANES>().filter(|_| width == LANES) {
             return f32x8::from(*full);
         }
@@ -69,11 +69,9 @@ impl Lanes<f32> for f32x8 {
     #[inline(always)]
     fn store(self, s: &mut [f32], width: usize) {
         let v = self.to_array();
-        if width == LANES {
-            if let Some(full) = s.first_chunk_mut::<LANES>() {
-                *full = v;
-                return;
-            }
+        if let Some(full) = s.first_chunk_mut::<LANES>().filter(|_| width == LANES) {
+            *full = v;
+            return;
         }
         for (o, v) in s[..width].iter_mut().zip(v) {
             *o = v;
