@@ -47,7 +47,8 @@ fn spawn(name: &str, bin_name: &str, dir: &Path, ep: &str, config: &str) -> anyh
         .with_context(|| format!("starting {bin_name}"))
 }
 
-fn observation(k: u64) -> [u8; OBS_BYTES] {
+/// A plausible observation datagram for tick `k` (taps near −40 Pa, drag, supply voltage).
+pub(crate) fn observation(k: u64) -> [u8; OBS_BYTES] {
     let ch: [f64; OBS_DOUBLES] = std::array::from_fn(|i| match i {
         0..=63 => -40.0 - (k % 7) as f64 - 0.1 * (i % 8) as f64,
         71 => -1.4,

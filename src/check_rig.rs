@@ -16,6 +16,7 @@ use react_messages::{
 use react_runtime::{Bus, BusArgs};
 use serde_json::json;
 
+use crate::checks::{check, Check, Judging};
 use crate::inspect::open_tool_bus;
 use crate::manifest::Manifest;
 
@@ -28,50 +29,12 @@ pub struct CheckOptions<'a> {
     pub judging: Judging,
 }
 
-/// Which bar the loop's rows are held to.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Judging {
-    /// The rig PC before a run: every row judged, the real-time ones included.
-    RigPc,
-    /// A rehearsal on a machine that is not the rig PC (a laptop, a CI runner, debug
-    /// builds): "commands in time" and the latency are measured and shown, not judged, and
-    /// a command and a setpoint are needed for 95 % of the frames, not 99 %: a host that
-    /// falls behind makes the policy server skip to the newest frame (its tick is over).
-    /// The loop's speed is measured by `react bench tunnel`.
-    NoTiming,
-}
-
-impl Judging {
-    fn coverage_min_pct(self) -> f64 {
-        match self {
-            Judging::RigPc => 99.0,
-            Judging::NoTiming => 95.0,
-        }
+fn coverage_min_pct(judging: Judging) -> f64 {
+    match judging {
+        Judging::RigPc => 99.0,
+        // A host that falls behind makes the policy server skip to the newest frame.
+        Judging::NoTiming => 95.0,
     }
-
-    /// A real-time row: judged by `pass` on the rig PC, shown only in a rehearsal.
-    fn timed(self, name: &'static str, pass: bool, measured: String, expected: &str) -> Check {
-        match self {
-            Judging::RigPc => check(name, pass, measured, expected),
-            Judging::NoTiming => {
-                Check { name, pass: None, measured, expected: format!("{expected} (not judged: --no-timing)") }
-            }
-        }
-    }
-}
-
-/// One row of the table.
-#[derive(Debug, Clone)]
-struct Check {
-    name: &'static str,
-    /// None: not applicable (skipped).
-    pass: Option<bool>,
-    measured: String,
-    expected: String,
-}
-
-fn check(name: &'static str, pass: bool, measured: String, expected: &str) -> Check {
-    Check { name, pass: Some(pass), measured, expected: expected.into() }
 }
 
 /// The rig and clock the manifest describes (from its nodes' `rig` and `clock` keys).
@@ -111,8 +74,9 @@ pub async fn check_rig(opts: CheckOptions<'_>) -> anyhow::Result<bool> {
     let result = run_checks(&bus, &rig, lockstep, opts.seconds, opts.judging).await;
     bus.close(Duration::from_secs(2)).await.ok();
     let rows = result?;
-    print(&rows, &rig, opts.json);
-    Ok(rows.iter().all(|r| r.pass != Some(false)))
+    let mut context = serde_json::Map::new();
+    context.insert("rig".into(), json!(rig.as_str()));
+    Ok(crate::checks::print(&format!("check-rig {rig}"), &rows, &context, opts.json))
 }
 
 async fn run_checks(
@@ -161,7 +125,7 @@ async fn run_checks(
     let rate = n as f64 / elapsed;
     if lockstep {
         rows.push(Check {
-            name: "frame rate",
+            name: "frame rate".into(),
             pass: None,
             measured: format!("{rate:.0} Hz"),
             expected: "lockstep: not real time".into(),
@@ -299,7 +263,7 @@ fn loop_rows(
     let answered = frames.iter().filter(|(f, _)| cmds.contains_key(&f.seq)).count();
     let applied = frames.iter().filter(|(f, _)| sps.contains_key(&f.seq)).count();
     let pct = |k: usize| 100.0 * k as f64 / n as f64;
-    let min = judging.coverage_min_pct();
+    let min = coverage_min_pct(judging);
     let bar = format!("≥ {min:.0} %");
     let mut rows = vec![
         check("a command for every frame", pct(answered) >= min, format!("{:.1} %", pct(answered)), &bar),
@@ -326,35 +290,6 @@ fn loop_rows(
         ));
     }
     rows
-}
-
-fn print(rows: &[Check], rig: &RigName, json_out: bool) {
-    if json_out {
-        for r in rows {
-            let verdict = match r.pass {
-                Some(true) => "pass",
-                Some(false) => "fail",
-                None => "skip",
-            };
-            println!(
-                "{}",
-                json!({"rig": rig.as_str(), "check": r.name, "result": verdict, "measured": r.measured, "expected": r.expected})
-            );
-        }
-        return;
-    }
-    println!("check-rig {rig}");
-    println!("{:<36} {:<6} {:<58} expected", "check", "result", "measured");
-    for r in rows {
-        let verdict = match r.pass {
-            Some(true) => "PASS",
-            Some(false) => "FAIL",
-            None => "skip",
-        };
-        println!("{:<36} {:<6} {:<58} {}", r.name, verdict, r.measured, r.expected);
-    }
-    let failed = rows.iter().filter(|r| r.pass == Some(false)).count();
-    println!("{}", if failed == 0 { "all checks passed".to_string() } else { format!("{failed} check(s) FAILED") });
 }
 
 #[cfg(test)]

@@ -8,7 +8,9 @@ use clap::{Parser, Subcommand};
 use react_messages::RigName;
 use react_runtime::{BusArgs, Mode, Shutdown};
 
-use crate::{access, bench_bus, bench_tunnel, check_rig, conductor, estop, inspect, report, supervisor};
+use crate::{
+    access, bench_bus, bench_tunnel, check_rig, checks, conductor, estop, faults, inspect, report, supervisor,
+};
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
 #[derive(Debug, Parser)]
@@ -112,6 +114,27 @@ pub enum Cmd {
         rate: f64,
         #[command(flatten)]
         bus: BusArgs,
+    },
+    /// Fault-injection suite on a graph of its own (sensor bridge, policy server, actuator
+    /// bridge on the PXI backend, under `react up`): kills, router restart, e-stop
+    /// forgeries, a soak; prints a table (fault, expected, measured, result).
+    Faults {
+        /// Seconds of random node kills after the single faults (0: none).
+        #[arg(long, default_value_t = 60.0)]
+        soak_seconds: f64,
+        /// Seed of the soak's kill schedule.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Show the millisecond rows without judging them (CI, debug builds, a loaded
+        /// machine); restarts, e-stop semantics and recovery are judged either way.
+        #[arg(long)]
+        no_timing: bool,
+        /// One JSON object per row.
+        #[arg(long)]
+        json: bool,
+        /// Also write the table as Markdown to this file.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
     },
     /// Pre-run conformance check of a running graph: frames, commands, actuators, envelope.
     CheckRig {
@@ -419,9 +442,14 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("wrote {} ({} messages, {} without a known type)", out.display(), r.messages, r.untyped);
             Ok(ExitCode::SUCCESS)
         }
+        Cmd::Faults { soak_seconds, seed, no_timing, json, markdown } => {
+            let judging = if no_timing { checks::Judging::NoTiming } else { checks::Judging::RigPc };
+            let opts = faults::FaultsOptions { soak_seconds, seed, judging, json, markdown };
+            Ok(if faults::faults(opts).await? { ExitCode::SUCCESS } else { ExitCode::from(1) })
+        }
         Cmd::CheckRig { manifest, rig, endpoint, seconds: s, json, no_timing } => {
             seconds(s, "--seconds")?;
-            let judging = if no_timing { check_rig::Judging::NoTiming } else { check_rig::Judging::RigPc };
+            let judging = if no_timing { checks::Judging::NoTiming } else { checks::Judging::RigPc };
             let opts = check_rig::CheckOptions { manifest: &manifest, rig, endpoint, seconds: s, json, judging };
             Ok(if check_rig::check_rig(opts).await? { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }

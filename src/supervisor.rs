@@ -18,6 +18,10 @@ use crate::manifest::{LaunchSpec, Manifest, RestartPolicy};
 
 /// Longest back-off between restarts.
 const MAX_BACKOFF: Duration = Duration::from_secs(30);
+/// A run this many initial back-offs long (at least 1 s) was healthy: the next failure is
+/// a new incident and waits the initial back-off again, not the doubled one (a node that
+/// crashes once an hour must not end up 30 s down each time).
+const HEALTHY_RUN_BACKOFFS: u32 = 10;
 
 #[derive(Debug, Clone)]
 pub struct UpOptions {
@@ -267,6 +271,7 @@ async fn supervise(l: LaunchSpec, ctx: NodeCtx) -> Outcome {
             Err(e) => return Outcome::Failed(format!("cannot start {}: {e}", l.program.display())),
         };
         let pid = child.id();
+        let started = Instant::now();
         info!(node = %l.name, pid, "started");
         let status = tokio::select! {
             s = child.wait() => s,
@@ -287,6 +292,10 @@ async fn supervise(l: LaunchSpec, ctx: NodeCtx) -> Outcome {
         };
         if l.spec.restart == RestartPolicy::OnFailure && restarts < l.spec.max_restarts {
             restarts += 1;
+            let initial = Duration::from_millis(l.spec.backoff_ms);
+            if started.elapsed() >= (initial * HEALTHY_RUN_BACKOFFS).max(Duration::from_secs(1)) {
+                backoff = initial;
+            }
             warn!(node = %l.name, "{why}; restart {restarts}/{} in {backoff:?}", l.spec.max_restarts);
             tokio::select! {
                 _ = tokio::time::sleep(backoff) => {}

@@ -115,6 +115,75 @@ backoff_ms = 50
 }
 
 #[test]
+fn the_back_off_doubles_for_quick_crashes_and_starts_over_after_a_healthy_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let manifest = write_manifest(
+        dir.path(),
+        r#"
+[[node]]
+name = "quick"
+command = ["sh", "-c", "exit 3"]
+restart = "on-failure"
+max_restarts = 2
+backoff_ms = 50
+required = false
+
+[[node]]
+name = "healthy"
+command = ["sh", "-c", "sleep 1.2; exit 3"]
+restart = "on-failure"
+max_restarts = 2
+backoff_ms = 50
+required = false
+"#,
+    );
+    let mut graph = up(&manifest, &free_endpoint());
+    // Quick crashes double the back-off; each run of the healthy node (1.2 s) is longer
+    // than 10 back-offs and 1 s, so each of its failures is a new incident.
+    graph.wait_for_line("restart 2/2 in 100ms node=quick", T);
+    graph.wait_for_line("restart 2/2 in 50ms node=healthy", T);
+    graph.signal(Signal::SIGINT);
+    graph.wait_exit(T);
+}
+
+#[test]
+fn a_node_whose_supervisor_is_gone_still_stops_on_sigterm() {
+    // The supervisor's death closes the node's stdout and stderr; its next log line must
+    // not take down the task that listens for signals.
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("ps.toml");
+    std::fs::write(&cfg, "rig = \"orphan\"\n").unwrap();
+    let mut node = Command::new(workspace_bin("react-policy-server"))
+        .arg("--node-config")
+        .arg(&cfg)
+        .args(["--connect", &free_endpoint()])
+        .env("RUST_LOG", "info")
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(node.stdout.take());
+    let mut err = std::io::BufReader::new(node.stderr.take().unwrap());
+    let mut line = String::new();
+    while std::io::BufRead::read_line(&mut err, &mut line).unwrap() > 0 && !line.contains("policy server ready") {
+        line.clear();
+    }
+    assert!(line.contains("policy server ready"), "the node never got ready");
+    // Close our end of its stderr: its next write fails with EPIPE.
+    drop(err);
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(node.id() as i32), Signal::SIGTERM).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while node.try_wait().unwrap().is_none() && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let stopped = node.try_wait().unwrap().is_some();
+    let _ = node.kill();
+    let _ = node.wait();
+    assert!(stopped, "the node ignored SIGTERM once its stderr was closed");
+}
+
+#[test]
 fn optional_node_failure_does_not_stop_the_graph() {
     let dir = tempfile::tempdir().unwrap();
     let manifest = write_manifest(

@@ -14,6 +14,10 @@ pub fn init_tracing(node: &str) {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::stderr().is_terminal())
         .with_target(false)
+        // A failed write (stderr closed: the supervisor died) must not become an
+        // `eprintln!`, which panics on a closed stderr and took down whichever task was
+        // logging (the signal listener: SIGTERM then no longer stopped the node).
+        .log_internal_errors(false)
         .try_init();
     if result.is_ok() {
         tracing::debug!(node, "tracing initialised");

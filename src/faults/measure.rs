@@ -1,0 +1,155 @@
+//! What the fault suite reads off its logs: the action datagrams the stand-in PXI received
+//! (wall clock) and the setpoints the bridge published. Pure functions, unit-tested on
+//! synthetic logs.
+
+use react_messages::SetpointReason;
+
+/// An action datagram as the PXI received it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Received {
+    pub t_ns: u64,
+    pub action: [f32; 2],
+}
+
+/// A setpoint as the suite heard it on the bus (stamped by the bridge).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Heard {
+    pub t_ns: u64,
+    pub seq: u64,
+    pub reason: SetpointReason,
+    pub action: [f32; 2],
+}
+
+impl Heard {
+    /// Whether the setpoint came from a command for its own tick (possibly limited).
+    pub fn fresh(&self) -> bool {
+        matches!(self.reason, SetpointReason::Ok | SetpointReason::Slew | SetpointReason::Clamped)
+    }
+}
+
+pub fn is_neutral(a: [f32; 2]) -> bool {
+    a.iter().all(|v| v.abs() < 1e-4)
+}
+
+pub fn is_near(a: [f32; 2], b: [f32; 2]) -> bool {
+    a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-4)
+}
+
+/// Nanoseconds from `from_ns` to the first datagram at or after it that satisfies `f`.
+pub fn first_after(dg: &[Received], from_ns: u64, f: impl Fn([f32; 2]) -> bool) -> Option<u64> {
+    dg.iter().find(|d| d.t_ns >= from_ns && f(d.action)).map(|d| d.t_ns - from_ns)
+}
+
+/// The longest interval between consecutive datagrams in `[from_ns, to_ns]` (the bounds
+/// count as the ends), ns: how long the PXI went without being told anything.
+pub fn longest_silence(dg: &[Received], from_ns: u64, to_ns: u64) -> u64 {
+    let mut last = from_ns;
+    let mut longest = 0;
+    for d in dg.iter().filter(|d| d.t_ns >= from_ns && d.t_ns <= to_ns) {
+        longest = longest.max(d.t_ns - last);
+        last = d.t_ns;
+    }
+    longest.max(to_ns.saturating_sub(last))
+}
+
+/// Datagrams in `[from_ns, to_ns]` that are not neutral.
+pub fn not_neutral_between(dg: &[Received], from_ns: u64, to_ns: u64) -> usize {
+    dg.iter().filter(|d| d.t_ns >= from_ns && d.t_ns <= to_ns && !is_neutral(d.action)).count()
+}
+
+/// Setpoints from the first stale one at or after `from_seq` to the first neutral one
+/// (both counted): the envelope's hold and ramp, in ticks.
+pub fn ticks_stale_to_neutral(heard: &[Heard], from_ns: u64) -> Option<u64> {
+    let after: Vec<&Heard> = heard.iter().filter(|h| h.t_ns >= from_ns).collect();
+    let first_stale = after.iter().find(|h| h.reason == SetpointReason::Stale)?;
+    let neutral = after.iter().find(|h| h.seq >= first_stale.seq && is_neutral(h.action))?;
+    Some(neutral.seq - first_stale.seq + 1)
+}
+
+/// The longest time a flap was away from neutral without a fresh command, ns.
+///
+/// The PXI holds each datagram's action until the next datagram or until its watchdog
+/// (`watchdog_ns` without a datagram: neutral), whichever comes first. For every held
+/// action that is not neutral, the time from the newest fresh setpoint stamped before
+/// it (`tolerance_ns` allows for the stamp being taken just after the send) to the end
+/// of the hold. A non-neutral action before any fresh setpoint counts from `start_ns`.
+pub fn longest_away_without_fresh(
+    dg: &[Received],
+    heard: &[Heard],
+    start_ns: u64,
+    watchdog_ns: u64,
+    tolerance_ns: u64,
+) -> u64 {
+    let mut fresh: Vec<u64> = heard.iter().filter(|h| h.fresh()).map(|h| h.t_ns).collect();
+    fresh.sort_unstable();
+    let mut longest = 0;
+    for (i, d) in dg.iter().enumerate() {
+        if is_neutral(d.action) {
+            continue;
+        }
+        let held_until = dg.get(i + 1).map_or(d.t_ns + watchdog_ns, |n| n.t_ns.min(d.t_ns + watchdog_ns));
+        let newest = match fresh.partition_point(|&t| t <= d.t_ns + tolerance_ns) {
+            0 => start_ns,
+            k => fresh[k - 1],
+        };
+        longest = longest.max(held_until.saturating_sub(newest));
+    }
+    longest
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+    const HOLD: [f32; 2] = [0.8, -0.8];
+
+    fn dg(ms: &[(u64, [f32; 2])]) -> Vec<Received> {
+        ms.iter().map(|&(t, action)| Received { t_ns: t * MS, action }).collect()
+    }
+
+    fn heard(ms: &[(u64, u64, SetpointReason, [f32; 2])]) -> Vec<Heard> {
+        ms.iter().map(|&(t, seq, reason, action)| Heard { t_ns: t * MS, seq, reason, action }).collect()
+    }
+
+    #[test]
+    fn the_time_away_from_neutral_counts_from_the_last_fresh_command_to_the_end_of_the_hold() {
+        use SetpointReason::*;
+        // Fresh at 0, 10, 20; then held (stale) at 30, 40, ramped to neutral at 50.
+        let d = dg(&[(0, HOLD), (10, HOLD), (20, HOLD), (30, HOLD), (40, [0.4, -0.4]), (50, [0.0; 2])]);
+        let h = heard(&[(0, 0, Ok, HOLD), (10, 1, Ok, HOLD), (20, 2, Ok, HOLD), (30, 3, Stale, HOLD)]);
+        // The [0.4, -0.4] of 40 ms is held until 50 ms: 30 ms after the fresh one of 20.
+        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), 30 * MS);
+        // A bridge that dies after 40 ms: the PXI holds its last action for the watchdog.
+        assert_eq!(longest_away_without_fresh(&d[..5], &h, 0, 50 * MS, MS), 70 * MS);
+        // A silence longer than the watchdog: the PXI is at neutral after 50 ms of it.
+        let d = dg(&[(0, HOLD), (200, HOLD)]);
+        let h = heard(&[(0, 0, Ok, HOLD), (200, 20, Ok, HOLD)]);
+        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), 50 * MS);
+        // Neutral datagrams never count; limited commands are fresh.
+        let d = dg(&[(0, [0.0; 2]), (100, HOLD)]);
+        let h = heard(&[(100, 7, Slew, HOLD)]);
+        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), 50 * MS);
+        // No fresh setpoint at all: from the start.
+        assert_eq!(longest_away_without_fresh(&d, &[], 0, 50 * MS, MS), 150 * MS);
+    }
+
+    #[test]
+    fn the_envelope_is_read_in_ticks_and_silences_in_time() {
+        use SetpointReason::*;
+        let h = heard(&[
+            (0, 10, Ok, HOLD),
+            (10, 11, Stale, HOLD),
+            (20, 12, Stale, HOLD),
+            (30, 13, Stale, [0.5, -0.5]),
+            (40, 14, Stale, [0.0; 2]),
+        ]);
+        assert_eq!(ticks_stale_to_neutral(&h, 0), Some(4));
+        assert_eq!(ticks_stale_to_neutral(&h[..4], 0), None);
+        let d = dg(&[(0, HOLD), (10, HOLD), (90, [0.0; 2]), (100, [0.0; 2])]);
+        assert_eq!(longest_silence(&d, 0, 100 * MS), 80 * MS);
+        assert_eq!(longest_silence(&d, 0, 200 * MS), 100 * MS);
+        assert_eq!(first_after(&d, 5 * MS, is_neutral), Some(85 * MS));
+        assert_eq!(not_neutral_between(&d, 0, 100 * MS), 2);
+    }
+}

@@ -1,0 +1,355 @@
+//! `react faults`: the fault-injection suite. Real processes (a `react up` of sensor
+//! bridge, policy server and actuator bridge on the PXI backend), this process as the
+//! bus router and as the PXI; each fault is injected for real (SIGKILL, the router closed,
+//! the supervisor killed, e-stops and forged resets on the bus) and its outcome read off
+//! the action datagrams the PXI received and the setpoints the bridge published. Prints a
+//! table (fault, expected, measured, result); `--no-timing` shows the millisecond rows
+//! without judging them (CI, debug builds), as `react check-rig` does.
+
+mod measure;
+mod rig;
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::Context;
+use rand::{Rng, SeedableRng};
+use react_messages::{now_ns, topics, EStop, EStopReset, SetpointReason};
+use serde_json::json;
+
+use crate::checks::{check, Check, Judging};
+use measure::*;
+use rig::{Harness, NODES, OPERATOR, PXI_WATCHDOG_MS};
+
+const MS: u64 = 1_000_000;
+/// The bridge's defaults the bounds come from (nodes/actuator-bridge): a stale tick holds
+/// 3 ticks then ramps 3; no frame for 50 ms is a lost source, then neutral every 10 ms.
+const HOLD_AND_RAMP_TICKS: u64 = 6;
+const SOURCE_TIMEOUT_MS: u64 = 50;
+const NEUTRAL_REPEAT_MS: u64 = 10;
+/// Wall-clock bound on "away from neutral without a fresh command": the last command's
+/// tick, hold and ramp (70 ms), or a dead bridge's last datagram plus the PXI watchdog.
+const AWAY_BOUND_MS: u64 = 100;
+/// Restart and reconnection are judged by whether they happen within this (start-up of a
+/// debug build on a loaded machine included), not by how fast.
+const RECOVERY: Duration = Duration::from_secs(60);
+
+#[derive(Debug, Clone)]
+pub struct FaultsOptions {
+    /// Seconds of random node kills at the end (0: none).
+    pub soak_seconds: f64,
+    pub seed: u64,
+    pub judging: Judging,
+    pub json: bool,
+    /// Also write the table as Markdown here.
+    pub markdown: Option<PathBuf>,
+}
+
+/// Runs every fault; returns whether no row failed.
+pub async fn faults(opts: FaultsOptions) -> anyhow::Result<bool> {
+    anyhow::ensure!(
+        opts.soak_seconds.is_finite() && (0.0..=86_400.0).contains(&opts.soak_seconds),
+        "--soak-seconds must be 0 to 86400, got {}",
+        opts.soak_seconds
+    );
+    let mut h = Harness::start().await?;
+    h.steady(0, 50, RECOVERY).await.context("the graph never reached steady control")?;
+    let j = opts.judging;
+    let mut rows = Vec::new();
+    rows.extend(estop(&h).await?);
+    rows.extend(node_killed(&h, "policy-server", j).await?);
+    rows.extend(node_killed(&h, "sensor-bridge", j).await?);
+    rows.extend(node_killed(&h, "actuator-bridge", j).await?);
+    rows.extend(router_restarted(&mut h, j).await?);
+    if opts.soak_seconds > 0.0 {
+        rows.extend(soak(&h, opts.soak_seconds, opts.seed, j).await?);
+    }
+    rows.push(check(
+        "PXI datagrams well-formed",
+        h.malformed_datagrams() == 0,
+        format!("{} malformed of {}", h.malformed_datagrams(), h.datagrams().len()),
+        "0",
+    ));
+    rows.extend(supervisor_killed(&mut h, j).await?);
+    if let Some(p) = &opts.markdown {
+        std::fs::write(p, crate::checks::markdown(&rows)).with_context(|| format!("writing {}", p.display()))?;
+    }
+    let mut context = serde_json::Map::new();
+    context.insert("suite".into(), json!("faults"));
+    Ok(crate::checks::print("react faults", &rows, &context, opts.json))
+}
+
+fn ms(ns: u64) -> String {
+    format!("{:.1} ms", ns as f64 / 1e6)
+}
+
+fn ms_or_never(ns: Option<u64>) -> String {
+    ns.map_or_else(|| "never".into(), ms)
+}
+
+/// The longest time away from neutral without a fresh command among the datagrams since
+/// `from_ns` (each fault is read on its own window).
+fn away_since(dg: &[Received], heard: &[Heard], from_ns: u64) -> u64 {
+    let window: Vec<Received> = dg.iter().copied().filter(|d| d.t_ns >= from_ns).collect();
+    longest_away_without_fresh(&window, heard, from_ns, PXI_WATCHDOG_MS * MS, 2 * MS)
+}
+
+/// Lets the last setpoints and datagrams of a window arrive.
+async fn settle() {
+    tokio::time::sleep(Duration::from_millis(200)).await;
+}
+
+/// The e-stop: neutral from the next tick, latched against `engage: false` and against a
+/// reset by someone who is not an operator, released by the operator's reset.
+async fn estop(h: &Harness) -> anyhow::Result<Vec<Check>> {
+    let bus = h.bus();
+    let t = now_ns();
+    let latched = crate::estop::engage(bus, &h.rig, "react faults", "fault suite").await?;
+    let latch = latched.latch.context("engaged but no latch")?.id;
+    settle().await;
+    let heard = h.heard();
+    let before_stop = heard.iter().filter(|s| s.t_ns >= t && s.reason != SetpointReason::Estop).count();
+    let mut rows = vec![check(
+        "e-stop: neutral from the next tick",
+        before_stop <= 2 && first_after(&h.datagrams(), t, is_neutral).is_some(),
+        format!("{before_stop} setpoints after the stop before the first e-stop one"),
+        "≤ 2 (the ticks in flight)",
+    )];
+    // Forgeries: `engage: false` (what older tools sent) and a reset by a non-operator.
+    let t_forged = now_ns();
+    bus.publisher::<EStop>(&topics::estop(&h.rig))
+        .await?
+        .put(&EStop { t_ns: now_ns(), engage: false, source: "faults".into(), reason: "forged release".into() })
+        .await?;
+    let reset = EStopReset { t_ns: now_ns(), operator: "intruder".into(), latch_id: latch, reason: "forged".into() };
+    bus.publisher::<EStopReset>(&topics::estop_reset(&h.rig)).await?.put(&reset).await?;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let status = crate::estop::status(bus, &h.rig).await?;
+    let moved = not_neutral_between(&h.datagrams(), t_forged, now_ns());
+    rows.push(check(
+        "e-stop: engage=false and a non-operator's reset refused",
+        moved == 0 && status.latch.as_ref().is_some_and(|l| l.id == latch) && status.resets_refused >= 1,
+        format!(
+            "latched {}, {moved} non-neutral datagrams, {} resets refused",
+            status.latch.is_some(),
+            status.resets_refused
+        ),
+        "still latched, 0 moved, ≥ 1 refused",
+    ));
+    let t_reset = now_ns();
+    crate::estop::reset(bus, &h.rig, OPERATOR, latch, "fault suite done").await?;
+    let back = h.steady(t_reset, 20, RECOVERY).await;
+    rows.push(check(
+        "e-stop: the operator's reset releases it",
+        back.is_ok(),
+        back.map_or_else(|e| e.to_string(), |t| format!("control back {}", ms(t.saturating_sub(t_reset)))),
+        "control resumes",
+    ));
+    Ok(rows)
+}
+
+/// SIGKILL one node; read the way to neutral, the silences and the recovery.
+async fn node_killed(h: &Harness, name: &'static str, j: Judging) -> anyhow::Result<Vec<Check>> {
+    let t_start = now_ns();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (pid, t) = h.kill_node(name)?;
+    let restarted = h.restarted(name, pid, RECOVERY).await;
+    let back = h.steady(t, 20, RECOVERY).await;
+    settle().await;
+    let (dg, heard) = (h.datagrams(), h.heard());
+    let end = back.as_ref().map_or_else(|_| now_ns(), |&b| b);
+    let to_neutral = first_after(&dg, t, is_neutral);
+    let away = away_since(&dg, &heard, t_start);
+    let label = |what: &str| format!("{name} SIGKILL: {what}");
+    let mut rows = Vec::new();
+    match name {
+        "policy-server" => {
+            let ticks = ticks_stale_to_neutral(&heard, t);
+            rows.push(check(
+                label("hold, then ramp to neutral"),
+                ticks.is_some_and(|n| n <= HOLD_AND_RAMP_TICKS),
+                ticks.map_or_else(|| "never neutral".into(), |n| format!("{n} ticks from the first stale one")),
+                "≤ 6 ticks (hold 3, ramp 3)",
+            ));
+            rows.push(j.timed(
+                label("neutral at the PXI"),
+                to_neutral.is_some_and(|n| n <= 75 * MS),
+                ms_or_never(to_neutral),
+                "≤ 75 ms (a tick to notice, hold 3 + ramp 3 ticks, 5 ms jitter)",
+            ));
+        }
+        "sensor-bridge" => {
+            let bound = SOURCE_TIMEOUT_MS + NEUTRAL_REPEAT_MS + 10;
+            rows.push(j.timed(
+                label("source lost, neutral at the PXI"),
+                to_neutral.is_some_and(|n| n <= bound * MS),
+                ms_or_never(to_neutral),
+                &format!("≤ {bound} ms (source timeout {SOURCE_TIMEOUT_MS} ms, repeat {NEUTRAL_REPEAT_MS} ms)"),
+            ));
+            let silence = to_neutral.map(|n| longest_silence(&dg, t + n, end));
+            rows.push(j.timed(
+                label("neutral repeated while lost"),
+                silence.is_some_and(|s| s <= 3 * NEUTRAL_REPEAT_MS * MS),
+                silence.map_or_else(|| "never neutral".into(), |s| format!("longest silence {}", ms(s))),
+                "every 10 ms (longest silence ≤ 30 ms)",
+            ));
+        }
+        _ => {
+            // The bridge is the PXI's only voice: silence until the restart, then it
+            // starts at neutral before it follows commands again.
+            let first_new = restarted.as_ref().ok().and_then(|&(_, t_new)| dg.iter().find(|d| d.t_ns >= t_new));
+            rows.push(check(
+                label("the restarted bridge starts at neutral"),
+                first_new.is_some_and(|d| is_neutral(d.action)),
+                first_new.map_or_else(|| "no datagram after the restart".into(), |d| format!("{:?}", d.action)),
+                "[0, 0] (the PXI watchdog holds neutral while it is down)",
+            ));
+        }
+    }
+    rows.push(j.timed(
+        label("longest time away from neutral without a fresh command"),
+        away <= AWAY_BOUND_MS * MS,
+        ms(away),
+        &format!("≤ {AWAY_BOUND_MS} ms (PXI watchdog {PXI_WATCHDOG_MS} ms)"),
+    ));
+    rows.push(check(
+        label("restarted by the supervisor, control resumes"),
+        restarted.is_ok() && back.is_ok(),
+        match (&restarted, &back) {
+            (Ok(_), Ok(b)) => format!("in control {:.1} s after the kill", (b - t) as f64 / 1e9),
+            (Err(e), _) | (_, Err(e)) => e.to_string(),
+        },
+        &format!("within {} s", RECOVERY.as_secs()),
+    ));
+    Ok(rows)
+}
+
+/// The router closed for a second and served again. The graph's nodes are peers with
+/// direct links to each other (the open bus's default), so the loop runs through; every
+/// node rejoins the router by itself.
+async fn router_restarted(h: &mut Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
+    let pids: Vec<Option<i32>> = NODES.iter().map(|n| h.node_pid(n)).collect();
+    let t_start = now_ns();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let (t_down, t_up) = h.restart_router(Duration::from_secs(1)).await?;
+    let mut rejoined = Ok(());
+    for n in NODES {
+        if let Err(e) = h.router()?.wait_for_node(n, RECOVERY).await {
+            rejoined = Err(format!("{n}: {e}"));
+            break;
+        }
+    }
+    settle().await;
+    let dg = h.datagrams();
+    let silence = longest_silence(&dg, t_down, t_up);
+    let moved_to_neutral = dg.iter().filter(|d| d.t_ns >= t_down && d.t_ns <= t_up && is_neutral(d.action)).count();
+    let same = NODES.iter().map(|n| h.node_pid(n)).collect::<Vec<_>>() == pids;
+    let away = away_since(&dg, &h.heard(), t_start);
+    Ok(vec![
+        j.timed(
+            "router restarted: the loop runs through the outage",
+            silence <= 3 * NEUTRAL_REPEAT_MS * MS && moved_to_neutral == 0,
+            format!("longest PXI silence {}, {moved_to_neutral} neutral datagrams", ms(silence)),
+            "a command every tick (silence ≤ 30 ms, none neutral)",
+        ),
+        j.timed(
+            "router restarted: longest time away from neutral without a fresh command",
+            away <= AWAY_BOUND_MS * MS,
+            ms(away),
+            &format!("≤ {AWAY_BOUND_MS} ms"),
+        ),
+        check(
+            "router restarted: every node rejoins it, none restarted",
+            rejoined.is_ok() && same,
+            match &rejoined {
+                Ok(()) => format!("all 3 back on the router; pids {}", if same { "unchanged" } else { "CHANGED" }),
+                Err(e) => e.clone(),
+            },
+            &format!("within {} s, same processes", RECOVERY.as_secs()),
+        ),
+    ])
+}
+
+/// Random SIGKILLs of the three nodes (one every 2–6 s, seeded) for `seconds`.
+async fn soak(h: &Harness, seconds: f64, seed: u64, j: Judging) -> anyhow::Result<Vec<Check>> {
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+    let (t0, sent0, dg0) = (now_ns(), h.observations_sent(), h.datagrams().len());
+    let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(seconds);
+    let mut kills = [0u32; 3];
+    while tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_secs_f64(rng.gen_range(2.0..6.0))).await;
+        let i = rng.gen_range(0..NODES.len());
+        // A node still starting up from its last kill is left alone this time.
+        if let Ok((pid, _)) = h.kill_node(NODES[i]) {
+            kills[i] += 1;
+            h.restarted(NODES[i], pid, RECOVERY).await?;
+        }
+    }
+    let back = h.steady(now_ns(), 20, RECOVERY).await;
+    settle().await;
+    let (dg, heard) = (h.datagrams(), h.heard());
+    let away = away_since(&dg, &heard, t0);
+    let ticks = h.observations_sent() - sent0;
+    let summary = format!(
+        "{:.0} s, {} kills (sensor bridge {}, policy server {}, actuator bridge {}); {ticks} ticks, {} datagrams",
+        seconds,
+        kills.iter().sum::<u32>(),
+        kills[0],
+        kills[1],
+        kills[2],
+        dg.len() - dg0
+    );
+    Ok(vec![
+        check(
+            "soak: control resumes after every kill",
+            back.is_ok(),
+            match &back {
+                Ok(_) => summary,
+                Err(e) => format!("{summary}; {e}"),
+            },
+            "in control at the end",
+        ),
+        j.timed(
+            "soak: longest time away from neutral without a fresh command",
+            away <= AWAY_BOUND_MS * MS,
+            ms(away),
+            &format!("≤ {AWAY_BOUND_MS} ms"),
+        ),
+    ])
+}
+
+/// SIGKILL `react up`: the nodes get the parent-death signal and stop cleanly, the
+/// bridge's last word to the PXI is neutral, nothing is left running.
+async fn supervisor_killed(h: &mut Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
+    let (t, pids) = h.kill_supervisor()?;
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
+    while pids.iter().any(|&p| rig::alive(p)) && tokio::time::Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let left = pids.iter().filter(|&&p| rig::alive(p)).count();
+    let gone_after = now_ns() - t;
+    settle().await;
+    let dg = h.datagrams();
+    let last = dg.last().filter(|d| d.t_ns >= t);
+    let to_neutral = first_after(&dg, t, is_neutral);
+    Ok(vec![
+        check(
+            "supervisor SIGKILL: every node stops (parent-death signal)",
+            left == 0 && pids.len() == NODES.len(),
+            format!("{left} of {} running {:.1} s later", pids.len(), gone_after as f64 / 1e9),
+            "0 within 10 s",
+        ),
+        check(
+            "supervisor SIGKILL: the bridge's last datagram is neutral",
+            last.is_some_and(|d| is_neutral(d.action)),
+            last.map_or_else(|| "no datagram after the kill".into(), |d| format!("{:?}", d.action)),
+            "[0, 0]",
+        ),
+        j.timed(
+            "supervisor SIGKILL: neutral at the PXI",
+            to_neutral.is_some_and(|n| n <= 70 * MS),
+            ms_or_never(to_neutral),
+            "≤ 70 ms",
+        ),
+    ])
+}
