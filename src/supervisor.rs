@@ -345,7 +345,7 @@ fn spawn(l: &LaunchSpec, ctx: &NodeCtx) -> std::io::Result<(Child, Forwarders)> 
     for (k, v) in &l.spec.env {
         cmd.env(k, v);
     }
-    set_parent_death_signal(&mut cmd);
+    set_parent_death_signal(cmd.as_std_mut());
     let mut child = cmd.spawn()?;
     let mut forwarders = Vec::new();
     if let Some(out) = child.stdout.take() {
@@ -358,9 +358,10 @@ fn spawn(l: &LaunchSpec, ctx: &NodeCtx) -> std::io::Result<(Child, Forwarders)> 
 }
 
 /// Children get SIGTERM if the supervisor dies (even by SIGKILL), so no orphaned node
-/// keeps driving flaps.
+/// keeps driving flaps. (Also used by `react faults` for the graph it starts.)
 #[allow(unsafe_code)]
-fn set_parent_death_signal(cmd: &mut Command) {
+pub fn set_parent_death_signal(cmd: &mut std::process::Command) {
+    use std::os::unix::process::CommandExt;
     // SAFETY: the closure runs between fork and exec and only calls prctl(2), which is
     // async-signal-safe; it allocates nothing and touches no locks.
     unsafe {

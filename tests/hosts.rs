@@ -2,7 +2,8 @@
 //! namespaces joined by a veth pair, as a rig PC and a workstation on a lab network: the
 //! workstation taps the rig's setpoints through the rig PC's router; cutting the link
 //! leaves the rig's loop running untouched (its nodes are all on the rig PC) while the
-//! workstation sees nothing; once the link is back the workstation receives again.
+//! workstation sees nothing; once the link is back the workstation receives again. Then
+//! the link congested (a token bucket at a tenth of the stream's rate): the loop runs on.
 //!
 //! Needs the right to create network namespaces (root, as on the CI machine); where that is
 //! refused the test says so on stderr and passes without running (netem is not used: the
@@ -69,6 +70,33 @@ impl Network {
             ip_ok(&["-n", ns, "link", "set", "lo", "up"]);
         }
         Some(net)
+    }
+
+    /// A token-bucket filter (64 kbit/s, 100 ms of queue) on the rig PC's side of the
+    /// link, or none; false where `tc` cannot add one here.
+    fn congest(&self, on: bool) -> bool {
+        let dev = self.rig_link.as_str();
+        let args: Vec<&str> = if on {
+            vec!["qdisc", "add", "dev", dev, "root", "tbf", "rate", "64kbit", "burst", "4kb", "latency", "100ms"]
+        } else {
+            vec!["qdisc", "del", "dev", dev, "root"]
+        };
+        let out = Command::new("ip").args(["netns", "exec", &self.rig, "tc"]).args(&args).output();
+        match out {
+            Ok(o) if o.status.success() => true,
+            Ok(o) => {
+                eprintln!(
+                    "SKIPPED the congested link: tc {}: {}",
+                    args.join(" "),
+                    String::from_utf8_lossy(&o.stderr).trim()
+                );
+                false
+            }
+            Err(e) => {
+                eprintln!("SKIPPED the congested link: no tc command ({e})");
+                false
+            }
+        }
     }
 
     fn link(&self, up: bool) {
@@ -185,6 +213,22 @@ fn the_two_host_graph_runs_across_namespaces_on_tls_and_survives_a_cut_link() {
     net.link(true);
     let (n, _) = tap_setpoints(&net.station, dir.path(), &endpoint, 100, 40);
     assert_eq!(n, 100, "the workstation receives again after the link is restored");
+
+    // A congested link instead of a cut one (netem is missing here; a token bucket is not):
+    // the rig PC sends at most 64 kbit/s to the workstation, a tenth of what the
+    // workstation subscribes to, and queues at most 100 ms. The loop runs on.
+    if net.congest(true) {
+        let watch = spawn_tap(&net.rig, dir.path(), &local, 800, 40);
+        // Meanwhile the workstation gets a trickle: the link really is the bottleneck.
+        let (remote, _) = tap_setpoints(&net.station, dir.path(), &endpoint, 300, 3);
+        let (n, ok) = setpoints_of(&net.rig, watch);
+        assert_eq!(n, 800, "the loop runs on while the link to the workstation is congested");
+        eprintln!("{}", serde_json::json!({"congested_link_rig_setpoints": n, "ok": ok, "workstation_in_3_s": remote}));
+        assert!(remote < 300, "the workstation got {remote} setpoints in 3 s: the link was not congested");
+        net.congest(false);
+        let (n, _) = tap_setpoints(&net.station, dir.path(), &endpoint, 100, 40);
+        assert_eq!(n, 100, "the workstation receives again once the congestion is gone");
+    }
 
     for p in [&mut station, &mut rig_pc] {
         p.signal(Signal::SIGINT);

@@ -53,16 +53,40 @@ pub async fn faults(opts: FaultsOptions) -> anyhow::Result<bool> {
         opts.soak_seconds
     );
     let mut h = Harness::start().await?;
+    let rows = match run_all(&mut h, &opts).await {
+        Ok(rows) => rows,
+        Err(e) => {
+            // The graph's own account of what went wrong, before its folder is removed.
+            let log = h.log();
+            let tail: Vec<&str> = log.lines().rev().take(40).collect();
+            eprintln!("react faults: {e:#}; the graph's log ended:");
+            for l in tail.iter().rev() {
+                eprintln!("  {l}");
+            }
+            return Err(e);
+        }
+    };
+    if let Some(p) = &opts.markdown {
+        std::fs::write(p, crate::checks::markdown(&rows)).with_context(|| format!("writing {}", p.display()))?;
+    }
+    let mut context = serde_json::Map::new();
+    context.insert("suite".into(), json!("faults"));
+    Ok(crate::checks::print("react faults", &rows, &context, opts.json))
+}
+
+async fn run_all(h: &mut Harness, opts: &FaultsOptions) -> anyhow::Result<Vec<Check>> {
     h.steady(0, 50, RECOVERY).await.context("the graph never reached steady control")?;
     let j = opts.judging;
     let mut rows = Vec::new();
-    rows.extend(estop(&h).await?);
-    rows.extend(node_killed(&h, "policy-server", j).await?);
-    rows.extend(node_killed(&h, "sensor-bridge", j).await?);
-    rows.extend(node_killed(&h, "actuator-bridge", j).await?);
-    rows.extend(router_restarted(&mut h, j).await?);
+    rows.extend(estop(h).await.context("e-stop")?);
+    for node in NODES {
+        rows.extend(node_killed(h, node, j).await.with_context(|| format!("{node} SIGKILL"))?);
+    }
+    rows.extend(router_restarted(h, j).await.context("router restart")?);
+    rows.extend(lossy_pxi_link(h).await.context("lossy PXI link")?);
+    rows.extend(logger_disk_full(h).await.context("logger disk full")?);
     if opts.soak_seconds > 0.0 {
-        rows.extend(soak(&h, opts.soak_seconds, opts.seed, j).await?);
+        rows.extend(soak(h, opts.soak_seconds, opts.seed, j).await.context("soak")?);
     }
     rows.push(check(
         "PXI datagrams well-formed",
@@ -70,13 +94,8 @@ pub async fn faults(opts: FaultsOptions) -> anyhow::Result<bool> {
         format!("{} malformed of {}", h.malformed_datagrams(), h.datagrams().len()),
         "0",
     ));
-    rows.extend(supervisor_killed(&mut h, j).await?);
-    if let Some(p) = &opts.markdown {
-        std::fs::write(p, crate::checks::markdown(&rows)).with_context(|| format!("writing {}", p.display()))?;
-    }
-    let mut context = serde_json::Map::new();
-    context.insert("suite".into(), json!("faults"));
-    Ok(crate::checks::print("react faults", &rows, &context, opts.json))
+    rows.extend(supervisor_killed(h, j).await.context("supervisor SIGKILL")?);
+    Ok(rows)
 }
 
 fn ms(ns: u64) -> String {
@@ -197,7 +216,9 @@ async fn node_killed(h: &Harness, name: &'static str, j: Judging) -> anyhow::Res
         _ => {
             // The bridge is the PXI's only voice: silence until the restart, then it
             // starts at neutral before it follows commands again.
-            let first_new = restarted.as_ref().ok().and_then(|&(_, t_new)| dg.iter().find(|d| d.t_ns >= t_new));
+            // (What a SIGKILLed process had sent arrives within a millisecond of the kill;
+            // the new process is seen in /proc up to a poll later than its first datagram.)
+            let first_new = restarted.as_ref().ok().and_then(|_| dg.iter().find(|d| d.t_ns > t + 5 * MS));
             rows.push(check(
                 label("the restarted bridge starts at neutral"),
                 first_new.is_some_and(|d| is_neutral(d.action)),
@@ -266,6 +287,89 @@ async fn router_restarted(h: &mut Harness, j: Judging) -> anyhow::Result<Vec<Che
                 Err(e) => e.clone(),
             },
             &format!("within {} s, same processes", RECOVERY.as_secs()),
+        ),
+    ])
+}
+
+/// 5 % of the PXI's observations lost on their way for 10 s (a lossy link to the rig PC):
+/// every observation that arrives is answered exactly once, the lost ones leave the PXI
+/// holding (no tick, no datagram), and sporadic losses never trip the source timeout
+/// (that takes 5 in a row).
+async fn lossy_pxi_link(h: &Harness) -> anyhow::Result<Vec<Check>> {
+    const LOSS: f64 = 0.05;
+    let (sent0, lost0) = (h.observations_sent(), h.observations_lost());
+    let t_on = now_ns();
+    h.set_observation_loss(LOSS);
+    tokio::time::sleep(Duration::from_secs(10)).await;
+    h.set_observation_loss(0.0);
+    // The answer to the last observation of the window arrives within its tick.
+    let t_off = now_ns() + 10 * MS;
+    let (delivered, lost) = (h.observations_sent() - sent0, h.observations_lost() - lost0);
+    settle().await;
+    let dg = h.datagrams();
+    let answers = dg.iter().filter(|d| d.t_ns >= t_on && d.t_ns < t_off).count() as i64;
+    let neutral = dg.iter().filter(|d| d.t_ns >= t_on && d.t_ns < t_off && is_neutral(d.action)).count();
+    Ok(vec![check(
+        "lossy PXI link (5 %): each observation that arrives answered once",
+        lost > 0 && (answers - delivered as i64).abs() <= 2 && neutral == 0,
+        format!("{lost} lost, {delivered} delivered, {answers} action datagrams, {neutral} neutral"),
+        "datagrams = delivered ± 2 (window edges), none neutral",
+    )])
+}
+
+/// The logger's disk full (a 96 KB tmpfs, filled by the frames within seconds of the
+/// start): recording stops loudly, what was flushed before is readable without a hole,
+/// and the loop is not the logger's.
+async fn logger_disk_full(h: &Harness) -> anyhow::Result<Vec<Check>> {
+    const NAME: &str = "logger disk full";
+    if let Err(why) = &h.disk {
+        let measured = format!("not run: cannot mount a tmpfs ({why}); needs root");
+        return Ok(vec![Check { name: NAME.into(), pass: None, measured, expected: "recording stops loudly".into() }]);
+    }
+    let deadline = tokio::time::Instant::now() + RECOVERY;
+    let stopped = loop {
+        if let Some(l) = h.log().lines().find(|l| l.contains("RECORDING STOPPED")) {
+            break Some(l.to_string());
+        }
+        if tokio::time::Instant::now() >= deadline {
+            break None;
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    let loud = stopped.as_deref().is_some_and(|l| l.contains("No space left") || l.contains("os error 28"));
+    let on = h.steady(now_ns(), 100, Duration::from_secs(10)).await;
+    let (frames, bad) = match react_recording::read_run(&h.run_dir()) {
+        Ok(c) => c.typed::<react_messages::SensorFrame>(&topics::sensors(&h.rig)),
+        Err(_) => (Vec::new(), 0),
+    };
+    // Seq restarts (the sensor bridge was killed before) and PXI gaps are the data's, so
+    // holes are shown, not judged (tests/logger.rs judges them on a clean stream).
+    let holes = frames.windows(2).filter(|w| w[1].seq > w[0].seq + 1).count();
+    Ok(vec![
+        check(
+            format!("{NAME}: recording stops loudly"),
+            loud,
+            stopped.map_or_else(
+                || "no RECORDING STOPPED line".into(),
+                |l| {
+                    // The cause is at the end of the line (path: library: cause lost=n).
+                    let n = l.chars().count();
+                    l.chars().skip(n.saturating_sub(60)).collect()
+                },
+            ),
+            "a RECORDING STOPPED line naming ENOSPC",
+        ),
+        check(
+            format!("{NAME}: what was recorded before is readable"),
+            frames.len() > 50 && bad == 0,
+            format!("{} frames, {bad} undecodable ({holes} seq gaps)", frames.len()),
+            "> 50 frames, none undecodable",
+        ),
+        check(
+            format!("{NAME}: the loop runs on"),
+            on.is_ok(),
+            on.map_or_else(|e| e.to_string(), |_| "100 ticks in a row in control".into()),
+            "in control",
         ),
     ])
 }

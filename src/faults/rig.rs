@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use nix::sys::signal::{kill, Signal};
 use nix::unistd::Pid;
+use rand::{Rng, SeedableRng};
 use react_messages::pxi::{decode_action, OutputMap, ACTION_BYTES};
 use react_messages::{now_ns, topics, FlapSetpoint, RigName};
 use react_runtime::{Bus, BusArgs, Mode};
@@ -42,6 +43,9 @@ struct Pxi {
     stop: Arc<AtomicBool>,
     received: Log<Received>,
     sent: Arc<AtomicU64>,
+    /// Probability that an observation is lost on the way (f64 bits), and the count lost.
+    loss: Arc<AtomicU64>,
+    lost: Arc<AtomicU64>,
     malformed: Arc<AtomicU64>,
     threads: Vec<std::thread::JoinHandle<()>>,
     action_addr: SocketAddr,
@@ -56,14 +60,16 @@ impl Pxi {
         let stop = Arc::new(AtomicBool::new(false));
         let received: Log<Received> = Arc::default();
         let (sent, malformed) = (Arc::new(AtomicU64::new(0)), Arc::new(AtomicU64::new(0)));
+        let (loss, lost) = (Arc::new(AtomicU64::new(0f64.to_bits())), Arc::new(AtomicU64::new(0)));
         let mut threads = Vec::new();
         {
             let (stop, received, malformed) = (stop.clone(), received.clone(), malformed.clone());
             threads.push(std::thread::spawn(move || receive(&rx, &stop, &received, &malformed)));
         }
         {
-            let (stop, sent) = (stop.clone(), sent.clone());
+            let (stop, sent, loss, lost) = (stop.clone(), sent.clone(), loss.clone(), lost.clone());
             threads.push(std::thread::spawn(move || {
+                let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(7);
                 let start = Instant::now();
                 for k in 0u64.. {
                     if stop.load(Ordering::Relaxed) {
@@ -71,6 +77,10 @@ impl Pxi {
                     }
                     let at = start + Duration::from_millis(10 * k);
                     std::thread::sleep(at.saturating_duration_since(Instant::now()));
+                    if rng.gen::<f64>() < f64::from_bits(loss.load(Ordering::Relaxed)) {
+                        lost.fetch_add(1, Ordering::Relaxed);
+                        continue;
+                    }
                     // Nobody bound (the sensor bridge is down) is one of the faults.
                     if tx.send_to(&crate::bench_tunnel::observation(k), obs_to).is_ok() {
                         sent.fetch_add(1, Ordering::Relaxed);
@@ -78,7 +88,7 @@ impl Pxi {
                 }
             }));
         }
-        Ok(Self { stop, received, sent, malformed, threads, action_addr })
+        Ok(Self { stop, received, sent, loss, lost, malformed, threads, action_addr })
     }
 }
 
@@ -147,6 +157,9 @@ impl Drop for Tap {
 }
 
 pub struct Harness {
+    /// The logger's disk, or why none could be mounted (then it records to the real one).
+    /// First, so that it is unmounted before the directory under it is removed.
+    pub disk: Result<TinyDisk, String>,
     pub rig: RigName,
     pub ep: String,
     dir: tempfile::TempDir,
@@ -169,8 +182,12 @@ impl Harness {
         let obs_addr: SocketAddr = UdpSocket::bind("127.0.0.1:0")?.local_addr()?;
         let pxi = Pxi::start(obs_addr)?;
         let manifest = write_manifest(dir.path(), &rig, obs_addr, pxi.action_addr)?;
+        let disk = TinyDisk::mount(&dir.path().join("runs"));
         let log = std::fs::File::create(dir.path().join("up.log"))?;
-        let supervisor = Command::new(std::env::current_exe().context("locating the react binary")?)
+        let mut up = Command::new(std::env::current_exe().context("locating the react binary")?);
+        // This process killed (Ctrl-C twice, SIGKILL) must not leave the graph running.
+        crate::supervisor::set_parent_death_signal(&mut up);
+        let supervisor = up
             .arg("up")
             .arg(&manifest)
             .args(["--endpoint", &ep])
@@ -180,7 +197,7 @@ impl Harness {
             .stderr(log)
             .spawn()
             .context("starting react up")?;
-        let h = Self { rig, ep, dir, router: Some(router), tap, heard, pxi, supervisor: Some(supervisor) };
+        let h = Self { rig, ep, dir, router: Some(router), tap, heard, pxi, supervisor: Some(supervisor), disk };
         for n in NODES {
             h.router()?.wait_for_node(n, Duration::from_secs(60)).await.with_context(|| h.context(n))?;
         }
@@ -201,6 +218,16 @@ impl Harness {
         &self.tap.bus
     }
 
+    /// The supervisor's log so far (every node's lines, prefixed).
+    pub fn log(&self) -> String {
+        std::fs::read_to_string(self.dir.path().join("up.log")).unwrap_or_default()
+    }
+
+    /// The logger's run folder.
+    pub fn run_dir(&self) -> PathBuf {
+        self.dir.path().join("runs").join(RUN)
+    }
+
     pub fn datagrams(&self) -> Vec<Received> {
         snapshot(&self.pxi.received)
     }
@@ -211,6 +238,15 @@ impl Harness {
 
     pub fn observations_sent(&self) -> u64 {
         self.pxi.sent.load(Ordering::Relaxed)
+    }
+
+    /// From now on, each observation is lost on its way with probability `p`.
+    pub fn set_observation_loss(&self, p: f64) {
+        self.pxi.loss.store(p.to_bits(), Ordering::Relaxed);
+    }
+
+    pub fn observations_lost(&self) -> u64 {
+        self.pxi.lost.load(Ordering::Relaxed)
     }
 
     pub fn malformed_datagrams(&self) -> u64 {
@@ -331,6 +367,35 @@ fn node_pid(parent: u32, name: &str) -> Option<i32> {
     })
 }
 
+/// The logger's run folder (on the tiny disk where one could be mounted).
+pub const RUN: &str = "faults-run";
+/// The size of the logger's disk: full within seconds of frames.
+const TINY_DISK_BYTES: u64 = 96 * 1024;
+
+/// A tmpfs of [`TINY_DISK_BYTES`] mounted on `path` while it lives (root only).
+pub struct TinyDisk(PathBuf);
+
+impl TinyDisk {
+    fn mount(path: &Path) -> Result<Self, String> {
+        std::fs::create_dir_all(path).map_err(|e| e.to_string())?;
+        let out = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={TINY_DISK_BYTES}"), "tmpfs"])
+            .arg(path)
+            .output()
+            .map_err(|e| format!("mount: {e}"))?;
+        if !out.status.success() {
+            return Err(String::from_utf8_lossy(&out.stderr).trim().to_string());
+        }
+        Ok(Self(path.to_path_buf()))
+    }
+}
+
+impl Drop for TinyDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
 fn write_manifest(dir: &Path, rig: &RigName, obs: SocketAddr, pxi: SocketAddr) -> anyhow::Result<PathBuf> {
     let replay = dir.join("hold.csv");
     std::fs::write(&replay, format!("0,{},{}\n", HOLD[0], HOLD[1]))?;
@@ -362,6 +427,18 @@ path = {replay:?}
 repeat = true
 
 [[node]]
+name = "logger"
+bin = "react-logger"
+restart = "never"
+# Its disk fills on purpose: that must not stop the graph.
+required = false
+[node.config]
+dir = {runs:?}
+run = "{RUN}"
+flush_ms = 200
+keys = ["react/{rig}/**"]
+
+[[node]]
 name = "actuator-bridge"
 bin = "react-actuator-bridge"
 {restart}[node.config]
@@ -375,6 +452,7 @@ bind_addr = "127.0.0.1:0"
 "#,
         replay = replay.display().to_string(),
         latch = dir.join("estop.json").display().to_string(),
+        runs = dir.join("runs").display().to_string(),
     );
     let path = dir.join("faults.toml");
     std::fs::write(&path, text)?;
