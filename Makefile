@@ -7,7 +7,7 @@ CARGO ?= cargo
 ENV = venv="$$(scripts/setup.sh)" && export VIRTUAL_ENV="$$venv" PATH="$$venv/bin:$$PATH" \
       LIBTORCH_USE_PYTORCH=1 REACT_PYTHON="$$venv/bin/python"
 
-.PHONY: all setup build test lint bench run clean
+.PHONY: all setup build test lint bench faults run clean
 
 all: build
 
@@ -35,6 +35,13 @@ bench:
 	  ./target/release/react-logger bench --json && \
 	  ./target/release/react-learner bench --preset small && \
 	  ./target/release/react-rl-info
+
+# The fault-injection suite with a 10-minute soak, judged as on the rig PC (README
+# "Fault injection"); SOAK=3600 for the hour the issue asks of a release.
+SOAK ?= 600
+faults:
+	@$(ENV) && $(CARGO) build --release --workspace --bins && \
+	  mkdir -p runs && ./target/release/react faults --soak-seconds $(SOAK) --markdown runs/faults-table.md
 
 # The main job: the simulated tunnel (see README).
 run:

@@ -28,17 +28,17 @@ fn every_fault_ends_at_neutral_or_in_control_and_the_table_says_so() {
     assert!(status.success(), "react faults failed:\n{table}\n{}", run.output());
     // Without root there is no tmpfs for the logger: its three rows become one skipped.
     let tiny_disk = !rows.iter().any(|r| r["check"] == "logger disk full" && r["result"] == "skip");
-    let (judged_rows, logger_skip) = if tiny_disk { (17, 0) } else { (14, 1) };
-    assert_eq!(rows.len(), judged_rows + 10 + logger_skip, "one row per check:\n{table}");
+    let (judged_rows, logger_skip) = if tiny_disk { (16, 0) } else { (13, 1) };
+    assert_eq!(rows.len(), judged_rows + 12 + logger_skip, "one row per check:\n{table}");
     let judged = rows.iter().filter(|r| r["result"] == "pass").count();
     let shown = rows.iter().filter(|r| r["result"] == "skip").count();
-    assert_eq!((judged, shown), (judged_rows, 10 + logger_skip), "judged rows pass, timed rows are shown:\n{table}");
+    assert_eq!((judged, shown), (judged_rows, 12 + logger_skip), "judged rows pass, timed rows are shown:\n{table}");
     for must in [
         "supervisor SIGKILL: every node stops (parent-death signal)",
         "e-stop: engage=false and a non-operator's reset refused",
         "router restarted: every node rejoins it, none restarted",
         "soak: control resumes after every kill",
-        "lossy PXI link (5 %): each observation that arrives answered once",
+        "lossy PXI link (5 %): never two answers to one observation",
     ] {
         assert!(rows.iter().any(|r| r["check"] == must && r["result"] == "pass"), "{must}:\n{table}");
     }

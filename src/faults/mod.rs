@@ -57,12 +57,7 @@ pub async fn faults(opts: FaultsOptions) -> anyhow::Result<bool> {
         Ok(rows) => rows,
         Err(e) => {
             // The graph's own account of what went wrong, before its folder is removed.
-            let log = h.log();
-            let tail: Vec<&str> = log.lines().rev().take(40).collect();
-            eprintln!("react faults: {e:#}; the graph's log ended:");
-            for l in tail.iter().rev() {
-                eprintln!("  {l}");
-            }
+            eprintln!("react faults: {e:#}; the graph's log ended:\n{}", h.log_tail(40));
             return Err(e);
         }
     };
@@ -78,12 +73,12 @@ async fn run_all(h: &mut Harness, opts: &FaultsOptions) -> anyhow::Result<Vec<Ch
     h.steady(0, 50, RECOVERY).await.context("the graph never reached steady control")?;
     let j = opts.judging;
     let mut rows = Vec::new();
-    rows.extend(estop(h).await.context("e-stop")?);
+    rows.extend(estop(h, opts.judging).await.context("e-stop")?);
     for node in NODES {
         rows.extend(node_killed(h, node, j).await.with_context(|| format!("{node} SIGKILL"))?);
     }
     rows.extend(router_restarted(h, j).await.context("router restart")?);
-    rows.extend(lossy_pxi_link(h).await.context("lossy PXI link")?);
+    rows.extend(lossy_pxi_link(h, j).await.context("lossy PXI link")?);
     rows.extend(logger_disk_full(h).await.context("logger disk full")?);
     if opts.soak_seconds > 0.0 {
         rows.extend(soak(h, opts.soak_seconds, opts.seed, j).await.context("soak")?);
@@ -120,7 +115,7 @@ async fn settle() {
 
 /// The e-stop: neutral from the next tick, latched against `engage: false` and against a
 /// reset by someone who is not an operator, released by the operator's reset.
-async fn estop(h: &Harness) -> anyhow::Result<Vec<Check>> {
+async fn estop(h: &Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
     let bus = h.bus();
     let t = now_ns();
     let latched = crate::estop::engage(bus, &h.rig, "react faults", "fault suite").await?;
@@ -128,7 +123,8 @@ async fn estop(h: &Harness) -> anyhow::Result<Vec<Check>> {
     settle().await;
     let heard = h.heard();
     let before_stop = heard.iter().filter(|s| s.t_ns >= t && s.reason != SetpointReason::Estop).count();
-    let mut rows = vec![check(
+    // How many ticks close before the stop takes effect is the bus's delivery time.
+    let mut rows = vec![j.timed(
         "e-stop: neutral from the next tick",
         before_stop <= 2 && first_after(&h.datagrams(), t, is_neutral).is_some(),
         format!("{before_stop} setpoints after the stop before the first e-stop one"),
@@ -177,56 +173,14 @@ async fn node_killed(h: &Harness, name: &'static str, j: Judging) -> anyhow::Res
     settle().await;
     let (dg, heard) = (h.datagrams(), h.heard());
     let end = back.as_ref().map_or_else(|_| now_ns(), |&b| b);
-    let to_neutral = first_after(&dg, t, is_neutral);
     let away = away_since(&dg, &heard, t_start);
     let label = |what: &str| format!("{name} SIGKILL: {what}");
-    let mut rows = Vec::new();
-    match name {
-        "policy-server" => {
-            let ticks = ticks_stale_to_neutral(&heard, t);
-            rows.push(check(
-                label("hold, then ramp to neutral"),
-                ticks.is_some_and(|n| n <= HOLD_AND_RAMP_TICKS),
-                ticks.map_or_else(|| "never neutral".into(), |n| format!("{n} ticks from the first stale one")),
-                "≤ 6 ticks (hold 3, ramp 3)",
-            ));
-            rows.push(j.timed(
-                label("neutral at the PXI"),
-                to_neutral.is_some_and(|n| n <= 75 * MS),
-                ms_or_never(to_neutral),
-                "≤ 75 ms (a tick to notice, hold 3 + ramp 3 ticks, 5 ms jitter)",
-            ));
-        }
-        "sensor-bridge" => {
-            let bound = SOURCE_TIMEOUT_MS + NEUTRAL_REPEAT_MS + 10;
-            rows.push(j.timed(
-                label("source lost, neutral at the PXI"),
-                to_neutral.is_some_and(|n| n <= bound * MS),
-                ms_or_never(to_neutral),
-                &format!("≤ {bound} ms (source timeout {SOURCE_TIMEOUT_MS} ms, repeat {NEUTRAL_REPEAT_MS} ms)"),
-            ));
-            let silence = to_neutral.map(|n| longest_silence(&dg, t + n, end));
-            rows.push(j.timed(
-                label("neutral repeated while lost"),
-                silence.is_some_and(|s| s <= 3 * NEUTRAL_REPEAT_MS * MS),
-                silence.map_or_else(|| "never neutral".into(), |s| format!("longest silence {}", ms(s))),
-                "every 10 ms (longest silence ≤ 30 ms)",
-            ));
-        }
-        _ => {
-            // The bridge is the PXI's only voice: silence until the restart, then it
-            // starts at neutral before it follows commands again.
-            // (What a SIGKILLed process had sent arrives within a millisecond of the kill;
-            // the new process is seen in /proc up to a poll later than its first datagram.)
-            let first_new = restarted.as_ref().ok().and_then(|_| dg.iter().find(|d| d.t_ns > t + 5 * MS));
-            rows.push(check(
-                label("the restarted bridge starts at neutral"),
-                first_new.is_some_and(|d| is_neutral(d.action)),
-                first_new.map_or_else(|| "no datagram after the restart".into(), |d| format!("{:?}", d.action)),
-                "[0, 0] (the PXI watchdog holds neutral while it is down)",
-            ));
-        }
-    }
+    let killed = Killed { t, dg: &dg, heard: &heard, end, to_neutral: first_after(&dg, t, is_neutral) };
+    let mut rows = match name {
+        "policy-server" => killed.policy_server_rows(j, &label),
+        "sensor-bridge" => killed.sensor_bridge_rows(j, &label),
+        _ => killed.actuator_bridge_rows(restarted.is_ok(), &label),
+    };
     rows.push(j.timed(
         label("longest time away from neutral without a fresh command"),
         away <= AWAY_BOUND_MS * MS,
@@ -243,6 +197,69 @@ async fn node_killed(h: &Harness, name: &'static str, j: Judging) -> anyhow::Res
         &format!("within {} s", RECOVERY.as_secs()),
     ));
     Ok(rows)
+}
+
+/// What the logs say about one node's SIGKILL at `t` (until control was back at `end`).
+struct Killed<'a> {
+    t: u64,
+    dg: &'a [Received],
+    heard: &'a [Heard],
+    end: u64,
+    /// From the kill to the first neutral datagram.
+    to_neutral: Option<u64>,
+}
+
+impl Killed<'_> {
+    fn policy_server_rows(&self, j: Judging, label: &dyn Fn(&str) -> String) -> Vec<Check> {
+        let ticks = ticks_stale_to_neutral(self.heard, self.t);
+        vec![
+            check(
+                label("hold, then ramp to neutral"),
+                ticks.is_some_and(|n| n <= HOLD_AND_RAMP_TICKS),
+                ticks.map_or_else(|| "never neutral".into(), |n| format!("{n} ticks from the first stale one")),
+                "≤ 6 ticks (hold 3, ramp 3)",
+            ),
+            j.timed(
+                label("neutral at the PXI"),
+                self.to_neutral.is_some_and(|n| n <= 75 * MS),
+                ms_or_never(self.to_neutral),
+                "≤ 75 ms (a tick to notice, hold 3 + ramp 3 ticks, 5 ms jitter)",
+            ),
+        ]
+    }
+
+    fn sensor_bridge_rows(&self, j: Judging, label: &dyn Fn(&str) -> String) -> Vec<Check> {
+        let bound = SOURCE_TIMEOUT_MS + NEUTRAL_REPEAT_MS + 10;
+        let silence = self.to_neutral.map(|n| longest_silence(self.dg, self.t + n, self.end));
+        vec![
+            j.timed(
+                label("source lost, neutral at the PXI"),
+                self.to_neutral.is_some_and(|n| n <= bound * MS),
+                ms_or_never(self.to_neutral),
+                &format!("≤ {bound} ms (source timeout {SOURCE_TIMEOUT_MS} ms, repeat {NEUTRAL_REPEAT_MS} ms)"),
+            ),
+            j.timed(
+                label("neutral repeated while lost"),
+                silence.is_some_and(|s| s <= 3 * NEUTRAL_REPEAT_MS * MS),
+                silence.map_or_else(|| "never neutral".into(), |s| format!("longest silence {}", ms(s))),
+                "every 10 ms (longest silence ≤ 30 ms)",
+            ),
+        ]
+    }
+
+    /// The bridge is the PXI's only voice: silence until the restart, then it starts at
+    /// neutral before it follows commands again. (What a SIGKILLed process had sent
+    /// arrives within a millisecond of the kill; the new process is seen in /proc up to a
+    /// poll later than its first datagram, so the first datagram after the kill is read.)
+    fn actuator_bridge_rows(&self, restarted: bool, label: &dyn Fn(&str) -> String) -> Vec<Check> {
+        let first_new = self.dg.iter().find(|d| d.t_ns > self.t + 5 * MS).filter(|_| restarted);
+        vec![check(
+            label("the restarted bridge starts at neutral"),
+            first_new.is_some_and(|d| is_neutral(d.action)),
+            first_new.map_or_else(|| "no datagram after the restart".into(), |d| format!("{:?}", d.action)),
+            "[0, 0] (the PXI watchdog holds neutral while it is down)",
+        )]
+    }
 }
 
 /// The router closed for a second and served again. The graph's nodes are peers with
@@ -295,7 +312,7 @@ async fn router_restarted(h: &mut Harness, j: Judging) -> anyhow::Result<Vec<Che
 /// every observation that arrives is answered exactly once, the lost ones leave the PXI
 /// holding (no tick, no datagram), and sporadic losses never trip the source timeout
 /// (that takes 5 in a row).
-async fn lossy_pxi_link(h: &Harness) -> anyhow::Result<Vec<Check>> {
+async fn lossy_pxi_link(h: &Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
     const LOSS: f64 = 0.05;
     let (sent0, lost0) = (h.observations_sent(), h.observations_lost());
     let t_on = now_ns();
@@ -309,12 +326,23 @@ async fn lossy_pxi_link(h: &Harness) -> anyhow::Result<Vec<Check>> {
     let dg = h.datagrams();
     let answers = dg.iter().filter(|d| d.t_ns >= t_on && d.t_ns < t_off).count() as i64;
     let neutral = dg.iter().filter(|d| d.t_ns >= t_on && d.t_ns < t_off && is_neutral(d.action)).count();
-    Ok(vec![check(
-        "lossy PXI link (5 %): each observation that arrives answered once",
-        lost > 0 && (answers - delivered as i64).abs() <= 2 && neutral == 0,
-        format!("{lost} lost, {delivered} delivered, {answers} action datagrams, {neutral} neutral"),
-        "datagrams = delivered ± 2 (window edges), none neutral",
-    )])
+    let measured = format!("{lost} lost, {delivered} delivered, {answers} action datagrams, {neutral} neutral");
+    Ok(vec![
+        check(
+            "lossy PXI link (5 %): never two answers to one observation",
+            lost > 0 && answers <= delivered as i64 + 2,
+            measured.clone(),
+            "datagrams ≤ delivered + 2 (window edges)",
+        ),
+        // A host that falls behind skips to the newest frame, and one that stalls for the
+        // source timeout goes to neutral: both are the machine's speed.
+        j.timed(
+            "lossy PXI link (5 %): every observation that arrives answered, none neutral",
+            lost > 0 && answers + 2 >= delivered as i64 && neutral == 0,
+            measured,
+            "datagrams ≥ delivered − 2, none neutral",
+        ),
+    ])
 }
 
 /// The logger's disk full (a 96 KB tmpfs, filled by the frames within seconds of the

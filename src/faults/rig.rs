@@ -204,8 +204,10 @@ impl Harness {
         Ok(h)
     }
 
+    /// The error context of a wait: what for, and how the graph's log ends (its folder is
+    /// removed when the suite exits).
     fn context(&self, what: &str) -> String {
-        format!("waiting for {what} (the graph's log: {})", self.dir.path().join("up.log").display())
+        format!("waiting for {what}; the graph's log ended:\n{}", self.log_tail(20))
     }
 
     /// The router's session (tools and queries go through it).
@@ -221,6 +223,13 @@ impl Harness {
     /// The supervisor's log so far (every node's lines, prefixed).
     pub fn log(&self) -> String {
         std::fs::read_to_string(self.dir.path().join("up.log")).unwrap_or_default()
+    }
+
+    /// The last `n` lines of the graph's log, indented.
+    pub fn log_tail(&self, n: usize) -> String {
+        let log = self.log();
+        let lines: Vec<&str> = log.lines().collect();
+        lines[lines.len().saturating_sub(n)..].iter().map(|l| format!("  {l}")).collect::<Vec<_>>().join("\n")
     }
 
     /// The logger's run folder.
