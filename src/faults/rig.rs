@@ -241,6 +241,12 @@ impl Harness {
         snapshot(&self.pxi.received)
     }
 
+    /// The datagrams received at or after `t_ns` (the log is in arrival order: a soak's
+    /// hour of it is not copied at every poll).
+    fn datagrams_since(&self, t_ns: u64) -> Vec<Received> {
+        self.pxi.received.lock().map(|l| l[l.partition_point(|d| d.t_ns < t_ns)..].to_vec()).unwrap_or_default()
+    }
+
     pub fn heard(&self) -> Vec<Heard> {
         snapshot(&self.heard)
     }
@@ -299,9 +305,9 @@ impl Harness {
     pub async fn steady(&self, since_ns: u64, n: usize, timeout: Duration) -> anyhow::Result<u64> {
         let deadline = Instant::now() + timeout;
         loop {
-            let dg = self.datagrams();
+            let dg = self.datagrams_since(since_ns);
             let mut run = 0;
-            for (i, d) in dg.iter().enumerate().filter(|(_, d)| d.t_ns >= since_ns) {
+            for (i, d) in dg.iter().enumerate() {
                 run = if is_near(d.action, HOLD) { run + 1 } else { 0 };
                 if run == n {
                     return Ok(dg[i + 1 - n].t_ns);
