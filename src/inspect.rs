@@ -88,6 +88,44 @@ struct KeyRate {
     count: u64,
     bytes: u64,
     errors: u64,
+    gaps: Gaps,
+}
+
+/// Inter-arrival times of one key (receive stamps), ms: what decides whether a 100 Hz
+/// stream is usable, which a mean rate hides.
+#[derive(Debug, Default)]
+struct Gaps {
+    last_ns: Option<u64>,
+    n: u64,
+    min: f64,
+    max: f64,
+    mean: f64,
+    /// Sum of squared deviations (Welford).
+    m2: f64,
+}
+
+impl Gaps {
+    fn arrived(&mut self, recv_ns: u64) {
+        if let Some(last) = self.last_ns {
+            let g = recv_ns.saturating_sub(last) as f64 / 1e6;
+            self.n += 1;
+            if self.n == 1 {
+                (self.min, self.max) = (g, g);
+            } else {
+                (self.min, self.max) = (self.min.min(g), self.max.max(g));
+            }
+            let d = g - self.mean;
+            self.mean += d / self.n as f64;
+            self.m2 += d * (g - self.mean);
+        }
+        self.last_ns = Some(recv_ns);
+    }
+
+    /// (min, max, std) in ms; None before two arrivals.
+    fn summary(&self) -> Option<(f64, f64, f64)> {
+        let std = if self.n > 1 { (self.m2 / (self.n - 1) as f64).sqrt() } else { 0.0 };
+        (self.n >= 1).then_some((self.min, self.max, std))
+    }
 }
 
 /// `react topics`: live keys with message rate and mean size over a window.
@@ -100,6 +138,7 @@ pub async fn topics_report(bus: &Bus, keyexpr: &str, window: Duration, as_json: 
         let r = rates.entry(s.key.clone()).or_default();
         r.count += 1;
         r.bytes += s.payload.len() as u64;
+        r.gaps.arrived(s.recv_ns);
         if let Some(kind) = MessageKind::of_key(&s.key) {
             if kind.decode_to_json(&s.payload).is_err() {
                 r.errors += 1;
@@ -111,8 +150,8 @@ pub async fn topics_report(bus: &Bus, keyexpr: &str, window: Duration, as_json: 
     if !as_json {
         writeln!(
             out,
-            "{:<40} {:<14} {:>9} {:>10} {:>11} {:>7}",
-            "KEY", "TYPE", "RATE_HZ", "MEAN_B", "KIB_PER_S", "ERRORS"
+            "{:<40} {:<14} {:>9} {:>10} {:>11} {:>7} {:>22}",
+            "KEY", "TYPE", "RATE_HZ", "MEAN_B", "KIB_PER_S", "ERRORS", "GAP_MS min/max/std"
         )?;
     }
     for (key, r) in &rates {
@@ -120,14 +159,19 @@ pub async fn topics_report(bus: &Bus, keyexpr: &str, window: Duration, as_json: 
         let hz = r.count as f64 / secs;
         let mean = r.bytes as f64 / r.count as f64;
         let kibs = r.bytes as f64 / secs / 1024.0;
+        let gaps = r.gaps.summary();
         if as_json {
+            let (gap_min, gap_max, gap_std) = (gaps.map(|g| g.0), gaps.map(|g| g.1), gaps.map(|g| g.2));
             writeln!(
                 out,
                 "{}",
-                json!({"key": key, "type": type_name, "count": r.count, "rate_hz": hz, "mean_bytes": mean, "kib_per_s": kibs, "decode_errors": r.errors, "window_s": secs})
+                json!({"key": key, "type": type_name, "count": r.count, "rate_hz": hz, "mean_bytes": mean, "kib_per_s": kibs,
+                       "decode_errors": r.errors, "window_s": secs,
+                       "gap_min_ms": gap_min, "gap_max_ms": gap_max, "gap_std_ms": gap_std})
             )?;
         } else {
-            writeln!(out, "{key:<40} {type_name:<14} {hz:>9.1} {mean:>10.0} {kibs:>11.1} {:>7}", r.errors)?;
+            let g = gaps.map_or_else(|| "-".to_string(), |(lo, hi, sd)| format!("{lo:.1}/{hi:.1}/{sd:.2}"));
+            writeln!(out, "{key:<40} {type_name:<14} {hz:>9.1} {mean:>10.0} {kibs:>11.1} {:>7} {g:>22}", r.errors)?;
         }
     }
     if rates.is_empty() && !as_json {
@@ -228,4 +272,24 @@ pub async fn publish(bus: &Bus, opts: PubOptions, shutdown: Shutdown) -> anyhow:
         bus.put_raw(&opts.key, bytes).await?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn inter_arrival_gaps_give_min_max_and_sample_std_in_ms() {
+        let mut g = Gaps::default();
+        assert_eq!(g.summary(), None);
+        g.arrived(1_000_000_000);
+        assert_eq!(g.summary(), None, "one arrival has no gap");
+        // Gaps of 10, 10, 12 and 8 ms: mean 10, sample std sqrt(8/3).
+        for t_ms in [10, 20, 32, 40] {
+            g.arrived(1_000_000_000 + t_ms * 1_000_000);
+        }
+        let (lo, hi, sd) = g.summary().unwrap();
+        assert_eq!((lo, hi), (8.0, 12.0));
+        assert!((sd - (8.0f64 / 3.0).sqrt()).abs() < 1e-9, "{sd}");
+    }
 }

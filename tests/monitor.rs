@@ -51,6 +51,9 @@ async fn nodes_and_topics_report_a_live_node() {
     let hz = stats["rate_hz"].as_f64().unwrap();
     assert!((0.3..=2.0).contains(&hz), "stats at about 1 Hz, got {hz}");
     assert_eq!(stats["decode_errors"], 0);
+    // About 1 s between two stats messages (several gaps in 2.5 s).
+    let (lo, hi) = (stats["gap_min_ms"].as_f64().unwrap(), stats["gap_max_ms"].as_f64().unwrap());
+    assert!(300.0 < lo && lo <= hi && hi < 3000.0, "stats gaps {lo}..{hi} ms: {stats}");
 
     node.finish(Duration::from_secs(2)).await.unwrap();
     router.close(Duration::from_secs(2)).await.unwrap();
