@@ -28,11 +28,11 @@ lint:
 # Benchmarks print JSON lines.
 bench:
 	@$(ENV) && $(CARGO) build --release --workspace --bins && \
-	  ./target/release/react bench bus --json && \
-	  ./target/release/react-wake-sim bench --json && \
-	  ./target/release/react-policy-server bench --json && \
-	  ./target/release/react bench tunnel --json && \
-	  ./target/release/react-logger bench --json && \
+	  ./target/release/react bench bus && \
+	  ./target/release/react-wake-sim bench && \
+	  ./target/release/react-policy-server bench && \
+	  ./target/release/react bench tunnel && \
+	  ./target/release/react-logger bench && \
 	  ./target/release/react-learner bench --preset small && \
 	  ./target/release/react-rl-info
 

@@ -264,9 +264,6 @@ pub enum BenchCmd {
         /// Frames in the throughput phase (as fast as possible).
         #[arg(long, default_value_t = 50_000)]
         throughput_count: u64,
-        /// Accepted for symmetry with other benches: output is always JSON lines.
-        #[arg(long)]
-        json: bool,
         /// Measure only zenoh's default transport (by default both it and the
         /// low-latency transport are measured, one after the other).
         #[arg(long)]
@@ -282,8 +279,6 @@ pub enum BenchCmd {
         rate: f64,
         #[arg(long, default_value = "neutral")]
         controller: String,
-        #[arg(long)]
-        json: bool,
     },
     /// (internal) the receiving process of the TCP floor of `bench bus`.
     #[command(hide = true)]
@@ -454,7 +449,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(if check_rig::check_rig(opts).await? { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Cmd::Bench { which } => match which {
-            BenchCmd::Bus { count, rate, throughput_count, json: _, default_only } => {
+            BenchCmd::Bus { count, rate, throughput_count, default_only } => {
                 use bench_bus::Topology;
                 use react_runtime::Proof;
                 let mut runs = vec![(false, Topology::Peer)];
@@ -473,7 +468,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 }
                 Ok(ExitCode::SUCCESS)
             }
-            BenchCmd::Tunnel { ticks, rate, controller, json: _ } => {
+            BenchCmd::Tunnel { ticks, rate, controller } => {
                 bench_tunnel::bench_tunnel(bench_tunnel::BenchTunnelOptions { ticks, rate_hz: rate, controller })
                     .await?;
                 Ok(ExitCode::SUCCESS)

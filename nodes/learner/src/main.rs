@@ -87,9 +87,6 @@ enum Cmd {
         /// Skip the chunked scan on a CPU (on CUDA it is the critics' scan: always timed).
         #[arg(long)]
         no_chunked: bool,
-        /// Accepted for symmetry with the other benches: output is always JSON lines.
-        #[arg(long)]
-        json: bool,
     },
 }
 
@@ -152,7 +149,7 @@ fn main() -> ExitCode {
                     Err(anyhow::anyhow!("say --in-process or --from <runs>"))
                 }
             }),
-        Cmd::Bench { preset, batch, seq_len, no_naive, no_chunked, json: _ } => {
+        Cmd::Bench { preset, batch, seq_len, no_naive, no_chunked } => {
             react_learner::trainer::bench(&preset, batch, seq_len, !no_naive, !no_chunked)
         }
     };

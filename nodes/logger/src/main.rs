@@ -23,9 +23,6 @@ enum Cmd {
         /// Rig time to record, s.
         #[arg(long, default_value_t = 60)]
         seconds: u64,
-        /// Accepted for symmetry with the other benches: output is always JSON lines.
-        #[arg(long)]
-        json: bool,
     },
 }
 
@@ -33,7 +30,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
         None => react_runtime::run_node("logger", cli.node, react_logger::run),
-        Some(Cmd::Bench { rigs, seconds, json: _ }) => match react_logger::bench::run(rigs, seconds) {
+        Some(Cmd::Bench { rigs, seconds }) => match react_logger::bench::run(rigs, seconds) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("bench: {e:#}");

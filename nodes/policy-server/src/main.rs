@@ -27,9 +27,6 @@ enum Cmd {
         /// Skip the PyTorch eager reference.
         #[arg(long)]
         no_pytorch: bool,
-        /// Accepted for symmetry with the other benches: output is always JSON lines.
-        #[arg(long)]
-        json: bool,
     },
     /// Write a freshly initialised actor checkpoint (safetensors + JSON sidecar): a policy
     /// to test the plumbing with before the learner has produced one.
@@ -50,7 +47,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
         None => react_runtime::run_node("policy-server", cli.node, react_policy_server::run),
-        Some(Cmd::Bench { preset, threads, ticks, no_pytorch, json: _ }) => {
+        Some(Cmd::Bench { preset, threads, ticks, no_pytorch }) => {
             let args = react_policy_server::bench::BenchArgs { preset, threads, ticks, pytorch: !no_pytorch };
             report("bench", react_policy_server::bench::run(&args))
         }

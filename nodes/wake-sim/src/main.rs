@@ -78,8 +78,6 @@ enum Cmd {
         ticks: u64,
         #[arg(long, default_value_t = 10_000)]
         closed_loop_ticks: u64,
-        #[arg(long)]
-        json: bool,
     },
     /// Draw the README figure: CoP_z time series, PSD vs St and PDF at two speeds.
     Plot {
@@ -188,7 +186,7 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         }
-        Some(Cmd::Bench { ticks, closed_loop_ticks, json: _ }) => {
+        Some(Cmd::Bench { ticks, closed_loop_ticks }) => {
             react_runtime::init_tracing("wake-sim-bench");
             block_on(bench::bench(ticks, closed_loop_ticks))
         }
