@@ -66,9 +66,13 @@ pub enum Cmd {
     Tap {
         /// Key expression, e.g. react/sim0/sensors or 'react/**'.
         keyexpr: String,
-        /// One JSON object per line: {key, type, recv_ns, size, msg | error}.
+        /// One JSON object per line: {key, type, recv_ns, size, msg | error}
+        /// (with --field: {key, recv_ns, value}).
         #[arg(long)]
         json: bool,
+        /// Print only this field of each sample, e.g. msg.drag_n or msg.pressure_pa.3.
+        #[arg(long)]
+        field: Option<String>,
         /// Exit after N samples.
         #[arg(long)]
         count: Option<u64>,
@@ -343,12 +347,13 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("wrote {}", path.display());
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Tap { keyexpr, json, count, timeout, bus } => {
+        Cmd::Tap { keyexpr, json, field, count, timeout, bus } => {
             let timeout = timeout.map(|t| seconds(t, "--timeout")).transpose()?;
             let shutdown = Shutdown::new();
             shutdown.listen_for_signals()?;
             let b = inspect::open_tool_bus(&bus).await?;
-            let complete = inspect::tap(&b, inspect::TapOptions { keyexpr, json, count, timeout }, shutdown).await;
+            let complete =
+                inspect::tap(&b, inspect::TapOptions { keyexpr, json, field, count, timeout }, shutdown).await;
             b.close(Duration::from_secs(2)).await.ok();
             Ok(if complete? { ExitCode::SUCCESS } else { ExitCode::from(3) })
         }

@@ -44,6 +44,8 @@ fn render(key: &str, payload: &[u8], recv_ns: u64) -> serde_json::Value {
 pub struct TapOptions {
     pub keyexpr: String,
     pub json: bool,
+    /// Print only this field of each sample (`msg.drag_n`, `msg.pressure_pa.3`).
+    pub field: Option<String>,
     pub count: Option<u64>,
     pub timeout: Option<Duration>,
 }
@@ -67,7 +69,14 @@ pub async fn tap(bus: &Bus, opts: TapOptions, shutdown: Shutdown) -> anyhow::Res
             }
         };
         let v = render(&sample.key, &sample.payload, sample.recv_ns);
-        let line = if opts.json {
+        let line = if let Some(path) = &opts.field {
+            let value = select(&v, path).with_context(|| format!("--field on {} ({})", sample.key, v["type"]))?;
+            if opts.json {
+                json!({"key": sample.key, "recv_ns": sample.recv_ns, "value": value}).to_string()
+            } else {
+                value.to_string()
+            }
+        } else if opts.json {
             v.to_string()
         } else {
             let body = v.get("msg").or_else(|| v.get("error")).map(|m| m.to_string()).unwrap_or_default();
@@ -81,6 +90,28 @@ pub async fn tap(bus: &Bus, opts: TapOptions, shutdown: Shutdown) -> anyhow::Res
         }
         printed += 1;
     }
+}
+
+/// The value at a dotted path of a rendered sample: object fields by name, array items by
+/// index. A wrong name says which names exist there.
+fn select<'a>(v: &'a serde_json::Value, path: &str) -> anyhow::Result<&'a serde_json::Value> {
+    let mut at = v;
+    let mut walked = String::new();
+    for part in path.split('.') {
+        let here = if walked.is_empty() { "the sample".to_string() } else { walked.clone() };
+        at = match at {
+            serde_json::Value::Object(m) => m.get(part).with_context(|| {
+                format!("no field {part:?} in {here} (fields: {})", m.keys().cloned().collect::<Vec<_>>().join(", "))
+            })?,
+            serde_json::Value::Array(a) => {
+                let i: usize = part.parse().with_context(|| format!("{here} is a list: index it with a number"))?;
+                a.get(i).with_context(|| format!("{here} has {} items, no index {i}", a.len()))?
+            }
+            _ => anyhow::bail!("{here} is a value, it has no field {part:?}"),
+        };
+        walked = if walked.is_empty() { part.to_string() } else { format!("{walked}.{part}") };
+    }
+    Ok(at)
 }
 
 #[derive(Default)]
@@ -277,6 +308,20 @@ pub async fn publish(bus: &Bus, opts: PubOptions, shutdown: Shutdown) -> anyhow:
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_field_path_walks_objects_and_lists_and_names_what_exists() {
+        let frame = react_messages::SensorFrame::zeroed(7, 1, 15.0, 1.2, 1.5e-5);
+        let v = render("react/sim0/sensors", &react_messages::encode(&frame).unwrap(), 99);
+        assert_eq!(select(&v, "msg.seq").unwrap(), &json!(7));
+        assert_eq!(select(&v, "msg.pressure_pa.63").unwrap(), &json!(0.0));
+        assert_eq!(select(&v, "recv_ns").unwrap(), &json!(99));
+        let e = select(&v, "msg.drag").unwrap_err().to_string();
+        assert!(e.contains("no field \"drag\" in msg") && e.contains("drag_n"), "{e}");
+        let e = select(&v, "msg.pressure_pa.64").unwrap_err().to_string();
+        assert!(e.contains("msg.pressure_pa has 64 items"), "{e}");
+        assert!(select(&v, "msg.seq.x").unwrap_err().to_string().contains("msg.seq is a value"));
+    }
 
     #[test]
     fn inter_arrival_gaps_give_min_max_and_sample_std_in_ms() {

@@ -1,5 +1,6 @@
 //! `react up` with real child processes: start, restart policies, Ctrl-C, manifest errors,
-//! and `react tap --json` reading what a node publishes through the in-process router.
+//! and `react tap --json` (and `--field`) reading what a node publishes through the
+//! in-process router.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 mod support;
@@ -69,6 +70,20 @@ command = ["sh", "-c", "echo $$ > {pid}; trap 'echo worker got SIGINT; exit 0' I
         assert!(v["msg"]["t_ns"].as_u64().unwrap() > 0);
         assert!(v["size"].as_u64().unwrap() > 0);
     }
+    // One field of each sample, as ros2 topic echo --field prints it; a wrong name says
+    // which names exist.
+    let field = |f: &str| {
+        Command::new(react_bin())
+            .args(["tap", "react/t0/tunnel/flow", "--field", f, "--count", "2", "--timeout", "20", "--connect", &ep])
+            .output()
+            .unwrap()
+    };
+    let out = field("msg.u_inf_mps");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(String::from_utf8_lossy(&out.stdout), "12.5\n12.5\n");
+    let out = field("msg.speed");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("no field \"speed\" in msg") && err.contains("u_inf_mps"), "{err}");
 
     let worker_pid: i32 = std::fs::read_to_string(&pidfile).unwrap().trim().parse().unwrap();
     assert!(alive(worker_pid));
