@@ -186,6 +186,9 @@ pub enum Cmd {
         /// Output file [default: <recording>.json.mcap].
         #[arg(long, short)]
         output: Option<PathBuf>,
+        /// Only keys this key expression matches, e.g. 'react/*/sensors' (repeatable).
+        #[arg(long = "topics")]
+        topics: Vec<String>,
     },
     /// The JSON Schema of a message type (its MessagePack map's fields, as `react tap`
     /// prints them); without a type, the types.
@@ -429,17 +432,23 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&kind.json_schema())?);
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Export { recording, json, output } => {
+        Cmd::Export { recording, json, output, topics } => {
             if !json {
                 anyhow::bail!("say --json: JSON channels are the export format");
             }
             let stem = recording.to_string_lossy().trim_end_matches('/').trim_end_matches(".mcap").to_string();
             let out = output.unwrap_or_else(|| PathBuf::from(format!("{stem}.json.mcap")));
-            let r = react_recording::export_json(&recording, &out)?;
+            let r = react_recording::export_json(&recording, &out, &topics)?;
             for w in &r.warnings {
                 eprintln!("warning: {w}");
             }
-            println!("wrote {} ({} messages, {} without a known type)", out.display(), r.messages, r.untyped);
+            println!(
+                "wrote {} ({} messages, {} without a known type, {} on other keys left out)",
+                out.display(),
+                r.messages,
+                r.untyped,
+                r.filtered_out
+            );
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Faults { soak_seconds, seed, no_timing, json, markdown } => {

@@ -186,6 +186,24 @@ pub fn everything() -> String {
     format!("{ROOT}/**")
 }
 
+/// Whether `key` (a concrete key, no wildcards) is matched by the key expression `expr`,
+/// as zenoh matches: chunks split at `/`; `*` is exactly one chunk, `**` zero or more; a
+/// chunk starting with `@` (verbatim, like `@alive`) is matched only by itself. For
+/// filtering recorded keys, where no bus is there to ask.
+pub fn key_matches(expr: &str, key: &str) -> bool {
+    fn go(e: &[&str], k: &[&str]) -> bool {
+        match (e.first(), k.first()) {
+            (None, None) => true,
+            (Some(&"**"), _) => go(&e[1..], k) || k.first().is_some_and(|c| !c.starts_with('@')) && go(e, &k[1..]),
+            (Some(&"*"), Some(c)) => !c.starts_with('@') && go(&e[1..], &k[1..]),
+            (Some(x), Some(c)) => x == c && go(&e[1..], &k[1..]),
+            _ => false,
+        }
+    }
+    let (e, k): (Vec<&str>, Vec<&str>) = (expr.split('/').collect(), key.split('/').collect());
+    go(&e, &k)
+}
+
 /// The node name of a liveliness or stats key (`react/@alive/<node>`, `react/stats/<node>`).
 pub fn node_of_key(key: &str) -> Option<&str> {
     let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
@@ -384,6 +402,32 @@ mod tests {
 
     fn rig() -> RigName {
         RigName::new("sim0").expect("valid")
+    }
+
+    #[test]
+    fn key_expressions_match_chunks_as_zenoh_does() {
+        let yes = [
+            ("react/**", "react/sim0/sensors"),
+            ("react/**", "react"),
+            ("react/*/sensors", "react/sim0/sensors"),
+            ("react/sim0/**/status", "react/sim0/actuator/status"),
+            ("react/sim0/**/status", "react/sim0/status"),
+            ("react/@alive/*", "react/@alive/logger"),
+        ];
+        let no = [
+            ("react/*/sensors", "react/sim0/x/sensors"),
+            ("react/*", "react/sim0/sensors"),
+            ("react/sim0/cmd", "react/sim0/cmd/x"),
+            ("react/**", "react/@alive/logger"),
+            ("react/*/logger", "react/@alive/logger"),
+            ("react/sim1/**", "react/sim0/sensors"),
+        ];
+        for (e, k) in yes {
+            assert!(key_matches(e, k), "{e} should match {k}");
+        }
+        for (e, k) in no {
+            assert!(!key_matches(e, k), "{e} should not match {k}");
+        }
     }
 
     #[test]

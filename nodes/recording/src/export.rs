@@ -6,7 +6,7 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
-use react_messages::topics::{decode_untyped_to_json, MessageKind};
+use react_messages::topics::{decode_untyped_to_json, key_matches, MessageKind};
 
 use crate::reader::read_run;
 use crate::{ReadError, WriteError, PROFILE};
@@ -15,6 +15,8 @@ use crate::{ReadError, WriteError, PROFILE};
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ExportReport {
     pub messages: u64,
+    /// Messages on keys no `topics` expression matched: left out.
+    pub filtered_out: u64,
     /// Messages whose payload did not decode as their topic's type: exported with the
     /// untyped decoding (schemaless), counted here.
     pub untyped: u64,
@@ -29,8 +31,9 @@ pub enum ExportError {
     Write(#[from] WriteError),
 }
 
-/// Writes `output` (one MCAP file) from the recording at `input` (file or run folder).
-pub fn export_json(input: &Path, output: &Path) -> Result<ExportReport, ExportError> {
+/// Writes `output` (one MCAP file) from the recording at `input` (file or run folder): the
+/// messages on keys one of `topics` matches (zenoh key expressions; none: every message).
+pub fn export_json(input: &Path, output: &Path, topics: &[String]) -> Result<ExportReport, ExportError> {
     let contents = read_run(input)?;
     let file = File::create(output).map_err(|source| WriteError::Io { path: output.to_path_buf(), source })?;
     let werr = |source| WriteError::Mcap { path: output.to_path_buf(), source };
@@ -46,6 +49,10 @@ pub fn export_json(input: &Path, output: &Path) -> Result<ExportReport, ExportEr
     let mut schemas: HashMap<&'static str, u16> = HashMap::new();
     let mut channels: HashMap<(String, bool), u16> = HashMap::new();
     for m in &contents.messages {
+        if !topics.is_empty() && !topics.iter().any(|t| key_matches(t, &m.topic)) {
+            report.filtered_out += 1;
+            continue;
+        }
         let kind = MessageKind::of_key(&m.topic).or_else(|| MessageKind::from_name(&m.type_name));
         let typed = kind.and_then(|k| k.decode_to_json(&m.data).ok().map(|j| (k, j)));
         let (value, kind) = match typed {

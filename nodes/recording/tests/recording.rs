@@ -133,8 +133,8 @@ fn the_json_export_has_json_channels_with_json_schemas() {
     let dir = tempfile::tempdir().unwrap();
     write_run(dir.path(), 100, 10, WriterOptions::default()).finish().unwrap();
     let out = dir.path().join("run1.json.mcap");
-    let report = export_json(&dir.path().join("run1"), &out).unwrap();
-    assert_eq!((report.messages, report.untyped), (200, 0));
+    let report = export_json(&dir.path().join("run1"), &out, &[]).unwrap();
+    assert_eq!((report.messages, report.untyped, report.filtered_out), (200, 0, 0));
     let bytes = std::fs::read(&out).unwrap();
     let mut schemas = 0;
     for m in mcap::MessageStream::new(&bytes).unwrap() {
@@ -153,6 +153,17 @@ fn the_json_export_has_json_channels_with_json_schemas() {
     assert_eq!(schemas, 200);
     let c = read_file(&out).unwrap();
     assert_eq!(c.metadata("rig").unwrap()["seed"], "7", "metadata carried over");
+}
+
+#[test]
+fn the_json_export_keeps_only_the_keys_its_topics_match() {
+    let dir = tempfile::tempdir().unwrap();
+    write_run(dir.path(), 100, 10, WriterOptions::default()).finish().unwrap();
+    let out = dir.path().join("sensors.json.mcap");
+    let report = export_json(&dir.path().join("run1"), &out, &["react/*/sensors".to_string()]).unwrap();
+    assert_eq!((report.messages, report.filtered_out), (100, 100));
+    let c = read_file(&out).unwrap();
+    assert!(c.messages.iter().all(|m| &*m.topic == "react/sim0/sensors") && c.messages.len() == 100);
 }
 
 #[test]
