@@ -180,9 +180,6 @@ pub enum Cmd {
     /// Copy a recording with JSON channels and JSON Schemas (what Foxglove decodes).
     Export {
         recording: PathBuf,
-        /// JSON channels (the only export format so far; required for clarity).
-        #[arg(long)]
-        json: bool,
         /// Output file [default: <recording>.json.mcap].
         #[arg(long, short)]
         output: Option<PathBuf>,
@@ -432,10 +429,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{}", serde_json::to_string_pretty(&kind.json_schema())?);
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Export { recording, json, output, topics } => {
-            if !json {
-                anyhow::bail!("say --json: JSON channels are the export format");
-            }
+        Cmd::Export { recording, output, topics } => {
             let stem = recording.to_string_lossy().trim_end_matches('/').trim_end_matches(".mcap").to_string();
             let out = output.unwrap_or_else(|| PathBuf::from(format!("{stem}.json.mcap")));
             let r = react_recording::export_json(&recording, &out, &topics)?;

@@ -141,7 +141,7 @@ fn sixty_seconds_of_rig_time_are_recorded_complete_and_readable_by_other_tools()
         .iter()
         .any(|t| t["topic"] == topics::setpoint(&rig) && t["count"] == TICKS));
     let out = dir.path().join("export.json.mcap");
-    let st = Command::new(react_bin()).args(["export", "--json", "-o"]).arg(&out).arg(&run).output().unwrap();
+    let st = Command::new(react_bin()).args(["export", "-o"]).arg(&out).arg(&run).output().unwrap();
     assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
     let py = python_read(&out, true);
     assert_eq!(py["encodings"], serde_json::json!(["json"]));

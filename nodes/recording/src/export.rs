@@ -1,4 +1,4 @@
-//! `react export --json`: a copy of a recording with JSON channels and JSON Schemas, the
+//! `react export`: a copy of a recording with JSON channels and JSON Schemas, the
 //! form Foxglove and other generic MCAP viewers decode.
 
 use std::collections::{BTreeMap, HashMap};
