@@ -24,6 +24,7 @@ mod ratelimit;
 mod shutdown;
 mod stats;
 mod telemetry;
+mod tool;
 
 pub use access::{ensure_identities, missing_identities, write_policy, Proof, Rights, PASSWORDS_FILE, POLICY_FILE};
 pub use args::{free_loopback_endpoint, validate_endpoint, BusArgs, Mode, NodeArgs, DEFAULT_ENDPOINT};
@@ -39,6 +40,7 @@ pub use ratelimit::RateLimited;
 pub use shutdown::Shutdown;
 pub use stats::{LatencyWindow, StatsRecorder};
 pub use telemetry::init_tracing;
+pub use tool::{block_on_tool, build_runtime};
 
 /// Result type of this crate.
 pub type Result<T, E = RuntimeError> = std::result::Result<T, E>;

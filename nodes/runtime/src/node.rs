@@ -113,7 +113,7 @@ where
         println!("{name}: config ok");
         return ExitCode::SUCCESS;
     }
-    let runtime = match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
+    let runtime = match crate::build_runtime() {
         Ok(r) => r,
         Err(e) => {
             error!("cannot start the async runtime: {e}");

@@ -107,19 +107,7 @@ enum Cmd {
 }
 
 fn block_on<F: std::future::Future<Output = anyhow::Result<()>>>(f: F) -> ExitCode {
-    match tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build() {
-        Ok(rt) => match rt.block_on(f) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("react-wake-sim: {e:#}");
-                ExitCode::FAILURE
-            }
-        },
-        Err(e) => {
-            eprintln!("react-wake-sim: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    react_runtime::block_on_tool("react-wake-sim", 1, async { f.await.map(|()| ExitCode::SUCCESS) })
 }
 
 fn main() -> ExitCode {
