@@ -35,8 +35,8 @@ pub enum ExportError {
 /// messages on keys one of `topics` matches (zenoh key expressions; none: every message).
 pub fn export_json(input: &Path, output: &Path, topics: &[String]) -> Result<ExportReport, ExportError> {
     let contents = read_run(input)?;
-    let file = File::create(output).map_err(|source| WriteError::Io { path: output.to_path_buf(), source })?;
-    let werr = |source| WriteError::Mcap { path: output.to_path_buf(), source };
+    let file = File::create(output).map_err(|source| WriteError::Io { path: output.to_path_buf(), cause: source })?;
+    let werr = |source| WriteError::Mcap { path: output.to_path_buf(), cause: source };
     let mut w = mcap::WriteOptions::new()
         .profile(PROFILE)
         .compression(Some(mcap::Compression::Zstd))

@@ -69,8 +69,9 @@ impl Contents {
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    // The cause is in the message, so it is not also a `source` (printed twice by `{:#}`).
+    #[error("{path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
     #[error("{path} is not an MCAP file (or its header is damaged): {problem}")]
     NotMcap { path: PathBuf, problem: String },
     #[error("{path}: no MCAP segments in this folder")]
@@ -81,7 +82,7 @@ pub enum ReadError {
 /// full disk) yields everything before the cut, and a warning; a file that is not MCAP at
 /// all is an error.
 pub fn read_file(path: &Path) -> Result<Contents, ReadError> {
-    let bytes = std::fs::read(path).map_err(|source| ReadError::Io { path: path.to_path_buf(), source })?;
+    let bytes = std::fs::read(path).map_err(|source| ReadError::Io { path: path.to_path_buf(), cause: source })?;
     let mut out = Contents { files: vec![path.to_path_buf()], ..Default::default() };
     read_into(path, &bytes, &mut out)?;
     Ok(out)
@@ -92,7 +93,7 @@ pub fn segments(path: &Path) -> Result<Vec<PathBuf>, ReadError> {
     if path.is_file() {
         return Ok(vec![path.to_path_buf()]);
     }
-    let rd = std::fs::read_dir(path).map_err(|source| ReadError::Io { path: path.to_path_buf(), source })?;
+    let rd = std::fs::read_dir(path).map_err(|source| ReadError::Io { path: path.to_path_buf(), cause: source })?;
     let mut files: Vec<PathBuf> =
         rd.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.extension().is_some_and(|x| x == "mcap")).collect();
     files.sort();
@@ -106,7 +107,7 @@ pub fn segments(path: &Path) -> Result<Vec<PathBuf>, ReadError> {
 pub fn read_run(path: &Path) -> Result<Contents, ReadError> {
     let mut out = Contents::default();
     for f in segments(path)? {
-        let bytes = std::fs::read(&f).map_err(|source| ReadError::Io { path: f.clone(), source })?;
+        let bytes = std::fs::read(&f).map_err(|source| ReadError::Io { path: f.clone(), cause: source })?;
         read_into(&f, &bytes, &mut out)?;
         out.files.push(f);
     }

@@ -52,10 +52,11 @@ impl Default for WriterOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum WriteError {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
-    #[error("{path}: mcap: {detail}", detail = with_causes(.source))]
-    Mcap { path: PathBuf, source: mcap::McapError },
+    // Causes are in the messages, so they are not also a `source` (printed twice by `{:#}`).
+    #[error("{path}: {cause}")]
+    Io { path: PathBuf, cause: std::io::Error },
+    #[error("{path}: mcap: {detail}", detail = with_causes(.cause))]
+    Mcap { path: PathBuf, cause: mcap::McapError },
     #[error("{folder}: the recording has no open segment (an earlier rotation or write failed)")]
     NoSegment { folder: PathBuf },
 }
@@ -134,9 +135,9 @@ impl RunWriter {
     /// this run (a restarted logger) is continued after the last one, never overwritten.
     pub fn create(dir: &Path, run: &str, options: WriterOptions) -> Result<Self, WriteError> {
         let folder = dir.join(run);
-        std::fs::create_dir_all(&folder).map_err(|source| WriteError::Io { path: folder.clone(), source })?;
-        let index =
-            next_segment_index(&folder, run).map_err(|source| WriteError::Io { path: folder.clone(), source })?;
+        std::fs::create_dir_all(&folder).map_err(|source| WriteError::Io { path: folder.clone(), cause: source })?;
+        let index = next_segment_index(&folder, run)
+            .map_err(|source| WriteError::Io { path: folder.clone(), cause: source })?;
         let mut w = Self {
             folder,
             run: run.to_string(),
@@ -173,7 +174,7 @@ impl RunWriter {
 
     fn open_segment(&mut self) -> Result<(), WriteError> {
         let path = self.folder.join(format!("{}-{:03}.mcap", self.run, self.index));
-        let io = |source| WriteError::Io { path: path.clone(), source };
+        let io = |source| WriteError::Io { path: path.clone(), cause: source };
         // create_new: an existing segment is an error, never truncated.
         let file = File::options().write(true).create_new(true).open(&path).map_err(io)?;
         let sync = file.try_clone().map_err(io)?;
@@ -189,7 +190,7 @@ impl RunWriter {
             .compression(compression)
             .chunk_size(Some(self.options.chunk_bytes.max(4096)))
             .create(Counting { file: BufWriter::new(file), written: written.clone() })
-            .map_err(|source| WriteError::Mcap { path: path.clone(), source })?;
+            .map_err(|source| WriteError::Mcap { path: path.clone(), cause: source })?;
         self.segment = Some(Segment {
             path,
             writer,
@@ -208,7 +209,7 @@ impl RunWriter {
     }
 
     fn mcap_err(&self, source: mcap::McapError) -> WriteError {
-        WriteError::Mcap { path: self.current_path().map(Path::to_path_buf).unwrap_or_default(), source }
+        WriteError::Mcap { path: self.current_path().map(Path::to_path_buf).unwrap_or_default(), cause: source }
     }
 
     /// Metadata repeated at the start of every segment (run, manifest, rig).
@@ -247,7 +248,7 @@ impl RunWriter {
                         None => {
                             let data = serde_json::to_vec(&k.json_schema()).unwrap_or_default();
                             let id = seg.writer.add_schema(k.name(), "jsonschema", &data);
-                            let id = id.map_err(|e| WriteError::Mcap { path: seg.path.clone(), source: e })?;
+                            let id = id.map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
                             seg.schemas.insert(k.name(), id);
                             id
                         }
@@ -258,7 +259,7 @@ impl RunWriter {
                 let mut meta = BTreeMap::new();
                 meta.insert("type".to_string(), kind.map(|k| k.name()).unwrap_or("unknown").to_string());
                 let id = seg.writer.add_channel(schema, key, MSGPACK, &meta);
-                let id = id.map_err(|e| WriteError::Mcap { path: seg.path.clone(), source: e })?;
+                let id = id.map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
                 seg.channels.insert(key.to_string(), id);
                 id
             }
@@ -268,7 +269,7 @@ impl RunWriter {
             mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time, publish_time };
         seg.writer
             .write_to_known_channel(&header, payload)
-            .map_err(|e| WriteError::Mcap { path: seg.path.clone(), source: e })?;
+            .map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
         self.messages += 1;
         Ok(())
     }
@@ -280,9 +281,9 @@ impl RunWriter {
         let Some(seg) = self.segment.as_mut() else {
             return Err(WriteError::NoSegment { folder: self.folder.clone() });
         };
-        seg.writer.flush().map_err(|e| WriteError::Mcap { path: seg.path.clone(), source: e })?;
+        seg.writer.flush().map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
         if fsync {
-            seg.sync.sync_data().map_err(|source| WriteError::Io { path: seg.path.clone(), source })?;
+            seg.sync.sync_data().map_err(|source| WriteError::Io { path: seg.path.clone(), cause: source })?;
         }
         Ok(())
     }
@@ -301,9 +302,9 @@ impl RunWriter {
 
     fn finish_segment(&mut self) -> Result<(), WriteError> {
         if let Some(mut seg) = self.segment.take() {
-            seg.writer.finish().map_err(|e| WriteError::Mcap { path: seg.path.clone(), source: e })?;
+            seg.writer.finish().map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
             let mut inner = seg.writer.into_inner();
-            let io = |source| WriteError::Io { path: seg.path.clone(), source };
+            let io = |source| WriteError::Io { path: seg.path.clone(), cause: source };
             inner.file.flush().map_err(io)?;
             // A closed segment is on disk whatever `fsync` says: rotation and stop are rare.
             seg.sync.sync_all().map_err(io)?;

@@ -125,7 +125,10 @@ fn garbage_is_a_clear_error_not_a_panic() {
     std::fs::write(&p, &bytes).unwrap();
     let c = read_file(&p).unwrap();
     assert!(!c.warnings.is_empty(), "the damage is reported");
-    assert!(read_run(dir.path().join("nothing").as_path()).is_err());
+    let e = read_run(dir.path().join("nothing").as_path()).unwrap_err();
+    // The cause is in the message once, and not repeated as a source (anyhow's `{:#}`
+    // would print it twice).
+    assert!(e.to_string().contains("No such file") && std::error::Error::source(&e).is_none(), "{e}");
 }
 
 #[test]
