@@ -285,13 +285,12 @@ impl Harness {
         Ok((pid, t))
     }
 
-    /// Waits (bounded) for the supervisor to have restarted `name` under a new pid; returns
-    /// it and the wall clock it was first seen at.
-    pub async fn restarted(&self, name: &str, old: i32, timeout: Duration) -> anyhow::Result<(i32, u64)> {
+    /// Waits (bounded) for the supervisor to have restarted `name` under a new pid.
+    pub async fn restarted(&self, name: &str, old: i32, timeout: Duration) -> anyhow::Result<i32> {
         let deadline = Instant::now() + timeout;
         loop {
             if let Some(pid) = self.node_pid(name).filter(|&p| p != old) {
-                return Ok((pid, now_ns()));
+                return Ok(pid);
             }
             if Instant::now() >= deadline {
                 bail!("{name} not restarted within {timeout:?} ({})", self.context(name));
