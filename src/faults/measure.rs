@@ -66,7 +66,16 @@ pub fn ticks_stale_to_neutral(heard: &[Heard], from_ns: u64) -> Option<u64> {
     Some(neutral.seq - first_stale.seq + 1)
 }
 
-/// The longest time a flap was away from neutral without a fresh command, ns.
+/// The worst time a flap was away from neutral without a fresh command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Away {
+    /// How long, ns (0 when no flap was ever away).
+    pub ns: u64,
+    /// When that hold ended (the next datagram or the PXI watchdog), wall clock ns.
+    pub end_ns: u64,
+}
+
+/// The longest time a flap was away from neutral without a fresh command.
 ///
 /// The PXI holds each datagram's action until the next datagram or until its watchdog
 /// (`watchdog_ns` without a datagram: neutral), whichever comes first. For every held
@@ -79,10 +88,10 @@ pub fn longest_away_without_fresh(
     start_ns: u64,
     watchdog_ns: u64,
     tolerance_ns: u64,
-) -> u64 {
+) -> Away {
     let mut fresh: Vec<u64> = heard.iter().filter(|h| h.fresh()).map(|h| h.t_ns).collect();
     fresh.sort_unstable();
-    let mut longest = 0;
+    let mut worst = Away::default();
     for (i, d) in dg.iter().enumerate() {
         if is_neutral(d.action) {
             continue;
@@ -92,9 +101,21 @@ pub fn longest_away_without_fresh(
             0 => start_ns,
             k => fresh[k - 1],
         };
-        longest = longest.max(held_until.saturating_sub(newest));
+        let ns = held_until.saturating_sub(newest);
+        if ns > worst.ns {
+            worst = Away { ns, end_ns: held_until };
+        }
     }
-    longest
+    worst
+}
+
+/// Setpoints the bridge published in `[from_ns, to_ns]` that the suite's tap did not hear,
+/// from the gaps in their sequence numbers (a restarted sensor bridge starts its sequence
+/// again: a step down is not a gap). Many missed means a long "away" may be the tap's
+/// deafness, not the bridge's.
+pub fn setpoints_missed(heard: &[Heard], from_ns: u64, to_ns: u64) -> u64 {
+    let seqs: Vec<u64> = heard.iter().filter(|h| h.t_ns >= from_ns && h.t_ns <= to_ns).map(|h| h.seq).collect();
+    seqs.windows(2).map(|w| w[1].saturating_sub(w[0]).saturating_sub(1)).sum()
 }
 
 #[cfg(test)]
@@ -112,6 +133,10 @@ mod tests {
         ms.iter().map(|&(t, seq, reason, action)| Heard { t_ns: t * MS, seq, reason, action }).collect()
     }
 
+    fn away(d: &[Received], h: &[Heard], start: u64, watchdog: u64, tolerance: u64) -> u64 {
+        longest_away_without_fresh(d, h, start, watchdog, tolerance).ns
+    }
+
     #[test]
     fn the_time_away_from_neutral_counts_from_the_last_fresh_command_to_the_end_of_the_hold() {
         use SetpointReason::*;
@@ -119,19 +144,31 @@ mod tests {
         let d = dg(&[(0, HOLD), (10, HOLD), (20, HOLD), (30, HOLD), (40, [0.4, -0.4]), (50, [0.0; 2])]);
         let h = heard(&[(0, 0, Ok, HOLD), (10, 1, Ok, HOLD), (20, 2, Ok, HOLD), (30, 3, Stale, HOLD)]);
         // The [0.4, -0.4] of 40 ms is held until 50 ms: 30 ms after the fresh one of 20.
-        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), 30 * MS);
+        assert_eq!(away(&d, &h, 0, 50 * MS, MS), 30 * MS);
         // A bridge that dies after 40 ms: the PXI holds its last action for the watchdog.
-        assert_eq!(longest_away_without_fresh(&d[..5], &h, 0, 50 * MS, MS), 70 * MS);
+        assert_eq!(away(&d[..5], &h, 0, 50 * MS, MS), 70 * MS);
         // A silence longer than the watchdog: the PXI is at neutral after 50 ms of it.
         let d = dg(&[(0, HOLD), (200, HOLD)]);
         let h = heard(&[(0, 0, Ok, HOLD), (200, 20, Ok, HOLD)]);
-        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), 50 * MS);
+        assert_eq!(away(&d, &h, 0, 50 * MS, MS), 50 * MS);
         // Neutral datagrams never count; limited commands are fresh.
         let d = dg(&[(0, [0.0; 2]), (100, HOLD)]);
         let h = heard(&[(100, 7, Slew, HOLD)]);
-        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), 50 * MS);
+        assert_eq!(away(&d, &h, 0, 50 * MS, MS), 50 * MS);
         // No fresh setpoint at all: from the start.
-        assert_eq!(longest_away_without_fresh(&d, &[], 0, 50 * MS, MS), 150 * MS);
+        assert_eq!(away(&d, &[], 0, 50 * MS, MS), 150 * MS);
+        // The worst hold is named by its end.
+        assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), Away { ns: 50 * MS, end_ns: 150 * MS });
+    }
+
+    #[test]
+    fn missed_setpoints_are_read_off_sequence_gaps_and_a_restart_is_not_a_gap() {
+        use SetpointReason::*;
+        let h =
+            heard(&[(0, 10, Ok, HOLD), (10, 11, Ok, HOLD), (40, 14, Ok, HOLD), (50, 2, Ok, HOLD), (60, 3, Ok, HOLD)]);
+        assert_eq!(setpoints_missed(&h, 0, 100 * MS), 2);
+        assert_eq!(setpoints_missed(&h, 45 * MS, 100 * MS), 0);
+        assert_eq!(setpoints_missed(&h, 0, 10 * MS), 0);
     }
 
     #[test]

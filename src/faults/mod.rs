@@ -103,7 +103,7 @@ fn ms_or_never(ns: Option<u64>) -> String {
 
 /// The longest time away from neutral without a fresh command among the datagrams since
 /// `from_ns` (each fault is read on its own window).
-fn away_since(dg: &[Received], heard: &[Heard], from_ns: u64) -> u64 {
+fn away_since(dg: &[Received], heard: &[Heard], from_ns: u64) -> Away {
     let window: Vec<Received> = dg.iter().copied().filter(|d| d.t_ns >= from_ns).collect();
     longest_away_without_fresh(&window, heard, from_ns, PXI_WATCHDOG_MS * MS, 2 * MS)
 }
@@ -173,7 +173,7 @@ async fn node_killed(h: &Harness, name: &'static str, j: Judging) -> anyhow::Res
     settle().await;
     let (dg, heard) = (h.datagrams(), h.heard());
     let end = back.as_ref().map_or_else(|_| now_ns(), |&b| b);
-    let away = away_since(&dg, &heard, t_start);
+    let away = away_since(&dg, &heard, t_start).ns;
     let label = |what: &str| format!("{name} SIGKILL: {what}");
     let killed = Killed { t, dg: &dg, heard: &heard, end, to_neutral: first_after(&dg, t, is_neutral) };
     let mut rows = match name {
@@ -282,7 +282,7 @@ async fn router_restarted(h: &mut Harness, j: Judging) -> anyhow::Result<Vec<Che
     let silence = longest_silence(&dg, t_down, t_up);
     let moved_to_neutral = dg.iter().filter(|d| d.t_ns >= t_down && d.t_ns <= t_up && is_neutral(d.action)).count();
     let same = NODES.iter().map(|n| h.node_pid(n)).collect::<Vec<_>>() == pids;
-    let away = away_since(&dg, &h.heard(), t_start);
+    let away = away_since(&dg, &h.heard(), t_start).ns;
     Ok(vec![
         j.timed(
             "router restarted: the loop runs through the outage",
@@ -408,12 +408,14 @@ async fn soak(h: &Harness, seconds: f64, seed: u64, j: Judging) -> anyhow::Resul
     let (t0, sent0, dg0) = (now_ns(), h.observations_sent(), h.datagrams().len());
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(seconds);
     let mut kills = [0u32; 3];
+    let mut log: Vec<(u64, &str)> = Vec::new();
     while tokio::time::Instant::now() < deadline {
         tokio::time::sleep(Duration::from_secs_f64(rng.gen_range(2.0..6.0))).await;
         let i = rng.gen_range(0..NODES.len());
         // A node still starting up from its last kill is left alone this time.
-        if let Ok((pid, _)) = h.kill_node(NODES[i]) {
+        if let Ok((pid, t)) = h.kill_node(NODES[i]) {
             kills[i] += 1;
+            log.push((t, NODES[i]));
             h.restarted(NODES[i], pid, RECOVERY).await?;
         }
     }
@@ -443,11 +445,30 @@ async fn soak(h: &Harness, seconds: f64, seed: u64, j: Judging) -> anyhow::Resul
         ),
         j.timed(
             "soak: longest time away from neutral without a fresh command",
-            away <= AWAY_BOUND_MS * MS,
-            ms(away),
+            away.ns <= AWAY_BOUND_MS * MS,
+            worst_away(away, t0, &log, &heard),
             &format!("≤ {AWAY_BOUND_MS} ms"),
         ),
     ])
+}
+
+/// The soak's worst hold with what surrounded it: when, the kill before it, and whether
+/// the tap heard the bridge then (missed setpoints make the figure an upper bound).
+fn worst_away(away: Away, t0: u64, kills: &[(u64, &str)], heard: &[Heard]) -> String {
+    if away.ns == 0 {
+        return ms(0);
+    }
+    let start = away.end_ns.saturating_sub(away.ns);
+    let kill = kills.iter().rev().find(|(t, _)| *t <= away.end_ns).map_or_else(
+        || "before any kill".to_string(),
+        |(t, node)| format!("{} after the {node} SIGKILL", ms(away.end_ns - t)),
+    );
+    let missed = setpoints_missed(heard, start.saturating_sub(100 * MS), away.end_ns + 100 * MS);
+    format!(
+        "{}, ending {:.1} s into the soak, {kill}; the tap missed {missed} setpoints around it",
+        ms(away.ns),
+        away.end_ns.saturating_sub(t0) as f64 / 1e9
+    )
 }
 
 /// SIGKILL `react up`: the nodes get the parent-death signal and stop cleanly, the
@@ -484,4 +505,24 @@ async fn supervisor_killed(h: &mut Harness, j: Judging) -> anyhow::Result<Vec<Ch
             "≤ 70 ms",
         ),
     ])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_soak_names_its_worst_hold_by_time_the_kill_before_it_and_the_taps_misses() {
+        let sp = |t_ms: u64, seq| Heard { t_ns: t_ms * MS, seq, reason: SetpointReason::Ok, action: [0.8, -0.8] };
+        let heard = [sp(4_900, 490), sp(4_910, 491), sp(4_960, 496), sp(5_200, 510)];
+        let kills = [(1_000 * MS, "sensor-bridge"), (5_000 * MS, "policy-server"), (9_000 * MS, "actuator-bridge")];
+        let away = Away { ns: 70 * MS, end_ns: 5_060 * MS };
+        let said = worst_away(away, 0, &kills, &heard);
+        assert_eq!(
+            said,
+            "70.0 ms, ending 5.1 s into the soak, 60.0 ms after the policy-server SIGKILL; \
+             the tap missed 4 setpoints around it"
+        );
+        assert_eq!(worst_away(Away::default(), 0, &kills, &heard), "0.0 ms");
+    }
 }

@@ -94,7 +94,27 @@ impl Proc {
                         return line;
                     }
                 }
-                Err(_) => panic!("no line containing {needle:?} within {timeout:?}; output:\n{}", self.seen.join("\n")),
+                Err(mpsc::RecvTimeoutError::Timeout) => {
+                    panic!("no line containing {needle:?} within {timeout:?}; output:\n{}", self.seen.join("\n"))
+                }
+                Err(mpsc::RecvTimeoutError::Disconnected) => panic!(
+                    "no line containing {needle:?}: the process closed its output ({}); output:\n{}",
+                    self.exit_status(),
+                    self.seen.join("\n")
+                ),
+            }
+        }
+    }
+
+    /// How the process ended (a signal says who could have killed it), waiting up to 2 s.
+    fn exit_status(&mut self) -> String {
+        let deadline = Instant::now() + Duration::from_secs(2);
+        loop {
+            match self.child.try_wait() {
+                Ok(Some(status)) => return format!("exited: {status}"),
+                Ok(None) if Instant::now() < deadline => std::thread::sleep(Duration::from_millis(20)),
+                Ok(None) => return "still running 2 s later".into(),
+                Err(e) => return format!("exit status unknown: {e}"),
             }
         }
     }
