@@ -109,6 +109,9 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
             .await
             .with_context(|| format!("serving the bus on {} (is another `react up` using it?)", listen.join(", ")))?;
         info!(endpoints = %listen.join(", "), "bus router up");
+        if access.is_some() {
+            tokio::spawn(watch_access_denials(bus.clone(), shutdown.clone()));
+        }
         Some(bus)
     } else {
         None
@@ -355,6 +358,42 @@ fn spawn(l: &LaunchSpec, ctx: &NodeCtx) -> std::io::Result<(Child, Forwarders)> 
         forwarders.push(tokio::spawn(forward(err, l.name.clone(), ctx.width, true)));
     }
     Ok((child, forwarders))
+}
+
+/// Logs what the router's access control refused, once a second per source and kind
+/// (zenoh only counts; this names who), and the total at the end.
+async fn watch_access_denials(router: Bus, shutdown: Shutdown) {
+    let mut counter = react_runtime::DenialCounter::default();
+    let mut unreadable = false;
+    let mut every = tokio::time::interval(Duration::from_secs(1));
+    loop {
+        tokio::select! {
+            _ = every.tick() => {}
+            _ = shutdown.wait() => break,
+        }
+        match router.access_denials(Duration::from_secs(1)).await {
+            Ok(now) => {
+                for d in counter.update(&now) {
+                    warn!(
+                        from = %d.who(),
+                        kind = %d.message,
+                        direction = %d.direction,
+                        count = d.count,
+                        total = counter.total(),
+                        "bus access refused"
+                    );
+                }
+            }
+            Err(e) if !unreadable => {
+                warn!("cannot read the router's access-control counters: {e}");
+                unreadable = true;
+            }
+            Err(_) => {}
+        }
+    }
+    if counter.total() > 0 {
+        warn!(total = counter.total(), "bus access refused while the graph ran");
+    }
 }
 
 /// Children get SIGTERM if the supervisor dies (even by SIGKILL), so no orphaned node

@@ -222,6 +222,10 @@ where
 
     // An identity without the right to publish `cmd`, and a process with no credentials.
     assert_eq!(rogue_commands(&observer, &mut sp).await, 0, "an observer's commands reached the flaps");
+    // ... and the router counted and logged them (named by certificate on TLS).
+    let refused = graph.wait_for_line("bus access refused", Duration::from_secs(10));
+    assert!(refused.contains("kind=put") && refused.contains("direction=rx"), "{refused}");
+    assert!(!ep.starts_with("tls/") || refused.contains("from=observer"), "{refused}");
     // Without credentials there is no link at all (open fails, or nothing arrives).
     let stranger = BusArgs::connect_to(ep.clone(), Mode::Client);
     assert_eq!(frames_within(&stranger, Duration::from_secs(2)).await, 0, "an unauthenticated process receives frames");

@@ -186,6 +186,13 @@ impl BusArgs {
             };
             let proof = Proof::of_endpoints(field, &endpoints)?;
             crate::access::apply(&mut config, dir, joining, proof)?;
+            if matches!(joining, Joining::Router) {
+                // Its own counters of refused messages (Bus::access_denials); clients may
+                // not query `@/**` (the policy denies every key it does not name).
+                config
+                    .insert_json5("adminspace/enabled", "true")
+                    .map_err(|e| RuntimeError::config("adminspace/enabled", e.to_string()))?;
+            }
         }
         // Peers take the timestamps from payloads (t_ns); zenoh's own are not needed.
         Ok(config)

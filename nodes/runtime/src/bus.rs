@@ -288,6 +288,36 @@ impl Bus {
         }
     }
 
+    /// The zenoh session id (None on the memory bus).
+    pub fn session_id(&self) -> Option<String> {
+        match &self.backend {
+            Backend::Zenoh(s) => Some(s.zid().to_string()),
+            Backend::Memory(_) => None,
+        }
+    }
+
+    /// What this router's access control has refused so far, per source and message kind
+    /// (zenoh's own counters; see [`crate::denials`]). Empty on the memory bus. Needs the
+    /// admin space, which an authenticated router enables (`BusArgs::to_zenoh_config`).
+    pub async fn access_denials(&self, timeout: Duration) -> Result<Vec<crate::Denial>> {
+        let Backend::Zenoh(s) = &self.backend else { return Ok(Vec::new()) };
+        let key = format!("@/{}/router/metrics", s.zid());
+        let selector = (key_expr(&key)?, "compression=false;per_key=false;descriptors=false");
+        let replies =
+            s.get(selector).timeout(timeout).await.map_err(|e| RuntimeError::zenoh(format!("query {key}"), e))?;
+        let mut text = String::new();
+        while let Ok(reply) = replies.recv_async().await {
+            match reply.into_result() {
+                Ok(sample) => text.push_str(&String::from_utf8_lossy(&sample.payload().to_bytes())),
+                Err(e) => {
+                    let why = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned();
+                    return Err(RuntimeError::zenoh(format!("query {key}"), why));
+                }
+            }
+        }
+        Ok(crate::denials::parse_denials(&text))
+    }
+
     /// Typed query: encodes the request, decodes each reply (errors become `Err`).
     pub async fn query_typed<Req: Message, Rep: Message>(
         &self,

@@ -17,6 +17,7 @@ mod args;
 mod bus;
 mod certs;
 mod config;
+pub mod denials;
 mod error;
 mod memory;
 mod node;
@@ -34,6 +35,7 @@ pub use bus::{
 };
 pub use certs::{ensure_certificates, missing_certificates, CERTS_DIR, VALID_YEARS};
 pub use config::{load_config, ConfigError, FieldError, NodeConfig};
+pub use denials::{Denial, DenialCounter};
 pub use error::RuntimeError;
 pub use node::{run_node, Node, DEFAULT_DRAIN};
 pub use ratelimit::RateLimited;

@@ -57,7 +57,8 @@ impl Node {
             // Final counters, so tools see the totals of a node that stopped.
             let _ = publisher.put(&stats.snapshot()).await;
         });
-        info!(node = %name, "joined the bus");
+        // The session id is how the router's "bus access refused" names a password client.
+        info!(node = %name, session = %bus.session_id().unwrap_or_default(), "joined the bus");
         Ok(Node { name, bus, token, stats_stop, stats_task })
     }
 

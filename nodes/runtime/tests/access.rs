@@ -81,6 +81,17 @@ async fn only_identities_with_the_right_put_are_delivered() {
     }
     assert!(seen.iter().any(|p| p == b"after"));
 
+    // The router counted each refusal by the session that sent it (zenoh's own counters,
+    // read from its admin space): the reader's two puts and the writer's wildcard.
+    let denials = router.access_denials(WAIT).await.unwrap();
+    let puts: Vec<_> = denials.iter().filter(|d| d.direction == "rx" && d.message == "put").collect();
+    assert_eq!(puts.iter().map(|d| d.count).sum::<u64>(), 3, "{denials:?}");
+    let senders: std::collections::BTreeSet<&str> = puts.iter().map(|d| d.remote_zid.as_str()).collect();
+    assert_eq!(senders.len(), 2, "{denials:?}");
+    // The admin space that holds them is the router's own: a client's query is refused.
+    let peek = reader.query("@/*/router/**", None, Duration::from_secs(1)).await.unwrap();
+    assert!(peek.iter().all(|r| r.result.is_err()), "a client read the router's admin space: {peek:?}");
+
     // Without the credentials there is no link: open fails, or nothing it puts arrives.
     let stranger = BusArgs::connect_to(ep.clone(), Mode::Client);
     if let Ok(bus) = Bus::open(&stranger).await {
