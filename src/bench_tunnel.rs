@@ -34,8 +34,10 @@ fn bin(name: &str) -> anyhow::Result<PathBuf> {
 fn spawn(name: &str, bin_name: &str, dir: &Path, ep: &str, config: &str) -> anyhow::Result<tokio::process::Child> {
     let cfg = dir.join(format!("{name}.toml"));
     std::fs::write(&cfg, config)?;
-    tokio::process::Command::new(bin(bin_name)?)
-        .arg("--node-config")
+    let mut cmd = tokio::process::Command::new(bin(bin_name)?);
+    // Killed, this bench must not leave the nodes running (kill_on_drop needs a drop).
+    crate::supervisor::set_parent_death_signal(cmd.as_std_mut());
+    cmd.arg("--node-config")
         .arg(&cfg)
         .args(["--connect", ep, "--node-name", name])
         .env("RUST_LOG", "warn")
@@ -97,19 +99,26 @@ pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     let mut buf = [0u8; 64];
-    // Drain the start-up neutral datagram.
-    while tokio::time::timeout(Duration::from_millis(200), pxi.recv(&mut buf)).await.is_ok() {}
+    // Drain the start-up neutral datagrams for a bounded time: with no observations yet,
+    // the bridge's source is lost and it repeats neutral every 10 ms until the first one.
+    let drained_by = tokio::time::Instant::now() + Duration::from_millis(300);
+    while tokio::time::timeout_at(drained_by, pxi.recv(&mut buf)).await.is_ok() {}
 
     let obs_to = format!("127.0.0.1:{obs_port}");
     let period = if opts.rate_hz > 0.0 { Some(Duration::from_secs_f64(1.0 / opts.rate_hz)) } else { None };
     let mut h = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
-    let (mut late, mut lost) = (0u64, 0u64);
+    let (mut late, mut lost, mut extra) = (0u64, 0u64, 0u64);
     let warmup = (opts.ticks / 20).max(20);
     let start = Instant::now();
     for k in 0..warmup + opts.ticks {
         let tick_at = period.map(|p| start + p.mul_f64(k as f64));
         if let Some(t) = tick_at {
             tokio::time::sleep_until(t.into()).await;
+        }
+        // A datagram already waiting answers nothing this tick sent (a neutral repeat, a
+        // late answer): counted, never timed as this tick's answer.
+        while pxi.try_recv(&mut buf).is_ok() {
+            extra += u64::from(k >= warmup);
         }
         let t0 = Instant::now();
         pxi.send_to(&observation(k), &obs_to).await?;
@@ -140,7 +149,7 @@ pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
             "bench": "tunnel_loop", "path": "PXI datagram → sensor-bridge → policy-server → actuator-bridge → PXI datagram",
             "controller": opts.controller, "ticks": opts.ticks, "rate_hz": opts.rate_hz,
             "p50_us": us(0.5), "p99_us": us(0.99), "max_us": h.max() as f64 / 1e3,
-            "answers_missing_within_tick": lost, "late_ticks": late,
+            "answers_missing_within_tick": lost, "late_ticks": late, "extra_datagrams": extra,
         })
     );
     bus.close(Duration::from_secs(2)).await.ok();

@@ -316,3 +316,18 @@ async fn check_rig_passes_on_the_simulated_tunnel() {
     up.signal(nix::sys::signal::Signal::SIGINT);
     assert!(up.wait_exit(Duration::from_secs(30)).success());
 }
+
+/// `react bench tunnel` ends and times answers (it hung for good once the bridge began
+/// repeating neutral while its source is lost: its drain waited for a silence that never
+/// came). Figures are the bench's business; this only needs it to finish and measure.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_tunnel_bench_ends_and_times_its_answers() {
+    let _turn = ONE_GRAPH_AT_A_TIME.lock().await;
+    let _ = workspace_bin("react-actuator-bridge");
+    let mut bench = Proc::spawn(Command::new(react_bin()).args(["bench", "tunnel", "--ticks", "200"]));
+    let line = bench.wait_for_line("\"bench\":\"tunnel_loop\"", Duration::from_secs(120));
+    assert!(bench.wait_exit(Duration::from_secs(30)).success(), "{}", bench.output());
+    let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+    let missing = v["answers_missing_within_tick"].as_u64().unwrap();
+    assert!(missing < 200 && v["p50_us"].as_f64().unwrap() > 0.0, "{line}");
+}
