@@ -9,7 +9,7 @@ use react_messages::RigName;
 use react_runtime::{BusArgs, Mode, Shutdown};
 
 use crate::{
-    access, bench_bus, bench_tunnel, check_rig, checks, conductor, estop, faults, inspect, report, supervisor,
+    access, bench_bus, bench_tunnel, check_rig, checks, conductor, estop, faults, inspect, play, report, supervisor,
 };
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
@@ -186,6 +186,41 @@ pub enum Cmd {
         /// Only keys this key expression matches, e.g. 'react/*/sensors' (repeatable).
         #[arg(long = "topics")]
         topics: Vec<String>,
+    },
+    /// Publish a recording (file or run folder) onto the bus with its recorded timing.
+    ///
+    /// Messages that make the graph act (flap commands and setpoints, modes, e-stops and
+    /// resets, PIV triggers and commands, policy releases) are left out unless
+    /// --allow-actuation. Example: `react play runs/r1 --topics 'react/*/sensors'
+    /// --remap react/t2=react/sim0 --rate 2`.
+    Play {
+        recording: PathBuf,
+        /// Pace relative to the recording (2 = twice as fast).
+        #[arg(long, default_value_t = 1.0)]
+        rate: f64,
+        /// Start again after the end, until Ctrl-C.
+        #[arg(long = "loop")]
+        repeat: bool,
+        /// Only keys this key expression matches (repeatable).
+        #[arg(long = "topics")]
+        topics: Vec<String>,
+        /// Leave out keys this key expression matches (repeatable).
+        #[arg(long)]
+        exclude: Vec<String>,
+        /// FROM=TO: publish keys under FROM (whole chunks) under TO instead (repeatable).
+        #[arg(long)]
+        remap: Vec<play::Remap>,
+        /// Skip the first S seconds of the recording.
+        #[arg(long, default_value_t = 0.0)]
+        start: f64,
+        /// Also play the messages that make the graph act (never next to a live rig).
+        #[arg(long)]
+        allow_actuation: bool,
+        /// Print the summary as one JSON object.
+        #[arg(long)]
+        json: bool,
+        #[command(flatten)]
+        bus: BusArgs,
     },
     /// The JSON Schema of a message type (its MessagePack map's fields, as `react tap`
     /// prints them); without a type, the types.
@@ -415,6 +450,17 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 print!("{info}");
             }
             Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Play { recording, rate, repeat, topics, exclude, remap, start, allow_actuation, json, bus } => {
+            let selection = play::Selection { topics, exclude, remaps: remap, start_s: start, allow_actuation };
+            let opts = play::PlayOptions { rate, repeat, json, selection };
+            let shutdown = Shutdown::new();
+            shutdown.listen_for_signals()?;
+            let schedule = play::prepare(&recording, &opts)?;
+            let b = inspect::open_tool_bus(&bus).await?;
+            let r = play::run(&b, &schedule, &opts, &shutdown).await;
+            b.close(Duration::from_secs(2)).await.ok();
+            r.map(|()| ExitCode::SUCCESS)
         }
         Cmd::Schema { type_name } => {
             use react_messages::topics::MessageKind;

@@ -17,6 +17,7 @@ mod faults;
 mod inspect;
 mod manifest;
 mod plan;
+mod play;
 mod progress;
 mod report;
 mod scenario;
