@@ -187,6 +187,29 @@ pub enum Cmd {
         #[arg(long = "topics")]
         topics: Vec<String>,
     },
+    /// Record topics to MCAP without editing a manifest (the logger node's recorder, in
+    /// this process) until Ctrl-C or --duration; prints the run folder.
+    ///
+    /// Example: `react record --keys 'react/sim0/**' --exclude 'react/*/piv/**' --duration 60`.
+    Record {
+        /// Key expressions to record (repeatable) [default: react/**].
+        #[arg(long = "keys")]
+        keys: Vec<String>,
+        /// Key expressions to leave out (repeatable); counted in the log at the end.
+        #[arg(long)]
+        exclude: Vec<String>,
+        /// Where runs go: <dir>/<run>/<run>-000.mcap.
+        #[arg(long, default_value = "runs")]
+        dir: PathBuf,
+        /// Run name [default: run-<UTC date and time>].
+        #[arg(long)]
+        run: Option<String>,
+        /// Stop after this many seconds.
+        #[arg(long)]
+        duration: Option<f64>,
+        #[command(flatten)]
+        bus: BusArgs,
+    },
     /// Publish a recording (file or run folder) onto the bus with its recorded timing.
     ///
     /// Messages that make the graph act (flap commands and setpoints, modes, e-stops and
@@ -449,6 +472,35 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             } else {
                 print!("{info}");
             }
+            Ok(ExitCode::SUCCESS)
+        }
+        Cmd::Record { keys, exclude, dir, run, duration, bus } => {
+            use react_runtime::NodeConfig;
+            let run = run.unwrap_or_else(react_logger::node::default_run_name);
+            let mut config =
+                react_logger::LoggerConfig { exclude, dir: dir.clone(), run: run.clone(), ..Default::default() };
+            if !keys.is_empty() {
+                config.keys = keys;
+            }
+            config.metadata.insert("recorded_by".into(), "react record".into());
+            config.validate().map_err(|e| anyhow::anyhow!("--{e}"))?;
+            let limit = duration.map(|d| seconds(d, "--duration")).transpose()?;
+            let shutdown = Shutdown::new();
+            shutdown.listen_for_signals()?;
+            let b = inspect::open_tool_bus(&bus).await?;
+            if let Some(d) = limit {
+                let s = shutdown.clone();
+                tokio::spawn(async move {
+                    tokio::time::sleep(d).await;
+                    s.trigger();
+                });
+            }
+            let folder = dir.join(&run);
+            eprintln!("recording {} to {} (Ctrl-C to stop)", config.keys.join(", "), folder.display());
+            let r = react_logger::run(config, b.clone(), shutdown).await;
+            b.close(Duration::from_secs(2)).await.ok();
+            r?;
+            println!("{}", folder.display());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Play { recording, rate, repeat, topics, exclude, remap, start, allow_actuation, json, bus } => {

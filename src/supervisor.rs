@@ -101,6 +101,7 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
         });
     }
 
+    let mut denial_watch = None;
     let router = if serves_router {
         let listen = m.router_listen();
         let args =
@@ -110,7 +111,7 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("serving the bus on {} (is another `react up` using it?)", listen.join(", ")))?;
         info!(endpoints = %listen.join(", "), "bus router up");
         if access.is_some() {
-            tokio::spawn(watch_access_denials(bus.clone(), shutdown.clone()));
+            denial_watch = Some(tokio::spawn(watch_access_denials(bus.clone(), shutdown.clone())));
         }
         Some(bus)
     } else {
@@ -163,6 +164,10 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
     if router.is_some() && failed_required.is_empty() && !shutdown.is_triggered() {
         info!("all local nodes ended; still serving the bus (Ctrl-C to stop)");
         shutdown.wait().await;
+    }
+    if let Some(w) = denial_watch {
+        // Its last word (the total refused) before the router goes.
+        let _ = tokio::time::timeout(Duration::from_secs(2), w).await;
     }
     if let Some(r) = router {
         if let Err(e) = r.close(Duration::from_secs(2)).await {
@@ -376,7 +381,7 @@ async fn watch_access_denials(router: Bus, shutdown: Shutdown) {
                 for d in counter.update(&now) {
                     warn!(
                         from = %d.who(),
-                        kind = %d.message,
+                        kind = %d.kind,
                         direction = %d.direction,
                         count = d.count,
                         total = counter.total(),

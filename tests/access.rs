@@ -78,7 +78,7 @@ async fn until_setpoint(sp: &mut Subscriber<FlapSetpoint>, want: [f32; 2], what:
 }
 
 /// Answers 200 ticks with `ROGUE` before they open (on an open bus that wins every tick,
-/// see tests/safety.rs) and returns how many setpoints left the controller's hold.
+/// see tests/safety.rs) and returns how many commanded setpoints left the controller's hold.
 async fn rogue_commands(rogue: &Bus, sp: &mut Subscriber<FlapSetpoint>) -> usize {
     let rig = RigName::new("sim0").unwrap();
     let p = rogue.publisher::<FlapCommand>(&topics::cmd(&rig)).await.unwrap();
@@ -99,8 +99,11 @@ async fn rogue_commands(rogue: &Bus, sp: &mut Subscriber<FlapSetpoint>) -> usize
             compute_us: 0.0,
         };
         p.put(&c).await.unwrap();
+        // A command other than the controller's hold that the envelope passed (ok, slew,
+        // clamped): the rogue's. A stale hold or ramp of a late tick is not a command.
         while let Some(s) = sp.try_recv() {
-            moved += usize::from(s.msg.action != HOLD);
+            let commanded = matches!(s.msg.reason, SetpointReason::Ok | SetpointReason::Slew | SetpointReason::Clamped);
+            moved += usize::from(commanded && s.msg.action != HOLD);
         }
     }
     moved

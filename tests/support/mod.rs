@@ -106,6 +106,11 @@ impl Proc {
         }
     }
 
+    /// Whether the process has not exited yet.
+    pub fn running(&mut self) -> bool {
+        matches!(self.child.try_wait(), Ok(None))
+    }
+
     /// How the process ended (a signal says who could have killed it), waiting up to 2 s.
     fn exit_status(&mut self) -> String {
         let deadline = Instant::now() + Duration::from_secs(2);

@@ -422,6 +422,10 @@ impl Bridge {
 
     fn emit(&mut self, seq: u64, d: Decision) {
         self.writes += 1;
+        // Stamped before the write: a setpoint's time never follows the action it reports
+        // (a tick preempted between the two makes a fresh command look old to whoever
+        // compares the times: the likely cause of the 1.1 s in the hour-long soak).
+        let t_ns = now_ns();
         if let Err(e) = self.backend.apply(d.action) {
             self.write_errors += 1;
             if let Some(suppressed) = self.log.allow() {
@@ -430,7 +434,7 @@ impl Bridge {
         }
         let sp = FlapSetpoint {
             seq,
-            t_ns: now_ns(),
+            t_ns,
             action: d.action,
             angle_rad: self.envelope.angle_rad(d.action),
             limited: d.limited(),

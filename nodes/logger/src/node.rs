@@ -21,6 +21,8 @@ use tracing::{error, info, warn};
 pub struct LoggerConfig {
     /// Key expressions to record.
     pub keys: Vec<String>,
+    /// Key expressions to leave out of `keys` (counted, and said at the end).
+    pub exclude: Vec<String>,
     /// Where runs go: `<dir>/<run>/<run>-000.mcap`, relative to the working directory.
     pub dir: PathBuf,
     /// Run name (empty: `run-<UTC date and time>`).
@@ -41,6 +43,7 @@ impl Default for LoggerConfig {
     fn default() -> Self {
         Self {
             keys: vec![topics::everything()],
+            exclude: Vec::new(),
             dir: PathBuf::from("runs"),
             run: String::new(),
             flush_ms: 500,
@@ -57,8 +60,10 @@ impl NodeConfig for LoggerConfig {
         if self.keys.is_empty() {
             return Err(FieldError::new("keys", "at least one key expression"));
         }
-        if let Some(k) = self.keys.iter().find(|k| k.is_empty() || k.contains(' ')) {
-            return Err(FieldError::new("keys", format!("{k:?} is not a key expression")));
+        for (field, list) in [("keys", &self.keys), ("exclude", &self.exclude)] {
+            if let Some(k) = list.iter().find(|k| k.is_empty() || k.contains(' ')) {
+                return Err(FieldError::new(field, format!("{k:?} is not a key expression")));
+            }
         }
         if !(50..=10_000).contains(&self.flush_ms) {
             return Err(FieldError::new("flush_ms", format!("expected 50 to 10000, got {}", self.flush_ms)));
@@ -125,6 +130,9 @@ pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
     run_meta.insert("started_ns".into(), now_ns().to_string());
     run_meta.insert("software".into(), concat!("react-rs ", env!("CARGO_PKG_VERSION")).into());
     run_meta.insert("keys".into(), config.keys.join(","));
+    if !config.exclude.is_empty() {
+        run_meta.insert("exclude".into(), config.exclude.join(","));
+    }
     if let Ok(h) = nix::unistd::gethostname() {
         run_meta.insert("host".into(), h.to_string_lossy().into_owned());
     }
@@ -199,6 +207,7 @@ pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
     let full_log = RateLimited::per_second();
     let behind_log = RateLimited::new(Duration::from_secs(5));
     let mut dropped = 0u64;
+    let mut excluded = 0u64;
     let mut stop_by: Option<tokio::time::Instant> = None;
     loop {
         let sample = match stop_by {
@@ -222,6 +231,10 @@ pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
             },
         };
         stats.received();
+        if config.exclude.iter().any(|e| topics::key_matches(e, &sample.key)) {
+            excluded += 1;
+            continue;
+        }
         if MessageKind::of_key(&sample.key) == Some(MessageKind::PolicyRelease) {
             if let Ok(r) = decode::<PolicyRelease>(&sample.payload) {
                 let mut m = BTreeMap::new();
@@ -269,7 +282,7 @@ pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
     let summary = tokio::task::spawn_blocking(move || writer_thread.join()).await;
     match summary {
         Ok(Ok(Ok((files, messages, bytes)))) => {
-            info!(messages, bytes, dropped, files = ?files, "recording closed");
+            info!(messages, bytes, dropped, excluded, files = ?files, "recording closed");
             Ok(())
         }
         Ok(Ok(Err(e))) => {
@@ -337,6 +350,14 @@ fn write_loop(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn exclusions_are_checked_like_keys() {
+        let c = LoggerConfig { exclude: vec!["react/*/cmd".into()], ..LoggerConfig::default() };
+        assert!(c.validate().is_ok());
+        let bad = LoggerConfig { exclude: vec!["react/a b".into()], ..LoggerConfig::default() };
+        assert_eq!(bad.validate().map_err(|e| e.field), Err("exclude".to_string()));
+    }
 
     #[test]
     fn run_names_are_utc_timestamps() {

@@ -15,7 +15,7 @@ pub struct Denial {
     /// `rx`: refused on the way in (the sender may not send it); `tx`: on the way out.
     pub direction: String,
     /// zenoh's message kind: `put`, `query`, `reply`, `declare`, ...
-    pub message: String,
+    pub kind: String,
     /// The session on the other end of the link.
     pub remote_zid: String,
     /// Its certificate's common name on a TLS link (the identity), when there is one.
@@ -60,9 +60,9 @@ pub fn parse_denials(text: &str) -> Vec<Denial> {
     }
     sums.into_iter()
         .filter(|(_, count)| *count > 0)
-        .map(|((direction, message, remote_zid, remote_cn), count)| Denial {
+        .map(|((direction, kind, remote_zid, remote_cn), count)| Denial {
             direction,
-            message,
+            kind,
             remote_zid,
             remote_cn,
             count,
@@ -111,7 +111,7 @@ impl DenialCounter {
     pub fn update(&mut self, now: &[Denial]) -> Vec<Denial> {
         let mut new = Vec::new();
         for d in now {
-            let key = (d.direction.clone(), d.message.clone(), d.remote_zid.clone(), d.remote_cn.clone());
+            let key = (d.direction.clone(), d.kind.clone(), d.remote_zid.clone(), d.remote_cn.clone());
             let before = self.seen.insert(key, d.count).unwrap_or(0);
             let grew = if d.count >= before { d.count - before } else { d.count };
             if grew > 0 {
@@ -149,9 +149,9 @@ zenoh_rx_network_message_per_transport_count{local_id="aa",remote_zid="b1",messa
     fn access_control_drops_are_summed_per_source_and_kind_and_other_drops_ignored() {
         let d = parse_denials(TEXT);
         assert_eq!(d.len(), 2, "{d:?}");
-        assert_eq!((d[0].remote_cn.as_deref(), d[0].message.as_str(), d[0].count), (Some("observer"), "put", 15));
+        assert_eq!((d[0].remote_cn.as_deref(), d[0].kind.as_str(), d[0].count), (Some("observer"), "put", 15));
         assert_eq!(d[0].who(), "observer (session b1)");
-        assert_eq!((d[1].remote_zid.as_str(), d[1].message.as_str(), d[1].count), ("c2", "query", 1));
+        assert_eq!((d[1].remote_zid.as_str(), d[1].kind.as_str(), d[1].count), ("c2", "query", 1));
         assert_eq!(d[1].who(), "session c2");
         assert_eq!(d[1].direction, "rx");
     }

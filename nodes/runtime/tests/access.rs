@@ -84,7 +84,7 @@ async fn only_identities_with_the_right_put_are_delivered() {
     // The router counted each refusal by the session that sent it (zenoh's own counters,
     // read from its admin space): the reader's two puts and the writer's wildcard.
     let denials = router.access_denials(WAIT).await.unwrap();
-    let puts: Vec<_> = denials.iter().filter(|d| d.direction == "rx" && d.message == "put").collect();
+    let puts: Vec<_> = denials.iter().filter(|d| d.direction == "rx" && d.kind == "put").collect();
     assert_eq!(puts.iter().map(|d| d.count).sum::<u64>(), 3, "{denials:?}");
     let senders: std::collections::BTreeSet<&str> = puts.iter().map(|d| d.remote_zid.as_str()).collect();
     assert_eq!(senders.len(), 2, "{denials:?}");
