@@ -41,7 +41,7 @@ bench:
 SOAK ?= 600
 faults:
 	@$(ENV) && $(CARGO) build --release --workspace --bins && \
-	  mkdir -p runs && ./target/release/react faults --soak-seconds $(SOAK) --markdown runs/faults-table.md
+	  mkdir -p runs && ./target/release/react faults --soak-seconds $(SOAK) --markdown runs/faults-table.md --trace runs/faults-soak-worst.jsonl
 
 # The main job: the simulated tunnel (see README).
 run:

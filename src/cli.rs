@@ -139,6 +139,10 @@ pub enum Cmd {
         /// Also write the table as Markdown to this file.
         #[arg(long)]
         markdown: Option<PathBuf>,
+        /// Write what happened within 200 ms of the soak's worst hold (datagrams,
+        /// setpoints, kills) to this file, as JSON lines.
+        #[arg(long)]
+        trace: Option<PathBuf>,
     },
     /// Pre-run conformance check of a running graph: frames, commands, actuators, envelope.
     CheckRig {
@@ -543,9 +547,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             );
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Faults { soak_seconds, seed, no_timing, json, markdown } => {
+        Cmd::Faults { soak_seconds, seed, no_timing, json, markdown, trace } => {
             let judging = if no_timing { checks::Judging::NoTiming } else { checks::Judging::RigPc };
-            let opts = faults::FaultsOptions { soak_seconds, seed, judging, json, markdown };
+            let opts = faults::FaultsOptions { soak_seconds, seed, judging, json, markdown, trace };
             Ok(if faults::faults(opts).await? { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
         Cmd::CheckRig { manifest, rig, endpoint, seconds: s, json, no_timing } => {

@@ -14,8 +14,14 @@ use support::*;
 #[test]
 fn every_fault_ends_at_neutral_or_in_control_and_the_table_says_so() {
     let _ = workspace_bin("react-actuator-bridge");
-    let mut run =
-        Proc::spawn(Command::new(react_bin()).args(["faults", "--soak-seconds", "12", "--no-timing", "--json"]));
+    let dir = tempfile::tempdir().unwrap();
+    let trace = dir.path().join("soak-worst.jsonl");
+    let mut run = Proc::spawn(
+        Command::new(react_bin())
+            .args(["faults", "--soak-seconds", "12", "--no-timing", "--json"])
+            .arg("--trace")
+            .arg(&trace),
+    );
     let status = run.wait_exit(Duration::from_secs(300));
     let rows: Vec<serde_json::Value> = run
         .seen
@@ -41,5 +47,12 @@ fn every_fault_ends_at_neutral_or_in_control_and_the_table_says_so() {
         "lossy PXI link (5 %): never two answers to one observation",
     ] {
         assert!(rows.iter().any(|r| r["check"] == must && r["result"] == "pass"), "{must}:\n{table}");
+    }
+    // The soak's worst hold comes with its surroundings: the datagrams the PXI got and
+    // the setpoints behind them, each line naming what it was.
+    let events: Vec<serde_json::Value> =
+        std::fs::read_to_string(&trace).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    for kind in ["datagram", "setpoint"] {
+        assert!(events.iter().any(|e| e["event"] == kind), "no {kind} in the soak's trace: {events:?}");
     }
 }

@@ -118,6 +118,55 @@ pub fn setpoints_missed(heard: &[Heard], from_ns: u64, to_ns: u64) -> u64 {
     seqs.windows(2).map(|w| w[1].saturating_sub(w[0]).saturating_sub(1)).sum()
 }
 
+/// One line of the trace around a hold: a datagram the PXI received, a setpoint the tap
+/// heard, or a kill, with its time relative to the hold's end.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct TraceEvent {
+    pub t_ms: f64,
+    pub event: &'static str,
+    /// Setpoints: their seq; kills: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub seq: Option<u64>,
+    /// Setpoints: the envelope's reason.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<SetpointReason>,
+    /// Datagrams and setpoints: the action; kills: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action: Option<[f32; 2]>,
+    /// Kills: which node.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub node: Option<String>,
+}
+
+/// Everything within `margin_ns` of a hold, in time order (a tie: kills, then setpoints,
+/// then datagrams), so an outlier of the soak is read rather than inferred.
+pub fn trace_around(
+    away: Away,
+    margin_ns: u64,
+    dg: &[Received],
+    heard: &[Heard],
+    kills: &[(u64, &str)],
+) -> Vec<TraceEvent> {
+    let (from, to) = (away.end_ns.saturating_sub(away.ns + margin_ns), away.end_ns + margin_ns);
+    let rel = |t: u64| (t as f64 - away.end_ns as f64) / 1e6;
+    let inside = |t: u64| t >= from && t <= to;
+    let mut events: Vec<(u64, u8, TraceEvent)> = Vec::new();
+    let base = |t, event| TraceEvent { t_ms: rel(t), event, seq: None, reason: None, action: None, node: None };
+    for &(t, node) in kills.iter().filter(|(t, _)| inside(*t)) {
+        events.push((t, 0, TraceEvent { node: Some(node.to_string()), ..base(t, "kill") }));
+    }
+    for h in heard.iter().filter(|h| inside(h.t_ns)) {
+        let e =
+            TraceEvent { seq: Some(h.seq), reason: Some(h.reason), action: Some(h.action), ..base(h.t_ns, "setpoint") };
+        events.push((h.t_ns, 1, e));
+    }
+    for d in dg.iter().filter(|d| inside(d.t_ns)) {
+        events.push((d.t_ns, 2, TraceEvent { action: Some(d.action), ..base(d.t_ns, "datagram") }));
+    }
+    events.sort_by_key(|(t, order, _)| (*t, *order));
+    events.into_iter().map(|(_, _, e)| e).collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -159,6 +208,32 @@ mod tests {
         assert_eq!(away(&d, &[], 0, 50 * MS, MS), 150 * MS);
         // The worst hold is named by its end.
         assert_eq!(longest_away_without_fresh(&d, &h, 0, 50 * MS, MS), Away { ns: 50 * MS, end_ns: 150 * MS });
+    }
+
+    #[test]
+    fn the_trace_around_a_hold_is_the_window_in_time_order() {
+        use SetpointReason::*;
+        let d = dg(&[(0, HOLD), (100, HOLD), (250, HOLD), (400, [0.0; 2])]);
+        let h = heard(&[(90, 9, Ok, HOLD), (100, 10, Stale, HOLD), (260, 11, Ok, HOLD), (500, 12, Ok, HOLD)]);
+        let kills = [(100 * MS, "policy-server"), (900 * MS, "sensor-bridge")];
+        // The hold: 150 ms ending at 250 ms; 50 ms either side is 50..300 ms.
+        let away = Away { ns: 150 * MS, end_ns: 250 * MS };
+        let trace = trace_around(away, 50 * MS, &d, &h, &kills);
+        let said: Vec<(f64, &str)> = trace.iter().map(|e| (e.t_ms, e.event)).collect();
+        assert_eq!(
+            said,
+            [
+                (-160.0, "setpoint"),
+                (-150.0, "kill"),
+                (-150.0, "setpoint"),
+                (-150.0, "datagram"),
+                (0.0, "datagram"),
+                (10.0, "setpoint")
+            ]
+        );
+        assert_eq!(trace[1].node.as_deref(), Some("policy-server"));
+        assert_eq!((trace[2].seq, trace[2].reason), (Some(10), Some(Stale)));
+        assert_eq!(trace[3].action, Some(HOLD));
     }
 
     #[test]

@@ -43,6 +43,8 @@ pub struct FaultsOptions {
     pub json: bool,
     /// Also write the table as Markdown here.
     pub markdown: Option<PathBuf>,
+    /// Write the soak's worst hold with what surrounded it here (JSON lines).
+    pub trace: Option<PathBuf>,
 }
 
 /// Runs every fault; returns whether no row failed.
@@ -81,7 +83,7 @@ async fn run_all(h: &mut Harness, opts: &FaultsOptions) -> anyhow::Result<Vec<Ch
     rows.extend(lossy_pxi_link(h, j).await.context("lossy PXI link")?);
     rows.extend(logger_disk_full(h).await.context("logger disk full")?);
     if opts.soak_seconds > 0.0 {
-        rows.extend(soak(h, opts.soak_seconds, opts.seed, j).await.context("soak")?);
+        rows.extend(soak(h, opts, j).await.context("soak")?);
     }
     rows.push(check(
         "PXI datagrams well-formed",
@@ -403,8 +405,9 @@ async fn logger_disk_full(h: &Harness) -> anyhow::Result<Vec<Check>> {
 }
 
 /// Random SIGKILLs of the three nodes (one every 2–6 s, seeded) for `seconds`.
-async fn soak(h: &Harness, seconds: f64, seed: u64, j: Judging) -> anyhow::Result<Vec<Check>> {
-    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(seed);
+async fn soak(h: &Harness, opts: &FaultsOptions, j: Judging) -> anyhow::Result<Vec<Check>> {
+    let seconds = opts.soak_seconds;
+    let mut rng = rand_xoshiro::Xoshiro256PlusPlus::seed_from_u64(opts.seed);
     let (t0, sent0, dg0) = (now_ns(), h.observations_sent(), h.datagrams().len());
     let deadline = tokio::time::Instant::now() + Duration::from_secs_f64(seconds);
     let mut kills = [0u32; 3];
@@ -423,6 +426,9 @@ async fn soak(h: &Harness, seconds: f64, seed: u64, j: Judging) -> anyhow::Resul
     settle().await;
     let (dg, heard) = (h.datagrams(), h.heard());
     let away = away_since(&dg, &heard, t0);
+    if let Some(path) = &opts.trace {
+        write_trace(path, &trace_around(away, TRACE_MARGIN_MS * MS, &dg, &heard, &log))?;
+    }
     let ticks = h.observations_sent() - sent0;
     let summary = format!(
         "{:.0} s, {} kills (sensor bridge {}, policy server {}, actuator bridge {}); {ticks} ticks, {} datagrams",
@@ -450,6 +456,18 @@ async fn soak(h: &Harness, seconds: f64, seed: u64, j: Judging) -> anyhow::Resul
             &format!("≤ {AWAY_BOUND_MS} ms"),
         ),
     ])
+}
+
+/// How far either side of the soak's worst hold its trace reaches.
+const TRACE_MARGIN_MS: u64 = 200;
+
+fn write_trace(path: &std::path::Path, events: &[TraceEvent]) -> anyhow::Result<()> {
+    let mut text = String::new();
+    for e in events {
+        text.push_str(&serde_json::to_string(e)?);
+        text.push('\n');
+    }
+    std::fs::write(path, text).with_context(|| format!("writing the soak's trace to {}", path.display()))
 }
 
 /// The soak's worst hold with what surrounded it: when, the kill before it, and whether

@@ -313,6 +313,8 @@ impl WakeModel {
             k_load,
             kp: (r / kt * (j * wn * wn - k_load)).max(0.0),
             kd: (r / kt * (2.0 * p.servo_damping * wn * j - c) - ke).max(0.0),
+            inv_r: 1.0 / r,
+            inv_j: 1.0 / j,
             authority,
             sig_y: p.sigma_y * h.sqrt(),
             sig_a: p.sigma_a * (h / 2.0).sqrt(),
@@ -326,16 +328,15 @@ impl WakeModel {
     #[inline]
     fn servo_substep(&mut self, cmd: &[f64; N_FLAPS], t: &TickConstants) -> [f64; N_FLAPS] {
         let p = &self.p;
-        let (j, kt, ke, r, c) =
-            (p.flap_inertia_kgm2, p.motor_kt, p.motor_ke, p.motor_r_ohm, p.flap_friction_nms_per_rad);
+        let (kt, ke, r, c) = (p.motor_kt, p.motor_ke, p.motor_r_ohm, p.flap_friction_nms_per_rad);
         let v_supply = p.supply_voltage_v;
         let mut power = [0.0; N_FLAPS];
         for i in 0..N_FLAPS {
             let (th, th_dot) = (self.theta[i], self.theta_dot[i]);
             let v_ff = r * t.k_load * cmd[i] / kt;
             let volts = (v_ff + t.kp * (cmd[i] - th) - t.kd * th_dot).clamp(-v_supply, v_supply);
-            let amps = (volts - ke * th_dot) / r;
-            let acc_i = (kt * amps - t.k_load * th - c * th_dot) / j;
+            let amps = (volts - ke * th_dot) * t.inv_r;
+            let acc_i = (kt * amps - t.k_load * th - c * th_dot) * t.inv_j;
             self.theta_dot[i] += acc_i * t.h_s;
             self.theta[i] += self.theta_dot[i] * t.h_s;
             power[i] = (volts * amps).abs();
@@ -500,7 +501,7 @@ impl WakeModel {
         let pump = if p.model == ModelVersion::V2 { p.c_b * m.b } else { 0.0 };
         for k in 0..N_TAPS {
             let row = &self.eps_chol[k * N_TAPS..k * N_TAPS + k + 1];
-            let eps: f64 = row.iter().zip(&self.eps_raw[..=k]).map(|(l, e)| l * e).sum();
+            let eps = dot(row, &self.eps_raw[..=k]);
             // y > 0: the right half (z > 0) in stronger suction, so CoP_z > 0.
             let cp = cb * self.psi0[k] - g_y * m.y * self.phi_z[k] - g_s * m.a_re * self.shapes.shedding[k]
                 + g_v * m.v * self.phi_h[k]
@@ -524,6 +525,10 @@ struct TickConstants {
     k_load: f64,
     kp: f64,
     kd: f64,
+    /// 1/R and 1/J: the servo sub-step multiplies (two divisions on its dependency chain
+    /// were a visible part of a 36 m/s tick).
+    inv_r: f64,
+    inv_j: f64,
     /// Flap authority relative to 15 m/s (v2 boundary layer; 1 otherwise).
     authority: f64,
     /// Per-sub-step noise amplitudes of y, A, b, v and the shedding frequency.
@@ -574,6 +579,22 @@ impl TapShapes {
 #[inline]
 fn normals5(rng: &mut Xoshiro256PlusPlus) -> [f64; 5] {
     [normal(rng), normal(rng), normal(rng), normal(rng), normal(rng)]
+}
+
+/// Dot product with eight independent partial sums, which the compiler keeps in vector
+/// registers: one running sum is a chain of dependent adds, and the tap field's 2 080
+/// multiply-adds per tick were most of a tick's time.
+#[inline]
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let (chunks_a, chunks_b) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f64 = chunks_a.remainder().iter().zip(chunks_b.remainder()).map(|(x, y)| x * y).sum();
+    let mut acc = [0.0f64; 8];
+    for (x, y) in chunks_a.zip(chunks_b) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f64>() + tail
 }
 
 #[inline]
