@@ -223,8 +223,16 @@ pub enum Cmd {
     Play {
         recording: PathBuf,
         /// Pace relative to the recording (2 = twice as fast).
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, conflicts_with = "lockstep")]
         rate: f64,
+        /// Paced by the graph: after each sensor frame, wait for the command answering it
+        /// (its rig's `cmd`, the same seq) before playing on.
+        #[arg(long)]
+        lockstep: bool,
+        /// How long a lockstep frame waits for its command before the playback goes on
+        /// (counted as unanswered).
+        #[arg(long, default_value_t = 1000, requires = "lockstep")]
+        lockstep_timeout_ms: u64,
         /// Start again after the end, until Ctrl-C.
         #[arg(long = "loop")]
         repeat: bool,
@@ -507,9 +515,27 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             println!("{}", folder.display());
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Play { recording, rate, repeat, topics, exclude, remap, start, allow_actuation, json, bus } => {
+        Cmd::Play {
+            recording,
+            rate,
+            lockstep,
+            lockstep_timeout_ms,
+            repeat,
+            topics,
+            exclude,
+            remap,
+            start,
+            allow_actuation,
+            json,
+            bus,
+        } => {
             let selection = play::Selection { topics, exclude, remaps: remap, start_s: start, allow_actuation };
-            let opts = play::PlayOptions { rate, repeat, json, selection };
+            let pace = if lockstep {
+                play::Pace::Lockstep { timeout: Duration::from_millis(lockstep_timeout_ms) }
+            } else {
+                play::Pace::Recorded { rate }
+            };
+            let opts = play::PlayOptions { pace, repeat, json, selection };
             let shutdown = Shutdown::new();
             shutdown.listen_for_signals()?;
             let schedule = play::prepare(&recording, &opts)?;
@@ -538,8 +564,9 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             for w in &r.warnings {
                 eprintln!("warning: {w}");
             }
+            let peak = peak_memory_bytes().map_or_else(String::new, |b| format!("; peak memory {} MB", b >> 20));
             println!(
-                "wrote {} ({} messages, {} without a known type, {} on other keys left out)",
+                "wrote {} ({} messages, {} without a known type, {} on other keys left out{peak})",
                 out.display(),
                 r.messages,
                 r.untyped,
@@ -596,4 +623,12 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
         },
     }
+}
+
+/// This process's peak resident memory (Linux `VmHWM`), where the system says.
+fn peak_memory_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: u64 = line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
+    Some(kb * 1024)
 }

@@ -7,6 +7,12 @@
 //! graph act (flap commands and setpoints, mode switches, e-stops and their resets, PIV
 //! triggers and commands, policy releases) are left out unless `--allow-actuation` is
 //! given: replaying a run next to a live rig must not move its flaps or fire its lasers.
+//!
+//! `--lockstep` paces the playback by the graph instead: each sensor frame goes out, then
+//! the player waits for the command answering it (its rig's `cmd`, the same seq) before
+//! anything after it, so a slow controller sees every frame and a fast one gets them as
+//! fast as it answers. A frame nobody answers within the timeout is counted and the
+//! playback goes on.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -14,7 +20,8 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use react_messages::topics::{key_matches, MessageKind};
+use react_messages::topics::{self, key_matches, MessageKind, RigName};
+use react_messages::{FlapCommand, SensorFrame};
 use react_recording::Contents;
 use react_runtime::{Bus, Shutdown};
 use serde_json::json;
@@ -120,6 +127,15 @@ fn acting(key: &str) -> Option<&'static str> {
     .then(|| kind.name())
 }
 
+/// How a playback is paced.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Pace {
+    /// Each message at its recorded time divided by `rate`.
+    Recorded { rate: f64 },
+    /// Each sensor frame waits, at most `timeout`, for the command answering it.
+    Lockstep { timeout: Duration },
+}
+
 /// What a playback did.
 #[derive(Debug, Clone, Default)]
 pub struct PlayReport {
@@ -127,12 +143,41 @@ pub struct PlayReport {
     pub passes: u64,
     /// The latest any message went out after its deadline, ms (a slow bus or host).
     pub max_late_ms: f64,
+    /// Lockstep: frames answered by a command with their seq, frames that were not
+    /// within the timeout, and frames whose payload did not decode (not waited for).
+    pub answered: u64,
+    pub unanswered: u64,
+    pub undecodable: u64,
     pub stopped: bool,
 }
 
-/// Publishes `s` at `rate`× its recorded pace, `passes` times (0: until shutdown).
-pub async fn play(bus: &Bus, s: &Schedule, rate: f64, passes: u64, shutdown: &Shutdown) -> anyhow::Result<PlayReport> {
+/// The commands a lockstep playback waits for.
+struct Answers(react_runtime::Subscriber<FlapCommand>);
+
+impl Answers {
+    /// Waits until `rig` answers frame `seq` (older answers are passed over); false when
+    /// `timeout` passes first.
+    async fn wait(&mut self, rig: &RigName, seq: u64, timeout: Duration) -> bool {
+        let want = topics::cmd(rig);
+        let answered = async {
+            while let Some(c) = self.0.recv().await {
+                if c.key == want && c.msg.seq == seq {
+                    return true;
+                }
+            }
+            false
+        };
+        tokio::time::timeout(timeout, answered).await.unwrap_or(false)
+    }
+}
+
+/// Publishes `s` paced by `pace`, `passes` times (0: until shutdown).
+pub async fn play(bus: &Bus, s: &Schedule, pace: Pace, passes: u64, shutdown: &Shutdown) -> anyhow::Result<PlayReport> {
     let mut report = PlayReport::default();
+    let mut answers = match pace {
+        Pace::Lockstep { .. } => Some(Answers(bus.subscribe(&topics::cmd(&RigName::every())).await?)),
+        Pace::Recorded { .. } => None,
+    };
     let span = s.items.last().map_or(0, |i| i.offset_ns);
     // The next pass starts one mean interval after the last message of this one.
     let gap = if s.items.len() > 1 { span / (s.items.len() as u64 - 1) } else { 10_000_000 };
@@ -140,20 +185,25 @@ pub async fn play(bus: &Bus, s: &Schedule, rate: f64, passes: u64, shutdown: &Sh
     let mut pass_start_ns = 0u64;
     while passes == 0 || report.passes < passes {
         for item in &s.items {
-            let deadline = start + Duration::from_nanos(((pass_start_ns + item.offset_ns) as f64 / rate) as u64);
-            tokio::select! {
-                _ = tokio::time::sleep_until(deadline) => {}
-                _ = shutdown.wait() => {
+            if let Pace::Recorded { rate } = pace {
+                let deadline = start + Duration::from_nanos(((pass_start_ns + item.offset_ns) as f64 / rate) as u64);
+                if !sleep_or_stop(deadline, shutdown).await {
                     report.stopped = true;
                     return Ok(report);
                 }
+                let late = Instant::now().saturating_duration_since(deadline).as_secs_f64() * 1e3;
+                report.max_late_ms = report.max_late_ms.max(late);
             }
-            let late = Instant::now().saturating_duration_since(deadline).as_secs_f64() * 1e3;
-            report.max_late_ms = report.max_late_ms.max(late);
             bus.put_raw(&item.key, item.payload.clone())
                 .await
                 .with_context(|| format!("publishing on {}", item.key))?;
             *report.published.entry(item.key.clone()).or_default() += 1;
+            if let (Some(answers), Pace::Lockstep { timeout }) = (answers.as_mut(), pace) {
+                if !await_answer(answers, item, timeout, shutdown, &mut report).await {
+                    report.stopped = true;
+                    return Ok(report);
+                }
+            }
         }
         report.passes += 1;
         pass_start_ns += span + gap;
@@ -161,10 +211,44 @@ pub async fn play(bus: &Bus, s: &Schedule, rate: f64, passes: u64, shutdown: &Sh
     Ok(report)
 }
 
+/// Sleeps until `deadline`; false when shutdown comes first.
+async fn sleep_or_stop(deadline: Instant, shutdown: &Shutdown) -> bool {
+    tokio::select! {
+        _ = tokio::time::sleep_until(deadline) => true,
+        _ = shutdown.wait() => false,
+    }
+}
+
+/// Lockstep: after a sensor frame, waits for its answer and counts the outcome; false
+/// when shutdown comes first. Other messages go on at once.
+async fn await_answer(
+    answers: &mut Answers,
+    item: &Item,
+    timeout: Duration,
+    shutdown: &Shutdown,
+    report: &mut PlayReport,
+) -> bool {
+    if MessageKind::of_key(&item.key) != Some(MessageKind::SensorFrame) {
+        return true;
+    }
+    let (Some(rig), Ok(frame)) = (topics::rig_of_key(&item.key), react_messages::decode::<SensorFrame>(&item.payload))
+    else {
+        report.undecodable += 1;
+        return true;
+    };
+    tokio::select! {
+        answered = answers.wait(&rig, frame.seq, timeout) => {
+            if answered { report.answered += 1 } else { report.unanswered += 1 }
+            true
+        }
+        _ = shutdown.wait() => false,
+    }
+}
+
 /// Options of `react play`, validated.
 #[derive(Debug, Clone)]
 pub struct PlayOptions {
-    pub rate: f64,
+    pub pace: Pace,
     pub repeat: bool,
     pub json: bool,
     pub selection: Selection,
@@ -172,8 +256,12 @@ pub struct PlayOptions {
 
 /// Reads the run and chooses what to play; every option is checked here, before the bus.
 pub fn prepare(recording: &Path, opts: &PlayOptions) -> anyhow::Result<Schedule> {
-    if !(opts.rate.is_finite() && opts.rate > 0.0) {
-        bail!("--rate must be a positive number (1 = as recorded), got {}", opts.rate);
+    match opts.pace {
+        Pace::Recorded { rate } if !(rate.is_finite() && rate > 0.0) => {
+            bail!("--rate must be a positive number (1 = as recorded), got {rate}")
+        }
+        Pace::Lockstep { timeout } if timeout.is_zero() => bail!("--lockstep-timeout-ms must be at least 1"),
+        _ => {}
     }
     if !(opts.selection.start_s.is_finite() && opts.selection.start_s >= 0.0) {
         bail!("--start must be a non-negative number of seconds, got {}", opts.selection.start_s);
@@ -186,32 +274,62 @@ pub fn prepare(recording: &Path, opts: &PlayOptions) -> anyhow::Result<Schedule>
     if s.items.is_empty() {
         bail!("nothing to play in {} (left out: {:?})", recording.display(), s.left_out);
     }
+    if matches!(opts.pace, Pace::Lockstep { .. }) {
+        check_lockstep(&s)?;
+    }
     Ok(s)
+}
+
+/// A lockstep playback needs frames to wait on, and must not play recorded commands: the
+/// player would hear its own and take them for the graph's answers.
+fn check_lockstep(s: &Schedule) -> anyhow::Result<()> {
+    let kinds: Vec<Option<MessageKind>> = s.items.iter().map(|i| MessageKind::of_key(&i.key)).collect();
+    if !kinds.contains(&Some(MessageKind::SensorFrame)) {
+        bail!("--lockstep waits on sensor frames, and none is selected to play");
+    }
+    if kinds.contains(&Some(MessageKind::FlapCommand)) {
+        bail!("--lockstep waits for the graph's commands: leave the recorded ones out (--exclude 'react/*/cmd')");
+    }
+    Ok(())
 }
 
 /// `react play` once the bus is open: publishes `s`, prints what it did.
 pub async fn run(bus: &Bus, s: &Schedule, opts: &PlayOptions, shutdown: &Shutdown) -> anyhow::Result<()> {
-    let seconds = s.items.last().map_or(0, |i| i.offset_ns) as f64 / 1e9 / opts.rate;
+    let recorded_s = s.items.last().map_or(0, |i| i.offset_ns) as f64 / 1e9;
+    let pace = match opts.pace {
+        Pace::Recorded { rate } => format!("{:.1} s at {rate}x", recorded_s / rate),
+        Pace::Lockstep { timeout } => {
+            format!("{recorded_s:.1} s recorded, in lockstep with the commands, {} ms timeout", timeout.as_millis())
+        }
+    };
     eprintln!(
-        "playing {} messages on {} keys ({seconds:.1} s at {}x{}); left out: {:?}",
+        "playing {} messages on {} keys ({pace}{}); left out: {:?}",
         s.items.len(),
         s.items.iter().map(|i| &i.key).collect::<std::collections::BTreeSet<_>>().len(),
-        opts.rate,
         if opts.repeat { ", looping" } else { "" },
         s.left_out
     );
-    let r = play(bus, s, opts.rate, if opts.repeat { 0 } else { 1 }, shutdown).await?;
+    let r = play(bus, s, opts.pace, if opts.repeat { 0 } else { 1 }, shutdown).await?;
     let total: u64 = r.published.values().sum();
     if opts.json {
-        let v = json!({"published": r.published, "total": total, "passes": r.passes, "max_late_ms": r.max_late_ms,
+        let mut v = json!({"published": r.published, "total": total, "passes": r.passes, "max_late_ms": r.max_late_ms,
                        "stopped": r.stopped, "left_out": s.left_out});
+        if matches!(opts.pace, Pace::Lockstep { .. }) {
+            v["lockstep"] = json!({"answered": r.answered, "unanswered": r.unanswered, "undecodable": r.undecodable});
+        }
         println!("{v}");
     } else {
+        let lockstep = match opts.pace {
+            Pace::Lockstep { .. } => format!(
+                "; {} frames answered, {} not within the timeout, {} undecodable",
+                r.answered, r.unanswered, r.undecodable
+            ),
+            Pace::Recorded { .. } => format!("; latest {:.1} ms behind its time", r.max_late_ms),
+        };
         println!(
-            "published {total} messages in {} pass(es){}; latest {:.1} ms behind its time",
+            "published {total} messages in {} pass(es){}{lockstep}",
             r.passes,
-            if r.stopped { " (stopped)" } else { "" },
-            r.max_late_ms
+            if r.stopped { " (stopped)" } else { "" }
         );
     }
     Ok(())

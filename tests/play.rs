@@ -139,6 +139,53 @@ async fn a_played_run_drives_a_policy_server_that_answers_its_frames() {
     bus.close(Duration::from_secs(1)).await.ok();
 }
 
+/// In lockstep the graph sets the pace: every frame waits for its command, so the policy
+/// server answers all 100, in order, none skipped (played at the recorded pace it may skip
+/// to the newest frame on a loaded host), and the player's account says the same.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn in_lockstep_every_played_frame_is_answered_before_the_next() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = record(dir.path());
+    let ep = react_runtime::free_loopback_endpoint().unwrap();
+    let bus = router(&ep).await;
+    let mut cmds = bus.subscribe_with::<FlapCommand>("react/sim7/cmd", SubscribeOptions::default()).await.unwrap();
+    let _server = node(
+        "react-policy-server",
+        "policy-server",
+        dir.path(),
+        &ep,
+        "rig = \"sim7\"\ncontroller = \"proportional\"\n",
+    );
+    bus.wait_for_node("policy-server", Duration::from_secs(60)).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let mut p = Proc::spawn(Command::new(react_bin()).arg("play").arg(&run).args([
+        "--connect",
+        &ep,
+        "--remap",
+        "react/t2=react/sim7",
+        "--exclude",
+        "react/*/cmd",
+        "--lockstep",
+        "--lockstep-timeout-ms",
+        "5000",
+        "--json",
+    ]));
+    assert!(p.wait_exit(Duration::from_secs(120)).success(), "{}", p.output());
+    let summary: serde_json::Value = p.seen.iter().find_map(|l| serde_json::from_str(l).ok()).unwrap();
+    assert_eq!(
+        summary["lockstep"],
+        serde_json::json!({"answered": 100, "unanswered": 0, "undecodable": 0}),
+        "{summary}"
+    );
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut answered = Vec::new();
+    while let Some(c) = cmds.try_recv() {
+        answered.push(c.msg.seq);
+    }
+    assert_eq!(answered, (1..=TICKS).collect::<Vec<_>>(), "the server answered every frame once, in order");
+    bus.close(Duration::from_secs(1)).await.ok();
+}
+
 #[test]
 fn bad_options_are_named() {
     let dir = tempfile::tempdir().unwrap();
@@ -147,6 +194,10 @@ fn bad_options_are_named() {
         (vec!["--rate", "0"], "--rate"),
         (vec!["--remap", "react/*=x"], "wildcards"),
         (vec!["--topics", "react/none/**"], "nothing to play"),
+        (vec!["--lockstep", "--allow-actuation"], "leave the recorded ones out"),
+        (vec!["--lockstep", "--topics", "react/*/cmd", "--allow-actuation"], "none is selected"),
+        (vec!["--lockstep", "--exclude", "react/*/cmd", "--lockstep-timeout-ms", "0"], "at least 1"),
+        (vec!["--lockstep", "--rate", "2"], "--rate"),
     ] {
         let out = Command::new(react_bin())
             .arg("play")

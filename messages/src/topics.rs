@@ -211,6 +211,19 @@ pub fn node_of_key(key: &str) -> Option<&str> {
     (!name.is_empty() && !name.contains('/')).then_some(name)
 }
 
+/// The rig of a rig-scoped key (`react/<rig>/...`, e.g. `react/sim0/sensors`), when the key
+/// is one of the system's rig topics.
+pub fn rig_of_key(key: &str) -> Option<RigName> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
+    let (rig, _) = rest.split_once('/')?;
+    let kind = MessageKind::of_key(key)?;
+    let global = matches!(kind, MessageKind::PolicyRelease | MessageKind::NodeStats);
+    if global {
+        return None;
+    }
+    RigName::new(rig).ok()
+}
+
 /// The message type carried on a key, as `react tap` and the logger need to know it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum MessageKind {
@@ -507,6 +520,16 @@ mod tests {
         assert_eq!(node_of_key("react/stats/learner"), Some("learner"));
         assert_eq!(node_of_key("react/sim0/sensors"), None);
         assert_eq!(node_of_key("react/stats/"), None);
+    }
+
+    #[test]
+    fn rig_of_key_reads_rig_topics_only() {
+        assert_eq!(rig_of_key("react/sim0/sensors").map(|r| r.to_string()).as_deref(), Some("sim0"));
+        assert_eq!(rig_of_key("react/t2/estop/reset").map(|r| r.to_string()).as_deref(), Some("t2"));
+        assert_eq!(rig_of_key("react/stats/learner"), None);
+        assert_eq!(rig_of_key("react/learner/policy"), None);
+        assert_eq!(rig_of_key("react/sim0/unknown"), None);
+        assert_eq!(rig_of_key("other/sim0/sensors"), None);
     }
 
     #[test]

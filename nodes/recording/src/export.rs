@@ -8,7 +8,7 @@ use std::path::Path;
 
 use react_messages::topics::{decode_untyped_to_json, key_matches, MessageKind};
 
-use crate::reader::read_run;
+use crate::reader::{stream_run, Entry, RecordedMessage};
 use crate::{ReadError, WriteError, PROFILE};
 
 /// What an export did.
@@ -33,55 +33,64 @@ pub enum ExportError {
 
 /// Writes `output` (one MCAP file) from the recording at `input` (file or run folder): the
 /// messages on keys one of `topics` matches (zenoh key expressions; none: every message).
+/// Streams: one message is decoded and written at a time, so memory does not grow with the
+/// length of the run.
 pub fn export_json(input: &Path, output: &Path, topics: &[String]) -> Result<ExportReport, ExportError> {
-    let contents = read_run(input)?;
     let file = File::create(output).map_err(|source| WriteError::Io { path: output.to_path_buf(), cause: source })?;
-    let werr = |source| WriteError::Mcap { path: output.to_path_buf(), cause: source };
-    let mut w = mcap::WriteOptions::new()
-        .profile(PROFILE)
-        .compression(Some(mcap::Compression::Zstd))
-        .create(BufWriter::new(file))
-        .map_err(werr)?;
-    let mut report = ExportReport { warnings: contents.warnings.clone(), ..Default::default() };
-    for (name, map) in &contents.metadata {
-        w.write_metadata(&mcap::records::Metadata { name: name.clone(), metadata: map.clone() }).map_err(werr)?;
-    }
-    let mut schemas: HashMap<&'static str, u16> = HashMap::new();
-    let mut channels: HashMap<(String, bool), u16> = HashMap::new();
-    for m in &contents.messages {
-        if !topics.is_empty() && !topics.iter().any(|t| key_matches(t, &m.topic)) {
-            report.filtered_out += 1;
-            continue;
+    let mut out = JsonWriter {
+        path: output,
+        w: mcap::WriteOptions::new()
+            .profile(PROFILE)
+            .compression(Some(mcap::Compression::Zstd))
+            .create(BufWriter::new(file))
+            .map_err(|source| WriteError::Mcap { path: output.to_path_buf(), cause: source })?,
+        schemas: HashMap::new(),
+        channels: HashMap::new(),
+        report: ExportReport::default(),
+    };
+    let warnings = stream_run(input, |entry| match entry {
+        Entry::Metadata(name, metadata) => out.metadata(name, metadata),
+        Entry::Message(m) if !topics.is_empty() && !topics.iter().any(|t| key_matches(t, &m.topic)) => {
+            out.report.filtered_out += 1;
+            Ok(())
         }
+        Entry::Message(m) => out.message(&m),
+    })?;
+    out.w.finish().map_err(|source| WriteError::Mcap { path: output.to_path_buf(), cause: source })?;
+    Ok(ExportReport { warnings, ..out.report })
+}
+
+/// The export's output file and its schemas and channels so far.
+struct JsonWriter<'p> {
+    path: &'p Path,
+    w: mcap::Writer<BufWriter<File>>,
+    schemas: HashMap<&'static str, u16>,
+    /// (topic, typed) → channel id: a topic with undecodable payloads also gets a
+    /// schemaless channel.
+    channels: HashMap<(String, bool), u16>,
+    report: ExportReport,
+}
+
+impl JsonWriter<'_> {
+    fn werr(&self, cause: mcap::McapError) -> ExportError {
+        WriteError::Mcap { path: self.path.to_path_buf(), cause }.into()
+    }
+
+    fn metadata(&mut self, name: String, metadata: BTreeMap<String, String>) -> Result<(), ExportError> {
+        self.w.write_metadata(&mcap::records::Metadata { name, metadata }).map_err(|e| self.werr(e))
+    }
+
+    fn message(&mut self, m: &RecordedMessage) -> Result<(), ExportError> {
         let kind = MessageKind::of_key(&m.topic).or_else(|| MessageKind::from_name(&m.type_name));
         let typed = kind.and_then(|k| k.decode_to_json(&m.data).ok().map(|j| (k, j)));
         let (value, kind) = match typed {
             Some((k, j)) => (j, Some(k)),
             None => {
-                report.untyped += 1;
+                self.report.untyped += 1;
                 (decode_untyped_to_json(&m.data).unwrap_or(serde_json::Value::Null), None)
             }
         };
-        let channel = match channels.get(&(m.topic.to_string(), kind.is_some())) {
-            Some(c) => *c,
-            None => {
-                let schema_id = match kind {
-                    Some(k) => match schemas.get(k.name()) {
-                        Some(s) => *s,
-                        None => {
-                            let data = serde_json::to_vec(&k.json_schema()).unwrap_or_default();
-                            let s = w.add_schema(k.name(), "jsonschema", &data).map_err(werr)?;
-                            schemas.insert(k.name(), s);
-                            s
-                        }
-                    },
-                    None => 0,
-                };
-                let c = w.add_channel(schema_id, &m.topic, "json", &BTreeMap::new()).map_err(werr)?;
-                channels.insert((m.topic.to_string(), kind.is_some()), c);
-                c
-            }
-        };
+        let channel = self.channel(&m.topic, kind)?;
         let data = serde_json::to_vec(&value).unwrap_or_default();
         let header = mcap::records::MessageHeader {
             channel_id: channel,
@@ -89,9 +98,30 @@ pub fn export_json(input: &Path, output: &Path, topics: &[String]) -> Result<Exp
             log_time: m.log_time,
             publish_time: m.publish_time,
         };
-        w.write_to_known_channel(&header, &data).map_err(werr)?;
-        report.messages += 1;
+        self.w.write_to_known_channel(&header, &data).map_err(|e| self.werr(e))?;
+        self.report.messages += 1;
+        Ok(())
     }
-    w.finish().map_err(werr)?;
-    Ok(report)
+
+    /// The channel of `topic` (typed by `kind`, or schemaless), added on first use.
+    fn channel(&mut self, topic: &str, kind: Option<MessageKind>) -> Result<u16, ExportError> {
+        if let Some(c) = self.channels.get(&(topic.to_string(), kind.is_some())) {
+            return Ok(*c);
+        }
+        let schema_id = match kind {
+            None => 0,
+            Some(k) => match self.schemas.get(k.name()) {
+                Some(s) => *s,
+                None => {
+                    let data = serde_json::to_vec(&k.json_schema()).unwrap_or_default();
+                    let s = self.w.add_schema(k.name(), "jsonschema", &data).map_err(|e| self.werr(e))?;
+                    self.schemas.insert(k.name(), s);
+                    s
+                }
+            },
+        };
+        let c = self.w.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(|e| self.werr(e))?;
+        self.channels.insert((topic.to_string(), kind.is_some()), c);
+        Ok(c)
+    }
 }

@@ -9,7 +9,9 @@
 //! - [`read_file`] / [`read_run`]: every message and metadata record of a file or a run
 //!   folder, tolerating a truncated last chunk (the messages before it are returned, with
 //!   a warning saying what was cut).
-//! - [`export_json`]: a copy with JSON channels and JSON Schemas, for Foxglove.
+//! - [`stream_run`]: the same entries one at a time, reading each file in pieces (one
+//!   record or chunk in memory), for tools that must not hold a long run in memory.
+//! - [`export_json`]: a copy with JSON channels and JSON Schemas, for Foxglove (streamed).
 //! - [`RunInfo`]: topics, counts, rates, duration and metadata (`react info`).
 //!
 //! Depends on react-messages and mcap. No transport, no async runtime, no tch, so offline
@@ -22,7 +24,7 @@ mod writer;
 
 pub use export::{export_json, ExportError, ExportReport};
 pub use info::{RunInfo, TopicInfo};
-pub use reader::{read_file, read_run, segments, Contents, ReadError, RecordedMessage};
+pub use reader::{read_file, read_run, segments, stream_run, Contents, Entry, ReadError, RecordedMessage};
 pub use writer::{Compression, RunWriter, WriteError, WriterOptions};
 
 /// The message encoding of recorded bus payloads (MCAP well-known encodings registry).

@@ -4,8 +4,10 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use mcap::read::{ChunkFlattener, Options};
+use std::io::Read;
+
 use mcap::records::Record;
+use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use react_messages::{decode, Message};
 
 /// One recorded message.
@@ -78,13 +80,20 @@ pub enum ReadError {
     EmptyRun { path: PathBuf },
 }
 
+/// One entry of a recording, in file order.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Entry {
+    Message(RecordedMessage),
+    Metadata(String, BTreeMap<String, String>),
+}
+
 /// Reads every message and metadata record of one file. A file cut short (killed writer,
 /// full disk) yields everything before the cut, and a warning; a file that is not MCAP at
 /// all is an error.
 pub fn read_file(path: &Path) -> Result<Contents, ReadError> {
-    let bytes = std::fs::read(path).map_err(|source| ReadError::Io { path: path.to_path_buf(), cause: source })?;
-    let mut out = Contents { files: vec![path.to_path_buf()], ..Default::default() };
-    read_into(path, &bytes, &mut out)?;
+    let mut out = Contents::default();
+    out.warnings = stream_files(std::slice::from_ref(&path.to_path_buf()), |e| collect(&mut out, e))?;
+    out.files.push(path.to_path_buf());
     Ok(out)
 }
 
@@ -105,66 +114,152 @@ pub fn segments(path: &Path) -> Result<Vec<PathBuf>, ReadError> {
 
 /// Reads a run folder (all segments, in order) or a single file.
 pub fn read_run(path: &Path) -> Result<Contents, ReadError> {
+    let files = segments(path)?;
     let mut out = Contents::default();
-    for f in segments(path)? {
-        let bytes = std::fs::read(&f).map_err(|source| ReadError::Io { path: f.clone(), cause: source })?;
-        read_into(&f, &bytes, &mut out)?;
-        out.files.push(f);
-    }
+    out.warnings = stream_files(&files, |e| collect(&mut out, e))?;
+    out.files = files;
     Ok(out)
 }
 
-fn read_into(path: &Path, bytes: &[u8], out: &mut Contents) -> Result<(), ReadError> {
-    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
-    if !bytes.starts_with(MAGIC) {
-        return Err(ReadError::NotMcap { path: path.to_path_buf(), problem: "no MCAP magic at the start".into() });
+fn collect(out: &mut Contents, entry: Entry) -> Result<(), ReadError> {
+    match entry {
+        Entry::Message(m) => out.messages.push(m),
+        Entry::Metadata(name, map) => out.metadata.push((name, map)),
     }
-    let reader = ChunkFlattener::new_with_options(bytes, Options::IgnoreEndMagic.into())
-        .map_err(|e| ReadError::NotMcap { path: path.to_path_buf(), problem: e.to_string() })?;
-    let mut schemas: HashMap<u16, Arc<str>> = HashMap::new();
-    // channel id → (topic, type name, encoding)
-    type ChannelInfo = (Arc<str>, Arc<str>, Arc<str>);
-    let mut channels: HashMap<u16, ChannelInfo> = HashMap::new();
-    let unknown: Arc<str> = Arc::from("unknown");
-    let before = out.messages.len();
-    for record in reader {
+    Ok(())
+}
+
+/// Visits every message and metadata record of a run folder (segments in order) or a
+/// file, in file order, reading each file in pieces: one record or chunk is in memory at
+/// a time, however long the run. Returns the warnings (a file cut short, a message on an
+/// undeclared channel); `visit`'s first error stops the reading and is returned.
+pub fn stream_run<E: From<ReadError>>(
+    path: &Path,
+    visit: impl FnMut(Entry) -> Result<(), E>,
+) -> Result<Vec<String>, E> {
+    stream_files(&segments(path)?, visit)
+}
+
+fn stream_files<E: From<ReadError>>(
+    files: &[PathBuf],
+    mut visit: impl FnMut(Entry) -> Result<(), E>,
+) -> Result<Vec<String>, E> {
+    let mut warnings = Vec::new();
+    for f in files {
+        stream_file(f, &mut visit, &mut warnings)?;
+    }
+    Ok(warnings)
+}
+
+fn stream_file<E: From<ReadError>>(
+    path: &Path,
+    visit: &mut impl FnMut(Entry) -> Result<(), E>,
+    warnings: &mut Vec<String>,
+) -> Result<(), E> {
+    let io = |cause| ReadError::Io { path: path.to_path_buf(), cause };
+    let mut file = std::fs::File::open(path).map_err(io)?;
+    check_magic(path, &mut file)?;
+    let options = LinearReaderOptions::default().with_skip_start_magic(true);
+    let mut reader = LinearReader::new_with_options(options);
+    let mut decoder = FileDecoder::new(path);
+    while let Some(event) = reader.next_event() {
+        let record = match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let n = file.read(reader.insert(need)).map_err(io)?;
+                reader.notify_read(n);
+                continue;
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => mcap::parse_record(opcode, data),
+            Err(e) => Err(e),
+        };
         match record {
-            Ok(Record::Schema { header, .. }) => {
-                schemas.insert(header.id, Arc::from(header.name.as_str()));
+            Ok(r) => {
+                if let Some(entry) = decoder.entry(r, warnings) {
+                    visit(entry)?;
+                }
             }
-            Ok(Record::Channel(c)) => {
-                let ty = schemas.get(&c.schema_id).cloned().unwrap_or_else(|| unknown.clone());
-                channels.insert(c.id, (Arc::from(c.topic.as_str()), ty, Arc::from(c.message_encoding.as_str())));
-            }
-            Ok(Record::Message { header, data }) => match channels.get(&header.channel_id) {
-                Some((topic, ty, enc)) => out.messages.push(RecordedMessage {
-                    topic: topic.clone(),
-                    type_name: ty.clone(),
-                    encoding: enc.clone(),
-                    log_time: header.log_time,
-                    publish_time: header.publish_time,
-                    sequence: header.sequence,
-                    data: data.into_owned(),
-                }),
-                None => out.warnings.push(format!(
-                    "{}: message on undeclared channel {} skipped",
-                    path.display(),
-                    header.channel_id
-                )),
-            },
-            Ok(Record::Metadata(m)) => out.metadata.push((m.name, m.metadata)),
-            Ok(_) => {}
             Err(e) => {
-                let last = out.messages.last().filter(|_| out.messages.len() > before).map(|m| m.log_time);
-                out.warnings.push(format!(
-                    "{}: file ends early ({e}); kept {} messages up to log time {}",
-                    path.display(),
-                    out.messages.len() - before,
-                    last.map(|t| t.to_string()).unwrap_or_else(|| "-".into())
-                ));
+                warnings.push(decoder.cut_short(&e));
                 break;
             }
         }
     }
     Ok(())
+}
+
+/// A file that does not start with the MCAP magic is not a recording (a file with only the
+/// magic, from a writer killed at once, is one cut short).
+fn check_magic(path: &Path, file: &mut std::fs::File) -> Result<(), ReadError> {
+    const MAGIC: &[u8] = b"\x89MCAP0\r\n";
+    let mut head = [0u8; 8];
+    let n = file.read(&mut head).map_err(|cause| ReadError::Io { path: path.to_path_buf(), cause })?;
+    if head[..n] != *MAGIC {
+        return Err(ReadError::NotMcap { path: path.to_path_buf(), problem: "no MCAP magic at the start".into() });
+    }
+    Ok(())
+}
+
+/// channel id → (topic, type name, encoding)
+type ChannelInfo = (Arc<str>, Arc<str>, Arc<str>);
+
+/// Turns one file's records into entries, keeping its schemas and channels as they come.
+struct FileDecoder<'p> {
+    path: &'p Path,
+    schemas: HashMap<u16, Arc<str>>,
+    channels: HashMap<u16, ChannelInfo>,
+    unknown: Arc<str>,
+    messages: u64,
+    last_log_time: Option<u64>,
+}
+
+impl<'p> FileDecoder<'p> {
+    fn new(path: &'p Path) -> Self {
+        let unknown = Arc::from("unknown");
+        Self { path, schemas: HashMap::new(), channels: HashMap::new(), unknown, messages: 0, last_log_time: None }
+    }
+
+    fn entry(&mut self, record: Record<'_>, warnings: &mut Vec<String>) -> Option<Entry> {
+        match record {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, Arc::from(header.name.as_str()));
+            }
+            Record::Channel(c) => {
+                let ty = self.schemas.get(&c.schema_id).cloned().unwrap_or_else(|| self.unknown.clone());
+                self.channels.insert(c.id, (Arc::from(c.topic.as_str()), ty, Arc::from(c.message_encoding.as_str())));
+            }
+            Record::Message { header, data } => match self.channels.get(&header.channel_id) {
+                Some((topic, ty, enc)) => {
+                    self.messages += 1;
+                    self.last_log_time = Some(header.log_time);
+                    return Some(Entry::Message(RecordedMessage {
+                        topic: topic.clone(),
+                        type_name: ty.clone(),
+                        encoding: enc.clone(),
+                        log_time: header.log_time,
+                        publish_time: header.publish_time,
+                        sequence: header.sequence,
+                        data: data.into_owned(),
+                    }));
+                }
+                None => warnings.push(format!(
+                    "{}: message on undeclared channel {} skipped",
+                    self.path.display(),
+                    header.channel_id
+                )),
+            },
+            Record::Metadata(m) => return Some(Entry::Metadata(m.name, m.metadata)),
+            _ => {}
+        }
+        None
+    }
+
+    /// The warning for a file that ends early (a killed writer, a full disk).
+    fn cut_short(&self, e: &mcap::McapError) -> String {
+        format!(
+            "{}: file ends early ({e}); kept {} messages up to log time {}",
+            self.path.display(),
+            self.messages,
+            self.last_log_time.map(|t| t.to_string()).unwrap_or_else(|| "-".into())
+        )
+    }
 }
