@@ -98,6 +98,28 @@ async fn a_recording_plays_back_remapped_in_order_paced_and_without_commands() {
     assert_eq!(n_cmd, 50, "with --allow-actuation the commands are played too");
 }
 
+/// A bus with only a policy server on rig sim7 (proportional), and a subscriber to its
+/// commands.
+struct ServerGraph {
+    ep: String,
+    bus: react_runtime::Bus,
+    cmds: react_runtime::Subscriber<FlapCommand>,
+    _server: Proc,
+}
+
+impl ServerGraph {
+    async fn start(dir: &Path) -> Self {
+        let ep = react_runtime::free_loopback_endpoint().unwrap();
+        let bus = router(&ep).await;
+        let cmds = bus.subscribe_with::<FlapCommand>("react/sim7/cmd", SubscribeOptions::default()).await.unwrap();
+        let config = "rig = \"sim7\"\ncontroller = \"proportional\"\n";
+        let _server = node("react-policy-server", "policy-server", dir, &ep, config);
+        bus.wait_for_node("policy-server", Duration::from_secs(60)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        Self { ep, bus, cmds, _server }
+    }
+}
+
 /// A recorded run re-drives a policy server with no simulator on the bus: it answers the
 /// played frames as live ones. (A loaded host may make it skip to the newest frame, so
 /// 95 of 100 are required; every answer must be to a played frame, in order.)
@@ -105,18 +127,8 @@ async fn a_recording_plays_back_remapped_in_order_paced_and_without_commands() {
 async fn a_played_run_drives_a_policy_server_that_answers_its_frames() {
     let dir = tempfile::tempdir().unwrap();
     let run = record(dir.path());
-    let ep = react_runtime::free_loopback_endpoint().unwrap();
-    let bus = router(&ep).await;
-    let mut cmds = bus.subscribe_with::<FlapCommand>("react/sim7/cmd", SubscribeOptions::default()).await.unwrap();
-    let _server = node(
-        "react-policy-server",
-        "policy-server",
-        dir.path(),
-        &ep,
-        "rig = \"sim7\"\ncontroller = \"proportional\"\n",
-    );
-    bus.wait_for_node("policy-server", Duration::from_secs(60)).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    let g = ServerGraph::start(dir.path()).await;
+    let (ep, mut cmds) = (g.ep.clone(), g.cmds);
     let mut p = Proc::spawn(Command::new(react_bin()).arg("play").arg(&run).args([
         "--connect",
         &ep,
@@ -136,7 +148,7 @@ async fn a_played_run_drives_a_policy_server_that_answers_its_frames() {
         answered.windows(2).all(|w| w[0] < w[1]) && answered.iter().all(|s| (1..=TICKS).contains(s)),
         "{answered:?}"
     );
-    bus.close(Duration::from_secs(1)).await.ok();
+    g.bus.close(Duration::from_secs(1)).await.ok();
 }
 
 /// In lockstep the graph sets the pace: every frame waits for its command, so the policy
@@ -146,18 +158,8 @@ async fn a_played_run_drives_a_policy_server_that_answers_its_frames() {
 async fn in_lockstep_every_played_frame_is_answered_before_the_next() {
     let dir = tempfile::tempdir().unwrap();
     let run = record(dir.path());
-    let ep = react_runtime::free_loopback_endpoint().unwrap();
-    let bus = router(&ep).await;
-    let mut cmds = bus.subscribe_with::<FlapCommand>("react/sim7/cmd", SubscribeOptions::default()).await.unwrap();
-    let _server = node(
-        "react-policy-server",
-        "policy-server",
-        dir.path(),
-        &ep,
-        "rig = \"sim7\"\ncontroller = \"proportional\"\n",
-    );
-    bus.wait_for_node("policy-server", Duration::from_secs(60)).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(500)).await;
+    let g = ServerGraph::start(dir.path()).await;
+    let (ep, mut cmds) = (g.ep.clone(), g.cmds);
     let mut p = Proc::spawn(Command::new(react_bin()).arg("play").arg(&run).args([
         "--connect",
         &ep,
@@ -183,7 +185,7 @@ async fn in_lockstep_every_played_frame_is_answered_before_the_next() {
         answered.push(c.msg.seq);
     }
     assert_eq!(answered, (1..=TICKS).collect::<Vec<_>>(), "the server answered every frame once, in order");
-    bus.close(Duration::from_secs(1)).await.ok();
+    g.bus.close(Duration::from_secs(1)).await.ok();
 }
 
 #[test]

@@ -191,9 +191,11 @@ fn stream_file<E: From<ReadError>>(
 /// magic, from a writer killed at once, is one cut short).
 fn check_magic(path: &Path, file: &mut std::fs::File) -> Result<(), ReadError> {
     const MAGIC: &[u8] = b"\x89MCAP0\r\n";
-    let mut head = [0u8; 8];
-    let n = file.read(&mut head).map_err(|cause| ReadError::Io { path: path.to_path_buf(), cause })?;
-    if head[..n] != *MAGIC {
+    let mut head = Vec::with_capacity(MAGIC.len());
+    file.take(MAGIC.len() as u64)
+        .read_to_end(&mut head)
+        .map_err(|cause| ReadError::Io { path: path.to_path_buf(), cause })?;
+    if head != MAGIC {
         return Err(ReadError::NotMcap { path: path.to_path_buf(), problem: "no MCAP magic at the start".into() });
     }
     Ok(())
