@@ -103,7 +103,7 @@ async fn a_recording_plays_back_remapped_in_order_paced_and_without_commands() {
 struct ServerGraph {
     ep: String,
     bus: react_runtime::Bus,
-    cmds: react_runtime::Subscriber<FlapCommand>,
+    cmds: Option<react_runtime::Subscriber<FlapCommand>>,
     _server: Proc,
 }
 
@@ -116,7 +116,14 @@ impl ServerGraph {
         let _server = node("react-policy-server", "policy-server", dir, &ep, config);
         bus.wait_for_node("policy-server", Duration::from_secs(60)).await.unwrap();
         tokio::time::sleep(Duration::from_millis(500)).await;
-        Self { ep, bus, cmds, _server }
+        Self { ep, bus, cmds: Some(cmds), _server }
+    }
+
+    /// `react play run` onto this bus as rig sim7, with `args`.
+    fn player(&self, run: &Path, args: &[&str]) -> Proc {
+        let mut c = Command::new(react_bin());
+        c.arg("play").arg(run).args(["--connect", &self.ep, "--remap", "react/t2=react/sim7"]).args(args);
+        Proc::spawn(&mut c)
     }
 }
 
@@ -127,16 +134,9 @@ impl ServerGraph {
 async fn a_played_run_drives_a_policy_server_that_answers_its_frames() {
     let dir = tempfile::tempdir().unwrap();
     let run = record(dir.path());
-    let g = ServerGraph::start(dir.path()).await;
-    let (ep, mut cmds) = (g.ep.clone(), g.cmds);
-    let mut p = Proc::spawn(Command::new(react_bin()).arg("play").arg(&run).args([
-        "--connect",
-        &ep,
-        "--remap",
-        "react/t2=react/sim7",
-        "--topics",
-        "react/*/sensors",
-    ]));
+    let mut g = ServerGraph::start(dir.path()).await;
+    let mut cmds = g.cmds.take().unwrap();
+    let mut p = g.player(&run, &["--topics", "react/*/sensors"]);
     assert!(p.wait_exit(Duration::from_secs(60)).success(), "{}", p.output());
     tokio::time::sleep(Duration::from_millis(500)).await;
     let mut answered = Vec::new();
@@ -158,20 +158,9 @@ async fn a_played_run_drives_a_policy_server_that_answers_its_frames() {
 async fn in_lockstep_every_played_frame_is_answered_before_the_next() {
     let dir = tempfile::tempdir().unwrap();
     let run = record(dir.path());
-    let g = ServerGraph::start(dir.path()).await;
-    let (ep, mut cmds) = (g.ep.clone(), g.cmds);
-    let mut p = Proc::spawn(Command::new(react_bin()).arg("play").arg(&run).args([
-        "--connect",
-        &ep,
-        "--remap",
-        "react/t2=react/sim7",
-        "--exclude",
-        "react/*/cmd",
-        "--lockstep",
-        "--lockstep-timeout-ms",
-        "5000",
-        "--json",
-    ]));
+    let mut g = ServerGraph::start(dir.path()).await;
+    let mut cmds = g.cmds.take().unwrap();
+    let mut p = g.player(&run, &["--exclude", "react/*/cmd", "--lockstep", "--lockstep-timeout-ms", "5000", "--json"]);
     assert!(p.wait_exit(Duration::from_secs(120)).success(), "{}", p.output());
     let summary: serde_json::Value = p.seen.iter().find_map(|l| serde_json::from_str(l).ok()).unwrap();
     assert_eq!(
