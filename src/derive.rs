@@ -186,6 +186,12 @@ pub fn derive(
         // Lockstep ticks as fast as the loop answers: a per-second frame limit would only
         // slow the run down.
         c.insert("max_frame_rate_hz".into(), Value::Integer(0));
+        // The envelope's hold runs in rig time there, which is the tick count.
+        let envelope = c.entry("envelope").or_insert_with(|| Value::Table(Table::new()));
+        envelope
+            .as_table_mut()
+            .context("actuator-bridge: envelope is not a table")?
+            .insert("neutral_within_ms".into(), Value::Integer(0));
     }
     let loop_nodes: Vec<String> = [Some(logger), Some(server), bridge, learner, piv]
         .into_iter()
@@ -246,4 +252,36 @@ fn raise(c: &mut Table, key: &str, at_least: i64) {
 
 pub fn absolute(p: &Path) -> PathBuf {
     std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used, clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::plan;
+
+    /// The actuator bridge's config in the manifest derived from deploy/sim.toml.
+    fn bridge_config(clock: &str) -> Table {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let sets = [format!("clock={clock}")];
+        let scenario = Scenario::load(&root.join("scenarios/paired-benchmark.toml"), &sets).unwrap();
+        let phases = plan::expand(&scenario).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let d = derive(&root.join("deploy/sim.toml"), &scenario, &phases, dir.path(), None).unwrap();
+        let raw: Table = toml::from_str(&d.text).unwrap();
+        let nodes = raw["node"].as_array().unwrap();
+        let bridge = nodes.iter().find(|n| bin_of(n.as_table().unwrap()) == "react-actuator-bridge").unwrap();
+        bridge["config"].as_table().unwrap().clone()
+    }
+
+    #[test]
+    fn lockstep_runs_the_bridge_on_rig_time_and_realtime_keeps_the_manifests_bounds() {
+        let lockstep = bridge_config("lockstep");
+        assert_eq!(lockstep["deadline_ms"].as_integer(), Some(5_000));
+        assert_eq!(lockstep["envelope"]["neutral_within_ms"].as_integer(), Some(0), "ticks only");
+        assert_eq!(lockstep["envelope"]["hold_ticks"].as_integer(), Some(3), "the manifest's other limits kept");
+        let realtime = bridge_config("realtime");
+        assert_eq!(realtime["deadline_ms"].as_integer(), Some(8));
+        assert_eq!(realtime["envelope"]["neutral_within_ms"].as_integer(), Some(75));
+    }
 }

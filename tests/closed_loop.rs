@@ -79,7 +79,7 @@ async fn every_controller_answers_every_lockstep_tick_and_a_release_swaps_in_bet
         "actuator-bridge",
         dir.path(),
         &ep,
-        "rig = \"cl0\"\ndeadline_ms = 5000\nsource_timeout_ms = 60000\n",
+        "rig = \"cl0\"\ndeadline_ms = 5000\nsource_timeout_ms = 60000\n[envelope]\nneutral_within_ms = 0\n",
     );
     server.wait_for_line("policy server ready", Duration::from_secs(60));
     bridge.wait_for_line("actuator bridge ready", Duration::from_secs(60));

@@ -50,6 +50,7 @@ bin = "react-actuator-bridge"
 rig = "lg0"
 deadline_ms = 5000
 source_timeout_ms = 600000
+envelope = {{ neutral_within_ms = 0 }}
 [[node]]
 name = "wake-sim"
 bin = "react-wake-sim"

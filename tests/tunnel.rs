@@ -104,7 +104,7 @@ async fn ten_thousand_ticks_through_the_tunnel_path_one_mapped_action_per_observ
         dir.path(),
         &ep,
         &format!(
-            "rig = \"tp0\"\nbackend = \"pxi-udp\"\ndeadline_ms = 2000\nsource_timeout_ms = 60000\n[pxi]\npxi_addr = \"{pxi_addr}\"\nbind_addr = \"127.0.0.1:0\"\n"
+            "rig = \"tp0\"\nbackend = \"pxi-udp\"\ndeadline_ms = 2000\nsource_timeout_ms = 60000\n[pxi]\npxi_addr = \"{pxi_addr}\"\nbind_addr = \"127.0.0.1:0\"\n[envelope]\nneutral_within_ms = 0\n"
         ),
     );
     let mut sensor = node(

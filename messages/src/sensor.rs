@@ -130,6 +130,12 @@ pub enum SetpointReason {
 }
 
 impl SetpointReason {
+    /// The setpoint follows a valid command of its own tick (possibly slewed or clamped),
+    /// as opposed to a hold, a ramp or neutral the envelope chose without one.
+    pub fn fresh(self) -> bool {
+        matches!(self, Self::Ok | Self::Slew | Self::Clamped)
+    }
+
     pub fn as_str(self) -> &'static str {
         match self {
             Self::Ok => "ok",

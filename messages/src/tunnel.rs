@@ -64,6 +64,10 @@ pub struct ActuatorStatus {
     /// Actuator writes (setpoints applied) and failed writes since start.
     pub writes: u64,
     pub write_errors: u64,
+    /// Times the wall-clock bound (`envelope.neutral_within_ms`) drove neutral between
+    /// ticks because no tick came in time to ramp on.
+    #[serde(default)]
+    pub neutral_between_ticks: u64,
 }
 
 impl Message for ActuatorStatus {

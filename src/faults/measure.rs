@@ -23,7 +23,7 @@ pub struct Heard {
 impl Heard {
     /// Whether the setpoint came from a command for its own tick (possibly limited).
     pub fn fresh(&self) -> bool {
-        matches!(self.reason, SetpointReason::Ok | SetpointReason::Slew | SetpointReason::Clamped)
+        self.reason.fresh()
     }
 }
 
@@ -57,13 +57,15 @@ pub fn not_neutral_between(dg: &[Received], from_ns: u64, to_ns: u64) -> usize {
     dg.iter().filter(|d| d.t_ns >= from_ns && d.t_ns <= to_ns && !is_neutral(d.action)).count()
 }
 
-/// Setpoints from the first stale one at or after `from_seq` to the first neutral one
-/// (both counted): the envelope's hold and ramp, in ticks.
+/// The envelope's hold and ramp, in ticks: the first stale neutral setpoint stamped at or
+/// after `from_ns` and the unbroken run of stale ones that led to it, both ends counted
+/// (ticks the tap missed inside the run count too, from the seq). A stale tick before a
+/// fresh one (a late command on a loaded machine) belongs to no run.
 pub fn ticks_stale_to_neutral(heard: &[Heard], from_ns: u64) -> Option<u64> {
-    let after: Vec<&Heard> = heard.iter().filter(|h| h.t_ns >= from_ns).collect();
-    let first_stale = after.iter().find(|h| h.reason == SetpointReason::Stale)?;
-    let neutral = after.iter().find(|h| h.seq >= first_stale.seq && is_neutral(h.action))?;
-    Some(neutral.seq - first_stale.seq + 1)
+    let stale = |h: &Heard| h.reason == SetpointReason::Stale;
+    let end = heard.iter().position(|h| h.t_ns >= from_ns && stale(h) && is_neutral(h.action))?;
+    let start = heard[..end].iter().rposition(|h| !stale(h)).map_or(0, |i| i + 1);
+    Some(heard[end].seq - heard[start].seq + 1)
 }
 
 /// The worst time a flap was away from neutral without a fresh command.
@@ -258,6 +260,15 @@ mod tests {
         ]);
         assert_eq!(ticks_stale_to_neutral(&h, 0), Some(4));
         assert_eq!(ticks_stale_to_neutral(&h[..4], 0), None);
+        // A stale tick, then a fresh one, then the fault: the run starts after the fresh one.
+        let late_then_fault = heard(&[
+            (0, 9, Stale, HOLD),
+            (10, 10, Ok, HOLD),
+            (20, 11, Stale, HOLD),
+            (30, 13, Stale, [0.5, -0.5]),
+            (40, 14, Stale, [0.0; 2]),
+        ]);
+        assert_eq!(ticks_stale_to_neutral(&late_then_fault, 0), Some(4), "seq 12 unheard but counted");
         let d = dg(&[(0, HOLD), (10, HOLD), (90, [0.0; 2]), (100, [0.0; 2])]);
         assert_eq!(longest_silence(&d, 0, 100 * MS), 80 * MS);
         assert_eq!(longest_silence(&d, 0, 200 * MS), 100 * MS);

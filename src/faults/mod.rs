@@ -218,7 +218,10 @@ impl Killed<'_> {
             check(
                 label("hold, then ramp to neutral"),
                 ticks.is_some_and(|n| n <= HOLD_AND_RAMP_TICKS),
-                ticks.map_or_else(|| "never neutral".into(), |n| format!("{n} ticks from the first stale one")),
+                ticks.map_or_else(
+                    || "never neutral".into(),
+                    |n| format!("{n} ticks from the first stale one of the run"),
+                ),
                 "≤ 6 ticks (hold 3, ramp 3)",
             ),
             j.timed(

@@ -1,9 +1,12 @@
 //! The safety envelope: what a controller's command becomes before it reaches a flap.
 //!
-//! Pure logic, one call per rig tick, no clocks or sockets, so every rule is unit-tested.
+//! Pure logic, one call per rig tick, no sockets; the caller passes the time (the envelope
+//! reads no clock), so every rule is unit-tested.
 //! Order of the rules, each one's reason winning over the later ones:
 //! e-stop (latched neutral) > non-finite command (hold) > missing command (hold, then
 //! ramp to neutral) > slew-rate limit > per-flap clamp > ok.
+
+use std::time::{Duration, Instant};
 
 use react_messages::{FlapCommand, SetpointReason, N_FLAPS};
 use react_runtime::FieldError;
@@ -27,6 +30,12 @@ pub struct EnvelopeConfig {
     pub ramp_ticks: u32,
     /// Flap angle of the normalised command ±1, rad (for the setpoint's `angle_rad`).
     pub flap_limit_rad: f32,
+    /// Neutral at most this long after the last valid command, however late the ticks
+    /// come, ms: the hold and ramp run on whichever is further along, the ticks missed or
+    /// the time elapsed at this bound's pace, and the node drives neutral between ticks
+    /// when the bound expires. 0: ticks only (lockstep, where rig time is the tick count
+    /// and the wall clock says nothing about the rig).
+    pub neutral_within_ms: u32,
 }
 
 impl Default for EnvelopeConfig {
@@ -42,6 +51,10 @@ impl Default for EnvelopeConfig {
             hold_ticks: 3,
             ramp_ticks: 3,
             flap_limit_rad: 15f32.to_radians(),
+            // Six 10 ms ticks and a tick's deadline (8 ms) end at 68 ms when ticks come on
+            // time; 75 ms leaves that path alone and caps a hold whose ticks a loaded
+            // machine delays (the hour soak's 103 ms: six ticks stretched by scheduling).
+            neutral_within_ms: 75,
         }
     }
 }
@@ -75,6 +88,12 @@ impl EnvelopeConfig {
                 ),
             ));
         }
+        if self.neutral_within_ms > 1_000 {
+            return Err(FieldError::new(
+                "neutral_within_ms",
+                format!("expected 0 (ticks only) to 1000 ms, got {}", self.neutral_within_ms),
+            ));
+        }
         if !(self.flap_limit_rad.is_finite() && self.flap_limit_rad > 0.0 && self.flap_limit_rad < 1.6) {
             return Err(FieldError::new(
                 "flap_limit_rad",
@@ -87,6 +106,11 @@ impl EnvelopeConfig {
     /// Ticks from the last valid command to neutral, at most (the watchdog bound).
     pub fn ticks_to_neutral(&self) -> u32 {
         self.hold_ticks + self.ramp_ticks
+    }
+
+    /// The wall-clock bound, if there is one.
+    pub fn neutral_within(&self) -> Option<Duration> {
+        (self.neutral_within_ms > 0).then(|| Duration::from_millis(self.neutral_within_ms.into()))
     }
 }
 
@@ -118,8 +142,10 @@ pub struct Envelope {
     applied: [f32; N_FLAPS],
     /// Consecutive ticks without a valid command.
     missing: u32,
-    /// Where the ramp to neutral started.
+    /// Where the ramp to neutral starts: the last valid command as applied.
     ramp_from: [f32; N_FLAPS],
+    /// When the last valid command was applied (None: none since start, e-stop or neutral).
+    last_valid: Option<Instant>,
     estop: bool,
 }
 
@@ -127,7 +153,7 @@ impl Envelope {
     /// A new envelope resting at neutral. `config` must have passed `validate`.
     pub fn new(config: EnvelopeConfig) -> Self {
         let n = config.neutral;
-        Self { config, applied: n, missing: 0, ramp_from: n, estop: false }
+        Self { config, applied: n, missing: 0, ramp_from: n, last_valid: None, estop: false }
     }
 
     pub fn config(&self) -> &EnvelopeConfig {
@@ -158,6 +184,27 @@ impl Envelope {
         self.applied = self.config.neutral;
         self.ramp_from = self.config.neutral;
         self.missing = self.config.ticks_to_neutral();
+        self.last_valid = None;
+    }
+
+    /// When the wall-clock bound drives neutral if no valid command comes first: only
+    /// while the flaps are away from neutral on the strength of an old command.
+    pub fn neutral_due(&self) -> Option<Instant> {
+        let within = self.config.neutral_within()?;
+        let away = self.applied != self.config.neutral;
+        (away && !self.estop).then_some(self.last_valid? + within)
+    }
+
+    /// Called at [`Envelope::neutral_due`]: neutral now, between ticks. True when that
+    /// moved the flaps (false if a command came in the meantime).
+    pub fn expire(&mut self, now: Instant) -> bool {
+        match self.neutral_due() {
+            Some(due) if now >= due => {
+                self.force_neutral();
+                true
+            }
+            _ => false,
+        }
     }
 
     /// The angle, rad, a normalised command asks for.
@@ -165,18 +212,23 @@ impl Envelope {
         action.map(|a| a * self.config.flap_limit_rad)
     }
 
-    /// Decides the setpoint of one tick.
-    pub fn tick(&mut self, input: TickInput<'_>) -> Decision {
-        let d = self.decide(input);
+    /// Decides the setpoint of the tick closing at `now`.
+    pub fn tick(&mut self, input: TickInput<'_>, now: Instant) -> Decision {
+        let d = self.decide(input, now);
         self.applied = d.action;
+        if d.reason.fresh() {
+            self.ramp_from = d.action;
+            self.last_valid = Some(now);
+        }
         d
     }
 
-    fn decide(&mut self, input: TickInput<'_>) -> Decision {
+    fn decide(&mut self, input: TickInput<'_>, now: Instant) -> Decision {
         let cfg = &self.config;
         if self.estop {
             self.missing = 0;
             self.ramp_from = cfg.neutral;
+            self.last_valid = None;
             return Decision { action: cfg.neutral, reason: SetpointReason::Estop };
         }
         let wanted = match input {
@@ -184,7 +236,7 @@ impl Envelope {
             other => {
                 let reason =
                     if matches!(other, TickInput::Command(_)) { SetpointReason::Nan } else { SetpointReason::Stale };
-                return Decision { action: self.fault_action(), reason };
+                return Decision { action: self.fault_action(now), reason };
             }
         };
         self.missing = 0;
@@ -215,20 +267,31 @@ impl Envelope {
         Decision { action, reason }
     }
 
-    /// Hold for `hold_ticks`, then a linear ramp to neutral over `ramp_ticks`.
-    fn fault_action(&mut self) -> [f32; N_FLAPS] {
+    /// Hold for `hold_ticks`, then a linear ramp to neutral over `ramp_ticks`; in ticks
+    /// missed or in time since the last valid command, whichever is further along.
+    fn fault_action(&mut self, now: Instant) -> [f32; N_FLAPS] {
         let cfg = &self.config;
         self.missing = self.missing.saturating_add(1);
-        if self.missing <= cfg.hold_ticks {
-            self.ramp_from = self.applied;
+        let stage = self.missing.max(self.stage_by_time(now));
+        if stage <= cfg.hold_ticks {
             return self.applied;
         }
-        let k = (self.missing - cfg.hold_ticks).min(cfg.ramp_ticks);
+        let k = (stage - cfg.hold_ticks).min(cfg.ramp_ticks);
         let frac = k as f32 / cfg.ramp_ticks as f32;
         if k == cfg.ramp_ticks {
             return cfg.neutral;
         }
         std::array::from_fn(|i| self.ramp_from[i] + (cfg.neutral[i] - self.ramp_from[i]) * frac)
+    }
+
+    /// The time since the last valid command as ticks missed at the bound's pace (the
+    /// bound is `ticks_to_neutral` of them); 0 without a bound or a valid command.
+    fn stage_by_time(&self, now: Instant) -> u32 {
+        let (Some(within), Some(since)) = (self.config.neutral_within(), self.last_valid) else { return 0 };
+        let elapsed = now.saturating_duration_since(since).as_secs_f64();
+        let stage = elapsed / within.as_secs_f64() * f64::from(self.config.ticks_to_neutral());
+        // Saturating float-to-int: a bound long past is simply "neutral".
+        stage.floor() as u32
     }
 }
 
@@ -246,10 +309,27 @@ mod tests {
         Envelope::new(EnvelopeConfig::default())
     }
 
+    /// Tick times `ms` apart (10: on time at 100 Hz).
+    struct Clock {
+        t: Instant,
+        step: Duration,
+    }
+
+    impl Clock {
+        fn every_ms(ms: u64) -> Self {
+            Self { t: Instant::now(), step: Duration::from_millis(ms) }
+        }
+        fn next(&mut self) -> Instant {
+            self.t += self.step;
+            self.t
+        }
+    }
+
     #[test]
     fn a_command_inside_the_envelope_passes_unchanged() {
         let mut e = env();
-        let d = e.tick(TickInput::Command(&cmd([0.3, -0.4])));
+        let mut clock = Clock::every_ms(10);
+        let d = e.tick(TickInput::Command(&cmd([0.3, -0.4])), clock.next());
         assert_eq!(d, Decision { action: [0.3, -0.4], reason: SetpointReason::Ok });
         assert!(!d.limited());
     }
@@ -257,7 +337,8 @@ mod tests {
     #[test]
     fn out_of_range_commands_are_clamped_per_flap() {
         let mut e = Envelope::new(EnvelopeConfig { min: [-0.5, -1.0], max: [0.5, 0.2], ..Default::default() });
-        let d = e.tick(TickInput::Command(&cmd([0.9, 0.9])));
+        let mut clock = Clock::every_ms(10);
+        let d = e.tick(TickInput::Command(&cmd([0.9, 0.9])), clock.next());
         assert_eq!(d.action, [0.5, 0.2]);
         assert_eq!(d.reason, SetpointReason::Clamped);
     }
@@ -265,9 +346,10 @@ mod tests {
     #[test]
     fn the_slew_limit_spreads_a_jump_over_ticks() {
         let mut e = Envelope::new(EnvelopeConfig { max_step: 0.25, ..Default::default() });
+        let mut clock = Clock::every_ms(10);
         let mut seen = vec![];
         for _ in 0..5 {
-            let d = e.tick(TickInput::Command(&cmd([1.0, -1.0])));
+            let d = e.tick(TickInput::Command(&cmd([1.0, -1.0])), clock.next());
             seen.push((d.action, d.reason));
         }
         assert_eq!(seen[0], ([0.25, -0.25], SetpointReason::Slew));
@@ -278,9 +360,10 @@ mod tests {
     #[test]
     fn nan_and_inf_are_never_applied_and_the_last_command_is_held() {
         let mut e = env();
-        e.tick(TickInput::Command(&cmd([0.4, 0.1])));
+        let mut clock = Clock::every_ms(10);
+        e.tick(TickInput::Command(&cmd([0.4, 0.1])), clock.next());
         for bad in [[f32::NAN, 0.0], [0.0, f32::INFINITY], [f32::NEG_INFINITY, f32::NAN]] {
-            let d = e.tick(TickInput::Command(&cmd(bad)));
+            let d = e.tick(TickInput::Command(&cmd(bad)), clock.next());
             assert_eq!(d.reason, SetpointReason::Nan);
             assert!(d.action.iter().all(|a| a.is_finite()));
         }
@@ -290,10 +373,11 @@ mod tests {
     fn a_silent_controller_is_held_then_ramped_to_neutral_within_the_bound() {
         let cfg = EnvelopeConfig { hold_ticks: 3, ramp_ticks: 4, ..Default::default() };
         let mut e = Envelope::new(cfg.clone());
-        e.tick(TickInput::Command(&cmd([0.8, -0.8])));
+        let mut clock = Clock::every_ms(10);
+        e.tick(TickInput::Command(&cmd([0.8, -0.8])), clock.next());
         let mut actions = vec![];
         for _ in 0..10 {
-            let d = e.tick(TickInput::Missing);
+            let d = e.tick(TickInput::Missing, clock.next());
             assert_eq!(d.reason, SetpointReason::Stale);
             actions.push(d.action[0]);
         }
@@ -304,31 +388,95 @@ mod tests {
         assert!(actions[6..].iter().all(|a| *a == 0.0));
     }
 
+    /// Ticks of a silent controller `pace_ms` apart after one valid command: the actions.
+    fn silent(cfg: &EnvelopeConfig, pace_ms: u64, ticks: usize) -> Vec<f32> {
+        let mut e = Envelope::new(cfg.clone());
+        let mut clock = Clock::every_ms(pace_ms);
+        e.tick(TickInput::Command(&cmd([0.9, 0.9])), clock.next());
+        (0..ticks).map(|_| e.tick(TickInput::Missing, clock.next()).action[0]).collect()
+    }
+
+    #[test]
+    fn ticks_on_time_leave_the_hold_and_ramp_to_the_tick_count() {
+        let on_time = silent(&EnvelopeConfig::default(), 10, 8);
+        let ticks_only = silent(&EnvelopeConfig { neutral_within_ms: 0, ..Default::default() }, 10, 8);
+        assert_eq!(on_time, ticks_only);
+        assert_eq!(&on_time[..3], &[0.9, 0.9, 0.9]);
+        assert!((on_time[3] - 0.6).abs() < 1e-6 && on_time[5] == 0.0, "{on_time:?}");
+        // Ticks closing at their deadline (8 ms late) still hold three and ramp three.
+        let e = &mut Envelope::new(EnvelopeConfig::default());
+        let t0 = Instant::now();
+        e.tick(TickInput::Command(&cmd([0.9, 0.9])), t0);
+        let late = |k: u64| t0 + Duration::from_millis(10 * k + 8);
+        let actions: Vec<f32> = (1..=6).map(|k| e.tick(TickInput::Missing, late(k)).action[0]).collect();
+        assert_eq!(actions, on_time[..6]);
+    }
+
+    #[test]
+    fn late_ticks_reach_neutral_within_the_wall_clock_bound() {
+        // 30 ms apart: the third late tick is 90 ms after the last valid command, past 75.
+        let late = silent(&EnvelopeConfig::default(), 30, 6);
+        assert_eq!(late[0], 0.9, "18 ms in time is still the hold: {late:?}");
+        assert!(late[1] < 0.9 && late[1] > 0.0, "60 ms: ramping: {late:?}");
+        assert_eq!(late[2], 0.0, "90 ms: neutral: {late:?}");
+        // Without the bound, the tick count alone: neutral only at the sixth (180 ms).
+        let ticks_only = silent(&EnvelopeConfig { neutral_within_ms: 0, ..Default::default() }, 30, 6);
+        assert_eq!(&ticks_only[..3], &[0.9, 0.9, 0.9]);
+        assert_eq!(ticks_only[5], 0.0);
+    }
+
+    #[test]
+    fn the_bound_drives_neutral_between_ticks_only_when_a_valid_command_is_that_old() {
+        let mut e = env();
+        let t0 = Instant::now();
+        assert_eq!(e.neutral_due(), None, "at neutral nothing is due");
+        e.tick(TickInput::Command(&cmd([0.0, 0.0])), t0);
+        assert_eq!(e.neutral_due(), None, "commanded to neutral: nothing to bound");
+        e.tick(TickInput::Command(&cmd([0.5, 0.0])), t0);
+        let due = e.neutral_due().expect("away from neutral on a command");
+        assert_eq!(due, t0 + Duration::from_millis(75));
+        assert!(!e.expire(due - Duration::from_millis(1)), "not before the bound");
+        assert_eq!(e.applied(), [0.5, 0.0]);
+        e.tick(TickInput::Command(&cmd([0.4, 0.0])), t0 + Duration::from_millis(10));
+        assert!(!e.expire(due), "a newer command moved the bound");
+        assert!(e.expire(due + Duration::from_millis(10)));
+        assert_eq!((e.applied(), e.neutral_due()), ([0.0, 0.0], None));
+        let d = e.tick(TickInput::Missing, due + Duration::from_millis(12));
+        assert_eq!((d.action, d.reason), ([0.0, 0.0], SetpointReason::Stale), "the next tick records it");
+        let mut ticks_only = Envelope::new(EnvelopeConfig { neutral_within_ms: 0, ..Default::default() });
+        ticks_only.tick(TickInput::Command(&cmd([0.5, 0.0])), t0);
+        assert_eq!(ticks_only.neutral_due(), None);
+        e.engage_estop();
+        assert_eq!(e.neutral_due(), None, "the e-stop is neutral already");
+    }
+
     #[test]
     fn a_controller_that_comes_back_resumes_from_where_the_flaps_are() {
         let mut e = Envelope::new(EnvelopeConfig { max_step: 0.5, ..Default::default() });
+        let mut clock = Clock::every_ms(10);
         for _ in 0..3 {
-            e.tick(TickInput::Command(&cmd([1.0, 1.0])));
+            e.tick(TickInput::Command(&cmd([1.0, 1.0])), clock.next());
         }
         for _ in 0..10 {
-            e.tick(TickInput::Missing);
+            e.tick(TickInput::Missing, clock.next());
         }
         assert_eq!(e.applied(), [0.0, 0.0]);
-        let d = e.tick(TickInput::Command(&cmd([1.0, 1.0])));
+        let d = e.tick(TickInput::Command(&cmd([1.0, 1.0])), clock.next());
         assert_eq!((d.action, d.reason), ([0.5, 0.5], SetpointReason::Slew));
     }
 
     #[test]
     fn estop_is_neutral_at_once_and_latched_until_reset() {
         let mut e = env();
-        e.tick(TickInput::Command(&cmd([0.9, 0.9])));
+        let mut clock = Clock::every_ms(10);
+        e.tick(TickInput::Command(&cmd([0.9, 0.9])), clock.next());
         e.engage_estop();
         for _ in 0..5 {
-            let d = e.tick(TickInput::Command(&cmd([0.9, 0.9])));
+            let d = e.tick(TickInput::Command(&cmd([0.9, 0.9])), clock.next());
             assert_eq!((d.action, d.reason), ([0.0, 0.0], SetpointReason::Estop));
         }
         e.reset_estop();
-        let d = e.tick(TickInput::Command(&cmd([0.9, 0.9])));
+        let d = e.tick(TickInput::Command(&cmd([0.9, 0.9])), clock.next());
         assert_eq!(d.reason, SetpointReason::Ok, "0.9 is within one step of neutral");
     }
 
@@ -342,6 +490,8 @@ mod tests {
         assert_eq!(bad.validate().unwrap_err().field, "max_step");
         let bad = EnvelopeConfig { ramp_ticks: 0, ..Default::default() };
         assert_eq!(bad.validate().unwrap_err().field, "ramp_ticks");
+        let bad = EnvelopeConfig { neutral_within_ms: 1_001, ..Default::default() };
+        assert_eq!(bad.validate().unwrap_err().field, "neutral_within_ms");
         assert!(EnvelopeConfig::default().validate().is_ok());
     }
 
@@ -362,11 +512,12 @@ mod tests {
         ) {
             let cfg = EnvelopeConfig { min: [-0.8, -0.6], max: [0.7, 0.9], max_step: 0.3, ..Default::default() };
             let mut e = Envelope::new(cfg.clone());
+            let mut clock = Clock::every_ms(10);
             let mut prev = e.applied();
             for (k, input) in inputs.iter().enumerate() {
                 if Some(k) == estop_at { e.engage_estop(); }
                 let c = input.map(|(a, b)| cmd([a, b]));
-                let d = e.tick(match &c { Some(c) => TickInput::Command(c), None => TickInput::Missing });
+                let d = e.tick(match &c { Some(c) => TickInput::Command(c), None => TickInput::Missing }, clock.next());
                 for i in 0..2 {
                     prop_assert!(d.action[i].is_finite());
                     prop_assert!(d.action[i] >= cfg.min[i] && d.action[i] <= cfg.max[i]);

@@ -10,7 +10,11 @@
 //!
 //! Faults and the ticks they take to reach neutral (defaults):
 //! - silent or dead policy server: held for `hold_ticks` (3), then a linear ramp over
-//!   `ramp_ticks` (3): neutral at most 6 ticks (60 ms) after the last valid command;
+//!   `ramp_ticks` (3): neutral at most 6 ticks after the last valid command, and at most
+//!   `neutral_within_ms` (75) of wall time after it however late the ticks come (the hold
+//!   and ramp run on whichever is further along; with no tick to ramp on, neutral is
+//!   driven between ticks and counted as `neutral_between_ticks`). Lockstep sets the
+//!   bound to 0: rig time is the tick count there;
 //! - NaN/inf command: refused, counted, the last setpoint is held (then the same watchdog);
 //! - e-stop: neutral at the next tick, latched (and persisted in `latch_file`, so a
 //!   restarted bridge starts stopped) until an operator's `EStopReset` naming the latch

@@ -141,6 +141,7 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
         backend = %backend.describe(),
         deadline_ms = config.deadline_ms,
         ticks_to_neutral = envelope.config().ticks_to_neutral(),
+        neutral_within_ms = envelope.config().neutral_within_ms,
         latch_file = %latch_file.path().display(),
         "actuator bridge ready"
     );
@@ -160,6 +161,7 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
         persister,
         latch_unsaved: false,
         resets_refused: 0,
+        neutral_between_ticks: 0,
     };
     // A fresh or unreadable file becomes a valid record of the state we start in.
     bridge.persister.save(bridge.latch.record().clone(), None);
@@ -172,6 +174,7 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
 
     loop {
         let deadline = bridge.matcher.open_tick().map(|t| t.deadline);
+        let neutral_due = bridge.envelope.neutral_due();
         let quiet_at = last_frame_at + source_timeout;
         tokio::select! {
             biased;
@@ -205,6 +208,7 @@ pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
                     bridge.close(closed);
                 }
             }
+            _ = sleep_until_opt(neutral_due) => bridge.neutral_bound_expired(),
             _ = neutral_repeat.tick(), if bridge.source_lost => bridge.repeat_neutral(),
             _ = tokio::time::sleep_until(quiet_at.into()), if !bridge.source_lost => {
                 warn!(
@@ -245,6 +249,8 @@ struct Bridge {
     persister: Persister,
     latch_unsaved: bool,
     resets_refused: u64,
+    /// Times the wall-clock bound drove neutral between ticks (`neutral_within_ms`).
+    neutral_between_ticks: u64,
 }
 
 /// The latch as the file left it; a file that cannot be read starts the bridge stopped.
@@ -284,6 +290,7 @@ impl Bridge {
             frames_refused: self.frames_refused,
             writes: self.writes,
             write_errors: self.write_errors,
+            neutral_between_ticks: self.neutral_between_ticks,
         }
     }
 
@@ -358,7 +365,7 @@ impl Bridge {
             // Each skipped frame is a tick without a command: the watchdog ages by as many.
             for _ in 0..skipped {
                 self.stats.deadline_miss();
-                self.envelope.tick(TickInput::Missing);
+                self.envelope.tick(TickInput::Missing, now);
             }
             if let Some(suppressed) = self.log.allow() {
                 warn!(seq, skipped, suppressed, "frames arrived in a burst: the backlog is skipped, the newest served");
@@ -403,11 +410,12 @@ impl Bridge {
 
     /// Applies the envelope to a closed tick, drives the backend and publishes the setpoint.
     fn close(&mut self, closed: Closed) {
+        let now = Instant::now();
         let (tick, decision) = match &closed {
-            Closed::Answered(t, cmd) => (*t, self.envelope.tick(TickInput::Command(cmd))),
+            Closed::Answered(t, cmd) => (*t, self.envelope.tick(TickInput::Command(cmd), now)),
             Closed::Missing(t) => {
                 self.stats.deadline_miss();
-                (*t, self.envelope.tick(TickInput::Missing))
+                (*t, self.envelope.tick(TickInput::Missing, now))
             }
         };
         if decision.reason == SetpointReason::Nan {
@@ -441,6 +449,27 @@ impl Bridge {
             reason: d.reason,
         };
         self.setpoints.offer(sp);
+    }
+
+    /// No valid command for `neutral_within_ms`, and no tick came to say so: neutral now.
+    /// The next tick's setpoint records it (stale, neutral); this is counted in the status.
+    fn neutral_bound_expired(&mut self) {
+        if !self.envelope.expire(Instant::now()) {
+            return;
+        }
+        self.neutral_between_ticks += 1;
+        if let Some(suppressed) = self.log.allow() {
+            warn!(
+                within_ms = self.envelope.config().neutral_within_ms,
+                suppressed, "no valid command within the bound and no tick to ramp on: flaps to neutral between ticks"
+            );
+        }
+        if let Err(e) = self.backend.apply(self.envelope.config().neutral) {
+            self.write_errors += 1;
+            if let Some(suppressed) = self.log.allow() {
+                error!(suppressed, "driving neutral at the bound: {e}");
+            }
+        }
     }
 
     /// Neutral again while the source is lost (the PXI must not hold an old action).

@@ -6,7 +6,7 @@ use std::net::UdpSocket;
 use std::sync::Arc;
 use std::time::Duration;
 
-use react_actuator_bridge::{run, BackendKind, BridgeConfig, PxiOutput};
+use react_actuator_bridge::{run, BackendKind, BridgeConfig, EnvelopeConfig, PxiOutput};
 use react_messages::*;
 use react_runtime::{Bus, NodeConfig, Publisher, Shutdown, StatsRecorder, Subscriber};
 
@@ -97,8 +97,14 @@ impl Harness {
     }
 }
 
+/// Slow ticks driven by the test, as the conductor configures lockstep: long deadlines and
+/// the envelope on ticks alone (rig time is the tick count).
 fn lockstep_like() -> BridgeConfig {
-    BridgeConfig { deadline_ms: 200, source_timeout_ms: 5_000, ..BridgeConfig::default() }
+    BridgeConfig { deadline_ms: 200, source_timeout_ms: 5_000, envelope: ticks_only(), ..BridgeConfig::default() }
+}
+
+fn ticks_only() -> EnvelopeConfig {
+    EnvelopeConfig { neutral_within_ms: 0, ..EnvelopeConfig::default() }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -232,6 +238,7 @@ fn pxi_config(pxi_addr: String) -> BridgeConfig {
         deadline_ms: 200,
         source_timeout_ms: 300,
         pxi: PxiOutput { pxi_addr, bind_addr: "127.0.0.1:0".into(), ..PxiOutput::default() },
+        envelope: ticks_only(),
         ..BridgeConfig::default()
     }
 }
@@ -287,6 +294,30 @@ async fn the_pxi_backend_sends_one_mapped_datagram_per_tick_and_repeats_neutral_
     h.stop().await;
     // Shutdown also ends at neutral.
     assert_eq!(recv_action(&pxi), [-2.5, -2.5, 0.0, 0.0]);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_silent_controller_whose_next_tick_is_late_is_driven_to_neutral_at_the_wall_clock_bound() {
+    let pxi = UdpSocket::bind("127.0.0.1:0").unwrap();
+    pxi.set_read_timeout(Some(Duration::from_secs(1))).unwrap();
+    let mut cfg = pxi_config(pxi.local_addr().unwrap().to_string());
+    // The source stays "alive" far longer than this test waits: only the bound can act.
+    cfg.source_timeout_ms = 30_000;
+    cfg.envelope = EnvelopeConfig { neutral_within_ms: 40, ..EnvelopeConfig::default() };
+    let mut h = start(cfg).await;
+    h.frame(1).await;
+    h.cmd(1, [1.0, -0.5]).await;
+    h.setpoint().await;
+    // The start-up neutrals in flight, then the command's datagram.
+    while recv_action(&pxi) == [-2.5, -2.5, 0.0, 0.0] {}
+    // The controller goes silent and no frame comes: neutral from the bound, not from a tick.
+    assert_eq!(recv_action(&pxi), [-2.5, -2.5, 0.0, 0.0], "neutral within the 1 s read timeout");
+    assert_eq!(h.status().await.neutral_between_ticks, 1);
+    assert!(h.setpoints.try_recv().is_none(), "no setpoint without a tick");
+    h.frame(2).await;
+    let sp = h.setpoint().await;
+    assert_eq!((sp.seq, sp.action, sp.reason), (2, [0.0, 0.0], SetpointReason::Stale), "the next tick records it");
+    h.stop().await;
 }
 
 #[test]
