@@ -67,10 +67,32 @@ fn check_report(run: &Path) -> String {
     report
 }
 
-/// Every benchmark table in the report parses and has finite ΔD and ΔP in every row.
+/// The actuation table after a benchmark table: the same controllers in the same order,
+/// each with a finite mean symmetric command.
+fn check_actuation(block: &str, benchmark: &[react_analysis::table::TableRow]) {
+    let rows: Vec<Vec<&str>> =
+        block.lines().skip(2).map(|l| l.trim().trim_matches('|').split('|').map(str::trim).collect()).collect();
+    assert_eq!(rows.len(), benchmark.len(), "one actuation row per controller:\n{block}");
+    for (row, b) in rows.iter().zip(benchmark) {
+        assert_eq!(row[0], b.controller, "{block}");
+        let sym: f64 = row[2].split('±').next().unwrap().trim().parse().unwrap_or(f64::NAN);
+        assert!(sym.is_finite(), "⟨u_s⟩ of {}: {:?}", row[0], row[2]);
+    }
+}
+
+/// Every benchmark table in the report parses and has finite ΔD and ΔP in every row; each
+/// speed's table is followed by its actuation table (a tune run's summary of the best
+/// candidates is not).
 fn check_tables(report: &str) -> Vec<react_analysis::table::TableRow> {
     let mut rows = Vec::new();
+    let mut last: Vec<react_analysis::table::TableRow> = Vec::new();
+    let mut actuation_tables = 0;
     for block in report.split("\n\n").filter(|b| b.trim_start().starts_with("| Controller |")) {
+        if block.contains("⟨u_s⟩") {
+            check_actuation(block, &last);
+            actuation_tables += 1;
+            continue;
+        }
         let parsed = react_analysis::table::parse_table(block).unwrap_or_else(|e| panic!("{e}\n{block}"));
         for r in &parsed {
             let d = r.summary.delta_drag_pct.expect("ΔD");
@@ -79,8 +101,10 @@ fn check_tables(report: &str) -> Vec<react_analysis::table::TableRow> {
             let e = r.summary.e_net_10min_j.expect("E_net");
             assert!(e.mean.is_finite(), "{r:?}");
         }
+        last = parsed.clone();
         rows.extend(parsed);
     }
+    assert!(actuation_tables >= 1, "no actuation table in the report:\n{report}");
     assert!(!rows.is_empty(), "no benchmark table in the report:\n{report}");
     rows
 }

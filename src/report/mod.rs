@@ -13,6 +13,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
+use react_analysis::actuation::{render_actuation_table, ActuationSummary};
 use react_analysis::metrics::{self, Comparison, Summary};
 use react_analysis::table::{render_table, TableRow};
 
@@ -35,6 +36,7 @@ pub(crate) struct Group {
     pub u_inf_mps: f64,
     pub members: Vec<usize>,
     pub summary: Summary,
+    pub actuation: ActuationSummary,
 }
 
 /// The report under construction.
@@ -179,7 +181,8 @@ fn group(compared: &[Compared], data: &RunData) -> Vec<Group> {
             let m = members.remove(&key)?;
             let cmps: Vec<Comparison> = m.iter().map(|&k| compared[k].cmp.clone()).collect();
             let summary = metrics::summarise(&cmps).ok()?;
-            Some(Group { label: key.0, u_inf_mps: key.1 as f64 / 1000.0, members: m, summary })
+            let actuation = ActuationSummary::of(&cmps.iter().map(|c| c.actuation).collect::<Vec<_>>()).ok()?;
+            Some(Group { label: key.0, u_inf_mps: key.1 as f64 / 1000.0, members: m, summary, actuation })
         })
         .collect()
 }
@@ -207,8 +210,22 @@ fn tables(r: &mut Report<'_>, groups: &[Group]) {
         let _ = writeln!(r.md, "### U = {u} m/s\n");
         r.md.push_str(&render_table(&rows));
         r.md.push('\n');
+        let actuation: Vec<(String, ActuationSummary)> = rows
+            .iter()
+            .filter_map(|t| groups.iter().find(|g| g.u_inf_mps == u && g.label == t.controller))
+            .map(|g| (g.label.clone(), g.actuation))
+            .collect();
+        r.md.push_str(ACTUATION_NOTE);
+        r.md.push_str(&render_actuation_table(&actuation));
+        r.md.push('\n');
     }
 }
+
+/// What the actuation table's columns mean.
+const ACTUATION_NOTE: &str = "Actuation (normalised commands, 1 = the flap limit): u_s = (left + right)/2, the \
+     symmetric deflection; u_a = (left − right)/2, the antisymmetric one; their means and stds over each \
+     controlled phase; corr(u_a, CoP_z) and the least-squares gain du_a/dCoP_z at lag 0 (feedback on \
+     CoP_z shows as a strong correlation; a held deflection with a dither as ≈ 0).\n\n";
 
 fn phase_table(r: &mut Report<'_>) {
     r.md.push_str("## Phases\n\n| # | phase | kind | controller | U (m/s) | seed | ticks | stats from tick | switched at | wall (s) |\n|---:|---|---|---|---:|---:|---:|---:|---:|---:|\n");

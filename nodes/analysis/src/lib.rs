@@ -1,7 +1,8 @@
 //! Analysis for REACT-rs: the numbers and figures of the simulator's calibration, the
 //! benchmark report and notebooks. Spectra (Welch PSD, premultiplied, Strouhal axis),
 //! the paper's benchmark metrics (ΔD, ΔP, St_max, actuation power, cumulative and net
-//! energy), POD and turbulence statistics of PIV bursts, PNG figures with an embedded font,
+//! energy, the symmetric and antisymmetric actuation and how it follows CoP_z), POD and
+//! turbulence statistics of PIV bursts, PNG figures with an embedded font,
 //! and the benchmark table in Markdown (render and parse).
 //!
 //! Plain `f64` slices and plain structs in, numbers and figures out: this crate depends on
@@ -11,6 +12,7 @@
 
 #![warn(missing_docs)]
 
+pub mod actuation;
 mod error;
 pub mod figures;
 pub mod flow;

@@ -8,6 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::actuation::Actuation;
 use crate::phase::PhaseSeries;
 use crate::signal::{finite_mean, sample_std};
 use crate::spectra::DEFAULT_MAX_SEGMENT;
@@ -127,6 +128,8 @@ pub struct Comparison {
     pub e_net_j: f64,
     /// E_net normalised to ten minutes, E_net·600 s/T, J (the table's E_net).
     pub e_net_10min_j: f64,
+    /// The controlled phase's symmetric and antisymmetric actuation.
+    pub actuation: Actuation,
     /// Cumulative energy per tick of the controlled phase (for the time-series figure).
     /// Not serialised: tens of thousands of points.
     #[serde(skip)]
@@ -192,6 +195,7 @@ pub fn compare_with(
         duration_s,
         e_net_j,
         e_net_10min_j: e_net_j * TEN_MINUTES_S / duration_s,
+        actuation: Actuation::of(controlled)?,
         energy,
     })
 }

@@ -13,6 +13,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use react_messages::{EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, SensorFrame};
 use react_rl::checkpoint::Provenance;
 use react_rl::obs::{ObservationSpec, OBS_DIM};
+use react_rl::{Exploration, NoiseProcess};
 use react_wake_sim::WakeModel;
 use serde::Serialize;
 use tch::{Kind, Tensor};
@@ -39,6 +40,8 @@ pub struct InProcessOptions {
     pub out: PathBuf,
     /// Save the learner state and a policy every this many episodes.
     pub checkpoint_every: usize,
+    /// How the behaviour policy's noise is correlated in time while collecting.
+    pub exploration: Exploration,
 }
 
 /// One point of the learning curve (curve.jsonl).
@@ -78,6 +81,7 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
         device = %trainer.device_name(),
         config = %trainer.describe_with(opts.updates_per_episode),
         envs = opts.envs,
+        exploration = %opts.exploration,
         update_to_data = trainer.update_to_data_ratio(
             opts.updates_per_episode,
             opts.interaction_ticks as usize,
@@ -107,6 +111,8 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
     );
     let mut curve_file = std::fs::File::create(opts.out.join("curve.jsonl"))?;
     let mut curve = Vec::new();
+    // Seeded apart from the simulators' seeds (opts.seed + env index).
+    let mut noise = NoiseProcess::new(opts.exploration, 2 * opts.envs, opts.seed ^ 0x9e37_79b9_7f4a_7c15);
     let t_start = Instant::now();
     let deadline = opts.max_minutes.map(|m| t_start + Duration::from_secs_f64(m * 60.0));
     for episode in 1..=opts.episodes {
@@ -114,7 +120,7 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
             info!(episode, "wall-time budget reached");
             break;
         }
-        let eps = run_episode(&mut envs, &trainer, episode as u64, opts)?;
+        let eps = run_episode(&mut envs, &trainer, &mut noise, episode as u64, opts)?;
         let n = eps.len().max(1) as f64;
         let ret = eps.iter().map(RecordedEpisode::episode_return).sum::<f64>() / n;
         let dd = eps.iter().map(|e| e.drag_change_pct).sum::<f64>() / n;
@@ -160,6 +166,7 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
 fn run_episode(
     envs: &mut [Env],
     trainer: &Trainer,
+    noise: &mut NoiseProcess,
     episode: u64,
     opts: &InProcessOptions,
 ) -> anyhow::Result<Vec<RecordedEpisode>> {
@@ -187,17 +194,21 @@ fn run_episode(
     let mut prev = vec![0.0f32; 2 * envs.len()];
     let spec = ObservationSpec::default();
     let mut obs = vec![0.0f32; OBS_DIM * envs.len()];
+    let mut eps = vec![0.0f32; 2 * envs.len()];
+    noise.reset();
     for _ in 0..=opts.interaction_ticks {
         for (i, e) in envs.iter().enumerate() {
             let o = spec.observe(&e.frame).map_err(|err| anyhow::anyhow!("env {i}: {err}"))?;
             obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&o);
         }
+        noise.next_into(&mut eps);
         let actions: Vec<f32> = tch::no_grad(|| -> anyhow::Result<Vec<f32>> {
             let o = Tensor::from_slice(&obs).reshape([n, 1, OBS_DIM as i64]).to_device(actor.device());
             let p = Tensor::from_slice(&prev).reshape([n, 1, 2]).to_device(actor.device());
             let (mean, log_std, next) = actor.forward(&o, &p, &state);
             state = next;
-            let a = react_rl::actor::squashed_sample(&mean, &log_std).action;
+            let e = Tensor::from_slice(&eps).reshape([n, 1, 2]).to_device(actor.device());
+            let a = react_rl::actor::squashed_from_noise(&mean, &log_std, &e).action;
             Ok(Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1))?)
         })?;
         for (i, e) in envs.iter_mut().enumerate() {

@@ -68,6 +68,10 @@ enum Cmd {
         /// Feed the actor raw Cp, as the lab did (no running observation normaliser).
         #[arg(long)]
         no_obs_norm: bool,
+        /// In-process: how the behaviour noise is correlated in time: white (SAC's
+        /// independent draws, the lab's), pink (power ∝ 1/f) or red:<ticks> (AR(1)).
+        #[arg(long, default_value = "white", value_parser = |s: &str| s.parse::<react_rl::Exploration>())]
+        exploration: react_rl::Exploration,
     },
     /// Critic-ensemble update and scan throughput (fused, chunked, naive scan) and actor batch inference (JSON lines).
     Bench {
@@ -116,6 +120,7 @@ fn main() -> ExitCode {
             target_entropy,
             alpha,
             no_obs_norm,
+            exploration,
         } => TrainerConfig::preset(&preset, &critic, seed)
             .and_then(|t| t.with_temperature(target_entropy, alpha))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))
@@ -133,6 +138,7 @@ fn main() -> ExitCode {
                         interaction_ticks,
                         out,
                         checkpoint_every,
+                        exploration,
                     };
                     react_learner::inprocess::train(&opts).map(|_| ())
                 } else if !from.is_empty() {

@@ -385,6 +385,11 @@ impl Trainer {
         self.sac.updates
     }
 
+    /// The replay buffer (what was collected, as the updates see it).
+    pub fn replay(&self) -> &ReplayBuffer {
+        &self.replay
+    }
+
     pub fn buffered_episodes(&self) -> usize {
         self.replay.len()
     }

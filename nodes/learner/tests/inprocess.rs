@@ -4,6 +4,7 @@
 
 use react_learner::inprocess::{train, InProcessOptions};
 use react_learner::trainer::{Trainer, TrainerConfig};
+use react_rl::Exploration;
 
 #[test]
 fn in_process_training_writes_curve_figure_and_resumable_state() {
@@ -20,6 +21,7 @@ fn in_process_training_writes_curve_figure_and_resumable_state() {
         updates_per_episode: 2,
         out: dir.path().to_path_buf(),
         checkpoint_every: 1,
+        exploration: Exploration::White,
     };
     let curve = train(&opts).unwrap();
     assert_eq!(curve.len(), 2);
@@ -93,10 +95,51 @@ fn without_the_normaliser_the_policy_sees_raw_cp() {
         updates_per_episode: 1,
         out: dir.path().to_path_buf(),
         checkpoint_every: 1,
+        exploration: Exploration::White,
     };
     train(&opts).unwrap();
     let ck = react_rl::Checkpoint::load(&dir.path().join("policy.safetensors")).unwrap();
     let actor = ck.to_actor(&react_rl::ObservationSpec::default(), tch::Device::Cpu).unwrap();
     assert_eq!(actor.obs_norm.count.double_value(&[0]), 0.0, "nothing merged");
     assert_eq!(Vec::<f32>::try_from(&actor.obs_norm.mean).unwrap(), vec![0.0; 65]);
+}
+
+/// Lag-1 autocorrelation of flap 0's commands, pooled over the buffered episodes of a
+/// one-episode run with `exploration`.
+fn action_autocorrelation(exploration: Exploration) -> f64 {
+    let dir = tempfile::tempdir().unwrap();
+    let opts = InProcessOptions {
+        trainer: TrainerConfig::preset("small", "mlp", 5).unwrap(),
+        envs: 2,
+        speeds: vec![15.0],
+        seed: 5,
+        episodes: 1,
+        max_minutes: None,
+        baseline_ticks: 50,
+        interaction_ticks: 1000,
+        updates_per_episode: 1,
+        out: dir.path().to_path_buf(),
+        checkpoint_every: 1,
+        exploration,
+    };
+    train(&opts).unwrap();
+    let t = Trainer::load(&dir.path().join("learner")).unwrap();
+    let (mut num, mut den, mut n) = (0.0, 0.0, 0);
+    for ep in t.replay().episodes() {
+        let a: Vec<f32> = Vec::try_from(ep.action.select(1, 0).contiguous()).unwrap();
+        let m = a.iter().map(|&x| f64::from(x)).sum::<f64>() / a.len() as f64;
+        num += a.windows(2).map(|w| (f64::from(w[0]) - m) * (f64::from(w[1]) - m)).sum::<f64>();
+        den += a.iter().map(|&x| (f64::from(x) - m).powi(2)).sum::<f64>();
+        n += 1;
+    }
+    assert_eq!(n, 2, "one episode per env");
+    num / den
+}
+
+#[test]
+fn pink_exploration_correlates_the_collected_actions_in_time_and_white_does_not() {
+    let white = action_autocorrelation(Exploration::White);
+    let pink = action_autocorrelation(Exploration::Pink);
+    assert!(white < 0.3, "white: lag-1 autocorrelation {white:.2}");
+    assert!(pink > 0.7, "pink: lag-1 autocorrelation {pink:.2}");
 }

@@ -141,7 +141,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
         let p = prepare(&ck, precision, 0, "bench".into()).map_err(anyhow::Error::msg)?;
         let bytes = p.step.weight_bytes();
-        let mut pc = PolicyController::new(p, false);
+        let mut pc = PolicyController::new(p, false, react_rl::Exploration::White);
         let mut seq = 0u64;
         let frames: Vec<SensorFrame> = (0..64).map(frame).collect();
         let tick = measure(args.ticks, || {

@@ -8,7 +8,7 @@ use react_messages::rig::RigGeometry;
 use react_messages::{
     now_ns, topics, ControlMode, EpisodeEvent, FlapCommand, PhaseEvent, PolicyRelease, RigName, SensorFrame,
 };
-use react_rl::Precision;
+use react_rl::{Exploration, Precision};
 use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, Shutdown, StatsRecorder};
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
@@ -35,6 +35,9 @@ pub struct ServerConfig {
     pub precision: Precision,
     /// Seed of the policy's sampling noise.
     pub seed: u64,
+    /// How the sampling noise is correlated in time when not deterministic: `white` (SAC's
+    /// independent draws, the lab's), `pink` (power ∝ 1/f) or `red:<ticks>`.
+    pub exploration: Exploration,
     /// How long to wait for the learner's checkpoint queryable.
     pub fetch_timeout_ms: u64,
     /// Body geometry (tap positions for CoP_z).
@@ -52,6 +55,7 @@ impl Default for ServerConfig {
             threads: 1,
             precision: Precision::F32,
             seed: 1,
+            exploration: Exploration::White,
             fetch_timeout_ms: 5_000,
             geometry: RigGeometry::default(),
             baselines: BaselineConfig::default(),
@@ -177,7 +181,7 @@ pub async fn run(config: ServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
         Some(path) => {
             let p = policy::load_file(path, config.precision, config.seed).map_err(anyhow::Error::msg)?;
             info!(version = p.version, sha256 = %p.sha256, path = %path.display(), "policy loaded");
-            Some(PolicyController::new(p, config.deterministic))
+            Some(PolicyController::new(p, config.deterministic, config.exploration))
         }
         None => None,
     };
@@ -222,7 +226,7 @@ pub async fn run(config: ServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
                     info!(version = p.version, sha256 = %p.sha256, from = %p.origin, "policy version swapped in");
                     match &mut policy {
                         Some(pc) => { pc.swap(p); }
-                        None => policy = Some(PolicyController::new(p, config.deterministic)),
+                        None => policy = Some(PolicyController::new(p, config.deterministic, config.exploration)),
                     }
                     factory.policy_loaded = true;
                 }

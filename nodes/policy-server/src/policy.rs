@@ -4,7 +4,7 @@
 use std::time::Duration;
 
 use react_messages::{decode, PolicyCheckpoint, PolicyRelease, SensorFrame, N_FLAPS};
-use react_rl::{checkpoint::sha256_hex, ActorStep, Checkpoint, ObservationSpec, Precision, OBS_DIM};
+use react_rl::{checkpoint::sha256_hex, ActorStep, Checkpoint, Exploration, ObservationSpec, Precision, OBS_DIM};
 use react_runtime::Bus;
 use tch::Device;
 
@@ -87,12 +87,15 @@ pub struct PolicyController {
     policy: LoadedPolicy,
     obs: ObservationSpec,
     deterministic: bool,
+    /// The stochastic action's noise in time, kept across releases.
+    exploration: Exploration,
     buf: [f32; OBS_DIM],
 }
 
 impl PolicyController {
-    pub fn new(policy: LoadedPolicy, deterministic: bool) -> Self {
-        Self { policy, obs: ObservationSpec::default(), deterministic, buf: [0.0; OBS_DIM] }
+    pub fn new(mut policy: LoadedPolicy, deterministic: bool, exploration: Exploration) -> Self {
+        policy.step.set_exploration(exploration);
+        Self { policy, obs: ObservationSpec::default(), deterministic, exploration, buf: [0.0; OBS_DIM] }
     }
 
     pub fn set_deterministic(&mut self, d: bool) {
@@ -110,7 +113,8 @@ impl PolicyController {
 
     /// Swaps in new weights; the LSTM state starts from zero with them (a state built by
     /// other weights means nothing to the new ones). Returns the old policy.
-    pub fn swap(&mut self, new: LoadedPolicy) -> LoadedPolicy {
+    pub fn swap(&mut self, mut new: LoadedPolicy) -> LoadedPolicy {
+        new.step.set_exploration(self.exploration);
         std::mem::replace(&mut self.policy, new)
     }
 

@@ -7,13 +7,11 @@
 //! two biases summed; the mean and log-std heads are one `[2A, H]` product. Sampling of
 //! the two output numbers happens in Rust (no tensor ops for a 2-element Gaussian).
 
-use rand::SeedableRng;
-use rand_distr::{Distribution, StandardNormal};
-use rand_xoshiro::Xoshiro256PlusPlus;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
 use crate::actor::{Actor, ActorConfig};
+use crate::exploration::{Exploration, NoiseProcess};
 
 /// Numeric precision of the per-tick weights.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -119,7 +117,9 @@ pub struct ActorStep {
     norm_std: Vec<f32>,
     prev_action: Vec<f32>,
     input: Vec<f32>,
-    rng: Xoshiro256PlusPlus,
+    /// The sampling noise ε (white unless [`ActorStep::set_exploration`] says otherwise).
+    noise: NoiseProcess,
+    seed: u64,
 }
 
 /// Only the two-flap layout is run per tick.
@@ -190,7 +190,8 @@ impl ActorStep {
             norm_std,
             prev_action: vec![0.0; cfg.act_dim],
             input: vec![0.0; (o + a) as usize],
-            rng: Xoshiro256PlusPlus::seed_from_u64(seed),
+            noise: NoiseProcess::new(Exploration::White, ACT, seed),
+            seed,
             config: cfg,
         })
     }
@@ -212,11 +213,17 @@ impl ActorStep {
         vecs + [&self.w_in, &self.w_gates, &self.w_fc1, &self.w_fc2].iter().map(|m| m.bytes()).sum::<usize>()
     }
 
-    /// Episode start: LSTM state and previous action to zero.
+    /// Episode start: LSTM state and previous action to zero, the noise process restarted.
     pub fn reset(&mut self) {
         let _ = self.h.zero_();
         let _ = self.c.zero_();
         self.prev_action.iter_mut().for_each(|a| *a = 0.0);
+        self.noise.reset();
+    }
+
+    /// How the stochastic action's noise is correlated in time (a fresh process).
+    pub fn set_exploration(&mut self, e: Exploration) {
+        self.noise = NoiseProcess::new(e, ACT, self.seed);
     }
 
     /// Overrides the previous action (when what was applied differs from what was chosen).
@@ -239,15 +246,14 @@ impl ActorStep {
         let mut head = [0f32; 2 * ACT];
         out.f_copy_data(&mut head, 2 * ACT).map_err(|e| format!("reading the actor output: {e}"))?;
         let mut r = StepOutput { action: [0.0; ACT], mean: [0.0; ACT], log_std: [0.0; ACT] };
+        let mut eps = [0f32; ACT];
+        if !deterministic {
+            self.noise.next_into(&mut eps);
+        }
         for i in 0..ACT {
             r.mean[i] = head[i];
             r.log_std[i] = head[ACT + i].clamp(self.config.log_std_min as f32, self.config.log_std_max as f32);
-            let u = if deterministic {
-                r.mean[i]
-            } else {
-                let eps: f32 = StandardNormal.sample(&mut self.rng);
-                r.mean[i] + r.log_std[i].exp() * eps
-            };
+            let u = if deterministic { r.mean[i] } else { r.mean[i] + r.log_std[i].exp() * eps[i] };
             r.action[i] = u.tanh();
         }
         if r.action.iter().any(|a| !a.is_finite()) {

@@ -12,7 +12,7 @@
 //!   SAC update, its config, the learner state on disk), [`replay`] (episodes within a
 //!   memory budget, batches, file), [`optim`] (Adam with saveable moments), [`store`]
 //!   (named tensors in safetensors files), [`bench`](mod@bench) (learning throughput), [`config`]
-//!   (the shared configuration error);
+//!   (the shared configuration error), [`exploration`] (white, red or pink behaviour noise);
 //! - the device layer below: which device to run on and what libtorch sees.
 
 pub mod actor;
@@ -21,6 +21,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod critic;
 pub mod ensemble;
+pub mod exploration;
 pub mod inference;
 pub mod mamba;
 pub mod obs;
@@ -38,6 +39,7 @@ pub use obs::{ObsError, ObservationSpec, OBS_DIM};
 pub use config::ConfigError;
 pub use critic::{Critic, CriticConfig, CriticKind};
 pub use ensemble::{Ensemble, EnsembleConfig, TargetAggregation};
+pub use exploration::{Exploration, NoiseProcess};
 pub use replay::{Episode, EpisodeMeta, ReplayBuffer, ReplayError, SampleSpec};
 pub use sac::{Batch, Sac, SacConfig, SacError, UpdateStats};
 

@@ -185,6 +185,35 @@ fn stochastic_actions_are_seeded_and_inside_the_range() {
     assert!(run(3).iter().flatten().all(|x| x.abs() < 1.0));
 }
 
+/// The ε behind each stochastic action of 2000 ticks (flap 0), recovered from the output.
+fn noise_of(a: &Actor, exploration: react_rl::Exploration) -> Vec<f64> {
+    let mut s = ActorStep::new(a, Precision::F32, 4).unwrap();
+    s.set_exploration(exploration);
+    let o = vec![0.2f32; 65];
+    (0..2000)
+        .map(|_| {
+            let out = s.step(&o, false).unwrap();
+            let u = f64::from(out.action[0]).atanh();
+            (u - f64::from(out.mean[0])) / f64::from(out.log_std[0]).exp()
+        })
+        .collect()
+}
+
+fn lag1(x: &[f64]) -> f64 {
+    let m = x.iter().sum::<f64>() / x.len() as f64;
+    let v: f64 = x.iter().map(|a| (a - m).powi(2)).sum();
+    x.windows(2).map(|w| (w[0] - m) * (w[1] - m)).sum::<f64>() / v
+}
+
+#[test]
+fn the_tick_path_samples_with_the_configured_noise_in_time() {
+    let a = actor(8);
+    let white = lag1(&noise_of(&a, react_rl::Exploration::White));
+    let red = lag1(&noise_of(&a, react_rl::Exploration::Red { ticks: 20.0 }));
+    assert!(white.abs() < 0.1, "white: {white:.2}");
+    assert!((red - (-1.0f64 / 20.0).exp()).abs() < 0.05, "red:20: {red:.2}");
+}
+
 #[test]
 fn a_checkpoint_round_trips_with_identical_outputs() {
     let a = normalised_actor(7);
