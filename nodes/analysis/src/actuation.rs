@@ -50,17 +50,22 @@ impl Actuation {
     /// From a phase's command and CoP_z; a non-finite sample (a lost tick) holds the
     /// previous value. Errors: fewer than 2 ticks, a series with no finite value.
     pub fn of(phase: &PhaseSeries) -> Result<Actuation, AnalysisError> {
-        let n = phase.command.len();
+        Self::of_series(&phase.cop_z, &phase.command)
+    }
+
+    /// [`Actuation::of`] from the two series alone.
+    pub fn of_series(cop_z: &[f64], command: &[[f64; 2]]) -> Result<Actuation, AnalysisError> {
+        let n = command.len();
         if n < 2 {
             return Err(AnalysisError::invalid("command", format!("{n} ticks, need at least 2")));
         }
-        if phase.cop_z.len() != n {
-            return Err(AnalysisError::length("cop_z", phase.cop_z.len(), n));
+        if cop_z.len() != n {
+            return Err(AnalysisError::length("cop_z", cop_z.len(), n));
         }
         let held = |x: Vec<f64>, what: &str| hold_gaps(&x).ok_or_else(|| AnalysisError::not_finite(what));
-        let sym = held(phase.command.iter().map(|c| (c[0] + c[1]) / 2.0).collect(), "symmetric command")?;
-        let anti = held(phase.command.iter().map(|c| (c[0] - c[1]) / 2.0).collect(), "antisymmetric command")?;
-        let cop = held(phase.cop_z.clone(), "cop_z")?;
+        let sym = held(command.iter().map(|c| (c[0] + c[1]) / 2.0).collect(), "symmetric command")?;
+        let anti = held(command.iter().map(|c| (c[0] - c[1]) / 2.0).collect(), "antisymmetric command")?;
+        let cop = held(cop_z.to_vec(), "cop_z")?;
         let (var_a, var_c) = (covariance(&anti, &anti), covariance(&cop, &cop));
         let cov = covariance(&anti, &cop);
         // Below this a series is constant up to rounding.
@@ -134,6 +139,109 @@ pub fn render_actuation_table(rows: &[(String, ActuationSummary)]) -> String {
     out
 }
 
+/// The paper's state–action map, binned: the mean symmetric and antisymmetric command
+/// against the symmetry-breaking measure (CoP_z in units of its own standard deviation,
+/// so maps of different speeds and controllers share an axis). Opposition feedback shows
+/// a `u_a` that falls through zero across the bins; a held deflection a flat `u_a` and a
+/// flat `u_s`; a one-sided law (only the flap on the wake's side moves) a `u_s` that rises
+/// with `|CoP_z|`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StateActionMap {
+    /// Standard deviation of CoP_z the bins are scaled by.
+    pub cop_std: f64,
+    /// From the most negative CoP_z to the most positive.
+    pub bins: Vec<MapBin>,
+}
+
+/// One bin of a [`StateActionMap`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct MapBin {
+    /// Bin centre, CoP_z / std.
+    pub centre: f64,
+    /// Ticks in the bin.
+    pub ticks: usize,
+    /// Mean `u_s` of those ticks (`None` in an empty bin).
+    pub sym_mean: Option<f64>,
+    /// Mean `u_a` of those ticks (`None` in an empty bin).
+    pub anti_mean: Option<f64>,
+}
+
+impl StateActionMap {
+    /// `bins` equal bins over ±`half_width` standard deviations (ticks beyond go to the
+    /// outer bins) from equal-length CoP_z and command series; non-finite ticks are left
+    /// out. Errors: unequal lengths, fewer than 2 finite ticks, a CoP_z that does not vary,
+    /// no bins or a non-positive width.
+    pub fn of(cop_z: &[f64], command: &[[f64; 2]], bins: usize, half_width: f64) -> Result<Self, AnalysisError> {
+        if cop_z.len() != command.len() {
+            return Err(AnalysisError::length("command", command.len(), cop_z.len()));
+        }
+        if bins == 0 || !(half_width.is_finite() && half_width > 0.0) {
+            return Err(AnalysisError::invalid("bins", format!("{bins} bins over ±{half_width}")));
+        }
+        let ticks: Vec<(f64, f64, f64)> = cop_z
+            .iter()
+            .zip(command)
+            .map(|(c, u)| (*c, (u[0] + u[1]) / 2.0, (u[0] - u[1]) / 2.0))
+            .filter(|(c, s, a)| c.is_finite() && s.is_finite() && a.is_finite())
+            .collect();
+        if ticks.len() < 2 {
+            return Err(AnalysisError::invalid("cop_z", format!("{} finite ticks, need at least 2", ticks.len())));
+        }
+        let c: Vec<f64> = ticks.iter().map(|t| t.0).collect();
+        let cop_std = covariance(&c, &c).sqrt();
+        if cop_std <= 1e-12 {
+            return Err(AnalysisError::invalid("cop_z", "does not vary"));
+        }
+        let width = 2.0 * half_width / bins as f64;
+        let mut sums = vec![(0usize, 0.0, 0.0); bins];
+        let centre = mean(&c);
+        for (cz, s, a) in &ticks {
+            let x = (cz - centre) / cop_std;
+            let k = (((x + half_width) / width).floor().max(0.0) as usize).min(bins - 1);
+            sums[k] = (sums[k].0 + 1, sums[k].1 + s, sums[k].2 + a);
+        }
+        let bins = sums
+            .iter()
+            .enumerate()
+            .map(|(k, &(n, s, a))| MapBin {
+                centre: -half_width + (k as f64 + 0.5) * width,
+                ticks: n,
+                sym_mean: (n > 0).then(|| s / n as f64),
+                anti_mean: (n > 0).then(|| a / n as f64),
+            })
+            .collect();
+        Ok(Self { cop_std, bins })
+    }
+}
+
+/// A Markdown table of state–action maps, one column pair (⟨u_s⟩, ⟨u_a⟩) per labelled map;
+/// the maps must share their bins.
+pub fn render_state_action_table(maps: &[(String, StateActionMap)]) -> String {
+    let Some((_, first)) = maps.first() else { return String::new() };
+    let mut s = String::from("| CoP_z / std |");
+    for (label, m) in maps {
+        s.push_str(&format!(" {label} ⟨u_s⟩ | {label} ⟨u_a⟩ | (std CoP_z {:.4}) |", m.cop_std));
+    }
+    s.push_str("\n|---:|");
+    s.push_str(&"---:|---:|---|".repeat(maps.len()));
+    s.push('\n');
+    let cell = |v: Option<f64>| v.map_or("–".to_string(), |x| format!("{x:+.3}"));
+    for (k, b) in first.bins.iter().enumerate() {
+        s.push_str(&format!("| {:+.2} |", b.centre));
+        for (_, m) in maps {
+            let bin = m.bins.get(k);
+            let n = bin.map_or(0, |b| b.ticks);
+            s.push_str(&format!(
+                " {} | {} | {n} ticks |",
+                cell(bin.and_then(|b| b.sym_mean)),
+                cell(bin.and_then(|b| b.anti_mean))
+            ));
+        }
+        s.push('\n');
+    }
+    s
+}
+
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
@@ -193,5 +301,44 @@ mod tests {
         let mut lost = phase(|_, _| [0.0, 0.0]);
         lost.cop_z.iter_mut().for_each(|c| *c = f64::NAN);
         assert!(matches!(Actuation::of(&lost), Err(AnalysisError::NotFinite { .. })));
+    }
+
+    /// Opposition u_a = −k·CoP_z with a constant u_s: the map's u_a falls through zero
+    /// with the law's slope, u_s is flat, and every tick lands in a bin.
+    #[test]
+    fn the_state_action_map_shows_an_opposition_law_and_a_held_deflection() {
+        let n = 20_000;
+        let cop: Vec<f64> = (0..n).map(|i| 0.02 * ((i as f64) * 0.37).sin()).collect();
+        let std = (cop.iter().map(|c| c * c).sum::<f64>() / n as f64).sqrt();
+        let command: Vec<[f64; 2]> = cop.iter().map(|c| [0.5 - 10.0 * c, 0.5 + 10.0 * c]).collect();
+        let m = StateActionMap::of(&cop, &command, 8, 2.0).unwrap();
+        assert!((m.cop_std - std).abs() < 1e-3 * std, "std {} against {std}", m.cop_std);
+        assert_eq!(m.bins.iter().map(|b| b.ticks).sum::<usize>(), n);
+        let anti: Vec<f64> = m.bins.iter().filter_map(|b| b.anti_mean).collect();
+        assert!(anti.len() >= 6, "{anti:?}");
+        assert!(anti.windows(2).all(|w| w[1] < w[0]), "u_a must fall with CoP_z: {anti:?}");
+        let half_bin = 0.5 * (4.0 / 8.0) * 10.0 * std;
+        for b in m.bins.iter().filter(|b| b.ticks > 0 && b.centre.abs() < 1.5) {
+            let expected = -10.0 * b.centre * std;
+            let a = b.anti_mean.unwrap();
+            assert!((a - expected).abs() < half_bin, "bin {}: {a} against {expected}", b.centre);
+        }
+        for b in m.bins.iter().filter(|b| b.ticks > 0) {
+            assert!((b.sym_mean.unwrap() - 0.5).abs() < 1e-12);
+        }
+        let table = render_state_action_table(&[("policy".into(), m)]);
+        assert_eq!(table.lines().count(), 2 + 8, "{table}");
+    }
+
+    #[test]
+    fn the_state_action_map_refuses_what_it_cannot_bin() {
+        let cop = vec![0.01; 100];
+        let command = vec![[0.0, 0.0]; 100];
+        assert!(StateActionMap::of(&cop, &command, 8, 2.0).is_err(), "a constant CoP_z has no scale");
+        assert!(StateActionMap::of(&cop[..99], &command, 8, 2.0).is_err(), "lengths differ");
+        let varying: Vec<f64> = (0..100).map(f64::from).collect();
+        assert!(StateActionMap::of(&varying, &command, 8, 2.0).is_ok());
+        assert!(StateActionMap::of(&varying, &command, 0, 2.0).is_err(), "no bins");
+        assert!(StateActionMap::of(&varying, &command, 8, f64::NAN).is_err(), "no width");
     }
 }

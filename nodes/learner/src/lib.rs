@@ -10,6 +10,7 @@
 //! Depends on react-rl (libtorch), react-runtime (bus), react-recording, react-wake-sim.
 
 pub mod episode;
+pub mod evaluate;
 pub mod inprocess;
 pub mod node;
 pub mod offline;

@@ -32,6 +32,13 @@ enum Cmd {
         /// Critic family: mamba (the paper's), lstm or mlp (ablations).
         #[arg(long, default_value = "mamba", value_parser = ["mamba", "lstm", "mlp"])]
         critic: String,
+        /// Critics in the ensemble [default: the preset's, 2].
+        #[arg(long)]
+        critics: Option<usize>,
+        /// How target critics are combined: min (default), redq:<subset> or
+        /// pessimism:<subset>:<beta>.
+        #[arg(long, value_parser = |s: &str| s.parse::<react_rl::TargetAggregation>())]
+        aggregation: Option<react_rl::TargetAggregation>,
         #[arg(long, default_value_t = 2)]
         envs: usize,
         /// Speeds, m/s (env i runs at speeds[i % n]).
@@ -73,6 +80,36 @@ enum Cmd {
         #[arg(long, default_value = "white", value_parser = |s: &str| s.parse::<react_rl::Exploration>())]
         exploration: react_rl::Exploration,
     },
+    /// Deterministic policies and tuned baselines on the same seeds, in-process (the
+    /// policy server's controllers on the wake model); writes OUT.json and OUT.md.
+    ///
+    /// Example: react-learner evaluate --policy online=runs/inproc/policy.safetensors
+    ///   --baselines results/baselines/tuned.toml --speeds 6 15 36 --seconds 600 --out runs/eval
+    Evaluate {
+        /// LABEL=CHECKPOINT (repeatable).
+        #[arg(long = "policy", value_name = "LABEL=CHECKPOINT", value_parser = labelled_path)]
+        policies: Vec<(String, PathBuf)>,
+        /// A tuned.toml (react-wake-sim headroom --tuned-out): every row is evaluated.
+        #[arg(long)]
+        baselines: Option<PathBuf>,
+        /// The wake model (v1: what in-process training runs).
+        #[arg(long, default_value = "v1")]
+        model: react_wake_sim::ModelVersion,
+        #[arg(long, num_args = 1.., default_value = "15")]
+        speeds: Vec<f64>,
+        /// Measured seconds per run.
+        #[arg(long, default_value_t = 600.0)]
+        seconds: f64,
+        #[arg(long, default_value_t = 3)]
+        repeats: u64,
+        /// First seed (headroom's evaluation seeds start at 111).
+        #[arg(long, default_value_t = 111)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        #[arg(long, default_value = "runs/evaluate")]
+        out: PathBuf,
+    },
     /// Critic-ensemble update and scan throughput (fused, chunked, naive scan) and actor batch inference (JSON lines).
     Bench {
         #[arg(long, default_value = "small", value_parser = ["paper", "small"])]
@@ -106,6 +143,8 @@ fn main() -> ExitCode {
             from,
             preset,
             critic,
+            critics,
+            aggregation,
             envs,
             speeds,
             seed,
@@ -124,6 +163,7 @@ fn main() -> ExitCode {
         } => TrainerConfig::preset(&preset, &critic, seed)
             .and_then(|t| t.with_temperature(target_entropy, alpha))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))
+            .and_then(|t| t.with_ensemble(critics, aggregation))
             .and_then(|trainer| {
                 if in_process {
                     let opts = react_learner::inprocess::InProcessOptions {
@@ -155,6 +195,22 @@ fn main() -> ExitCode {
                     Err(anyhow::anyhow!("say --in-process or --from <runs>"))
                 }
             }),
+        Cmd::Evaluate { policies, baselines, model, speeds, seconds, repeats, seed, threads, out } => {
+            let o = react_learner::evaluate::EvaluateOptions {
+                policies,
+                baselines,
+                model,
+                speeds,
+                seconds,
+                repeats,
+                seed,
+                threads,
+            };
+            react_learner::evaluate::evaluate(&o).and_then(|e| {
+                print!("{}", react_learner::evaluate::markdown(&e));
+                react_learner::evaluate::write(&e, &out)
+            })
+        }
         Cmd::Bench { preset, batch, seq_len, no_naive, no_chunked } => {
             react_learner::trainer::bench(&preset, batch, seq_len, !no_naive, !no_chunked)
         }
@@ -166,4 +222,10 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// `LABEL=PATH`.
+fn labelled_path(s: &str) -> Result<(String, PathBuf), String> {
+    let (label, path) = s.split_once('=').ok_or_else(|| format!("{s:?}: expected LABEL=CHECKPOINT"))?;
+    Ok((label.to_string(), PathBuf::from(path)))
 }

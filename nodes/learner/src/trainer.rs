@@ -11,7 +11,7 @@ use react_rl::checkpoint::{Checkpoint, Provenance};
 use react_rl::critic::{CriticConfig, CriticKind};
 use react_rl::obs::{NORMALISED_CHANNELS, OBS_DIM};
 use react_rl::replay::{Episode, EpisodeMeta, ReplayBuffer};
-use react_rl::{Actor, ActorConfig, Sac, SacConfig};
+use react_rl::{Actor, ActorConfig, Sac, SacConfig, TargetAggregation};
 use serde::{Deserialize, Serialize};
 use tch::Device;
 use tracing::{info, warn};
@@ -98,6 +98,24 @@ impl TrainerConfig {
         }
         if let Some(a) = fixed_alpha {
             s.fixed_alpha = Some(a);
+        }
+        self.sac = Some(s);
+        self.validate()?;
+        Ok(self)
+    }
+
+    /// The preset's SAC settings with another ensemble size and/or target aggregation
+    /// (the ablations); validated against each other.
+    pub fn with_ensemble(mut self, critics: Option<usize>, target: Option<TargetAggregation>) -> anyhow::Result<Self> {
+        if critics.is_none() && target.is_none() {
+            return Ok(self);
+        }
+        let mut s = self.sac_config()?;
+        if let Some(n) = critics {
+            s.ensemble.critics = n;
+        }
+        if let Some(t) = target {
+            s.ensemble.target = t;
         }
         self.sac = Some(s);
         self.validate()?;

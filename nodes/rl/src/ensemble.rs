@@ -32,6 +32,24 @@ pub enum TargetAggregation {
     Pessimism { subset: usize, beta: f64 },
 }
 
+/// `min`, `redq:<subset>` or `pessimism:<subset>:<beta>` (the learner's `--aggregation`).
+impl std::str::FromStr for TargetAggregation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let count = |v: &str| v.parse::<usize>().map_err(|_| format!("aggregation {s:?}: subset {v:?} is not a count"));
+        match parts.as_slice() {
+            ["min"] => Ok(Self::Min),
+            ["redq", m] => Ok(Self::Redq { subset: count(m)? }),
+            ["pessimism", m, b] => {
+                let beta = b.parse::<f64>().map_err(|_| format!("aggregation {s:?}: beta {b:?} is not a number"))?;
+                Ok(Self::Pessimism { subset: count(m)?, beta })
+            }
+            _ => Err(format!("unknown aggregation {s:?} (min, redq:<subset> or pessimism:<subset>:<beta>)")),
+        }
+    }
+}
+
 impl TargetAggregation {
     pub fn validate(&self, critics: usize) -> Result<(), ConfigError> {
         match self {

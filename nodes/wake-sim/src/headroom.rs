@@ -15,7 +15,7 @@ use serde::Serialize;
 use crate::bench_controllers::{Candidate, Plant};
 use crate::model::{FlowSetting, WakeModel};
 use crate::probe::Probe;
-use crate::run::{run, run_driven, RunRecord, Warmup};
+use crate::run::{run, run_driven, Driver, RunRecord, Warmup};
 
 const W: f64 = 0.216;
 const WARMUP_TICKS: u64 = 2_000;
@@ -109,6 +109,9 @@ pub struct Paired {
     pub st_max: f64,
     #[serde(skip)]
     pub actions: Vec<[f32; 2]>,
+    /// CoP_z of every recorded tick (the state–action map reads it beside `actions`).
+    #[serde(skip)]
+    pub cop_z: Vec<f64>,
 }
 
 fn paired_of(reference: &RunRecord, r: &RunRecord) -> Paired {
@@ -122,6 +125,7 @@ fn paired_of(reference: &RunRecord, r: &RunRecord) -> Paired {
         e_net: (saved_w - power) * 600.0,
         st_max: command_strouhal(&r.actions, u),
         actions: r.actions.clone(),
+        cop_z: r.cop_z.clone(),
     }
 }
 
@@ -142,22 +146,42 @@ fn run_jobs(
     jobs: &[(Candidate, u64)],
     references: &BTreeMap<u64, RunRecord>,
 ) -> Result<Vec<Paired>, String> {
-    let flow = FlowSetting { u_inf_mps: o.u_mps, ..Default::default() };
+    let seeds: Vec<u64> = jobs.iter().map(|j| j.1).collect();
+    let make = |i: usize| -> Result<Box<dyn Driver>, String> { Ok(jobs[i].0.driver(plant)? as Box<dyn Driver>) };
+    run_paired(&plant.model, o.u_mps, seconds, o.threads, &seeds, &make, references)
+}
+
+/// Builds the driver of job `i` (on the worker thread that runs it, so a driver need not
+/// be `Send`: a libtorch policy is built where it runs).
+pub type DriverFactory<'a> = dyn Fn(usize) -> Result<Box<dyn Driver>, String> + Sync + 'a;
+
+/// Runs job `i` from `seeds[i]` under `make(i)` at `u_mps`, `threads` at a time, each paired
+/// against `references[seeds[i]]`; results in job order.
+pub fn run_paired(
+    proto: &WakeModel,
+    u_mps: f64,
+    seconds: f64,
+    threads: usize,
+    seeds: &[u64],
+    make: &DriverFactory<'_>,
+    references: &BTreeMap<u64, RunRecord>,
+) -> Result<Vec<Paired>, String> {
+    let flow = FlowSetting { u_inf_mps: u_mps, ..Default::default() };
     let ticks = (seconds * 100.0) as u64;
-    let threads = o.threads.max(1);
-    let chunk = jobs.len().div_ceil(threads).max(1);
+    let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
+    let indices: Vec<usize> = (0..seeds.len()).collect();
     let mut out: Vec<Result<Vec<Paired>, String>> = Vec::new();
     std::thread::scope(|s| {
-        let handles: Vec<_> = jobs
+        let handles: Vec<_> = indices
             .chunks(chunk)
             .map(|part| {
                 s.spawn(move || {
                     part.iter()
-                        .map(|(c, seed)| {
-                            let mut d = c.driver(plant)?;
+                        .map(|&i| {
+                            let mut d = make(i)?;
                             let warm = Warmup { ticks: WARMUP_TICKS, neutral: false };
-                            let r = run_driven(&plant.model, flow, *seed, warm, ticks, d.as_mut());
-                            let reference = references.get(seed).ok_or("no reference for a seed")?;
+                            let r = run_driven(proto, flow, seeds[i], warm, ticks, d.as_mut());
+                            let reference = references.get(&seeds[i]).ok_or("no reference for a seed")?;
                             Ok(paired_of(reference, &r))
                         })
                         .collect::<Result<Vec<_>, String>>()
@@ -171,10 +195,15 @@ fn run_jobs(
     Ok(out.into_iter().collect::<Result<Vec<_>, _>>()?.into_iter().flatten().collect())
 }
 
-fn references(proto: &WakeModel, o: &HeadroomOptions, seconds: f64, seeds: &[u64]) -> BTreeMap<u64, RunRecord> {
-    let flow = FlowSetting { u_inf_mps: o.u_mps, ..Default::default() };
+/// The uncontrolled runs of `seeds` at `u_mps` that [`run_paired`] compares against.
+pub fn uncontrolled(proto: &WakeModel, u_mps: f64, seconds: f64, seeds: &[u64]) -> BTreeMap<u64, RunRecord> {
+    let flow = FlowSetting { u_inf_mps: u_mps, ..Default::default() };
     let ticks = (seconds * 100.0) as u64;
     seeds.iter().map(|&s| (s, run(proto, flow, s, WARMUP_TICKS, ticks, Probe::Neutral))).collect()
+}
+
+fn references(proto: &WakeModel, o: &HeadroomOptions, seconds: f64, seeds: &[u64]) -> BTreeMap<u64, RunRecord> {
+    uncontrolled(proto, o.u_mps, seconds, seeds)
 }
 
 /// The tuning context: the model, options and the references of the tuning seeds.
@@ -433,6 +462,67 @@ fn replay_row(proto: &WakeModel, o: &HeadroomOptions, privileged: &Row) -> Row {
         })
         .collect();
     Row { role: "privileged-replay".into(), candidate: Candidate::new("replay", &[]), tuned_score: f64::NAN, runs }
+}
+
+/// Controllers the policy server runs, which a bus scenario's `baselines_file` may name.
+const BUS_CONTROLLERS: [&str; 3] = ["proportional", "filtered", "loop-shaped"];
+
+/// The tuned rows as a `tuned.toml`: the policy server's baselines under `[params.<c>]`
+/// (what a scenario's `baselines_file` reads), the in-process-only rows (static offset,
+/// estimator, privileged law) under `[in_process.<role>]`, each with its controller.
+pub fn tuned_toml(h: &Headroom) -> Result<String, String> {
+    let mut params = toml::Table::new();
+    let mut in_process = toml::Table::new();
+    for row in h.rows.iter().filter(|r| r.role != "privileged-replay") {
+        let mut t: toml::Table =
+            row.candidate.params.iter().map(|(k, v)| (k.clone(), toml::Value::Float(*v))).collect();
+        if BUS_CONTROLLERS.contains(&row.role.as_str()) && row.role == row.candidate.controller {
+            params.insert(row.role.clone(), toml::Value::Table(t));
+        } else {
+            t.insert("controller".into(), toml::Value::String(row.candidate.controller.clone()));
+            in_process.insert(row.role.clone(), toml::Value::Table(t));
+        }
+    }
+    let mut doc = toml::Table::new();
+    doc.insert("params".into(), toml::Value::Table(params));
+    doc.insert("in_process".into(), toml::Value::Table(in_process));
+    let body = toml::to_string(&doc).map_err(|e| format!("tuned.toml: {e}"))?;
+    Ok(format!(
+        "# Tuned by `react-wake-sim headroom` ({:?} objective, {} × {} s per candidate at {} m/s, seeds {}..).\n{body}",
+        h.options.objective, h.options.tune_repeats, h.options.tune_seconds, h.options.u_mps, h.options.seed
+    ))
+}
+
+/// The rows of a [`tuned_toml`] file as (role, candidate), `[params]` first.
+pub fn candidates_from_tuned(text: &str) -> Result<Vec<(String, Candidate)>, String> {
+    #[derive(serde::Deserialize)]
+    struct Tuned {
+        #[serde(default)]
+        params: BTreeMap<String, BTreeMap<String, f64>>,
+        #[serde(default)]
+        in_process: BTreeMap<String, BTreeMap<String, toml::Value>>,
+    }
+    let t: Tuned = toml::from_str(text).map_err(|e| e.to_string())?;
+    let mut out: Vec<(String, Candidate)> =
+        t.params.into_iter().map(|(c, p)| (c.clone(), Candidate { controller: c, params: p })).collect();
+    for (role, table) in t.in_process {
+        let mut controller = None;
+        let mut params = BTreeMap::new();
+        for (k, v) in table {
+            match (k.as_str(), v) {
+                ("controller", toml::Value::String(c)) => controller = Some(c),
+                (_, toml::Value::Float(x)) => drop(params.insert(k, x)),
+                (_, toml::Value::Integer(x)) => drop(params.insert(k, x as f64)),
+                (_, other) => return Err(format!("in_process.{role}.{k}: expected a number, got {other}")),
+            }
+        }
+        let controller = controller.ok_or_else(|| format!("in_process.{role}: no `controller`"))?;
+        out.push((role, Candidate { controller, params }));
+    }
+    if out.is_empty() {
+        return Err("no [params.<controller>] or [in_process.<role>] tables".into());
+    }
+    Ok(out)
 }
 
 /// The table as Markdown (mean ± std over the evaluation seeds).

@@ -71,6 +71,14 @@ enum Cmd {
         /// One JSON object per row after the table.
         #[arg(long)]
         json: bool,
+        /// Write the tuned parameters here as a `tuned.toml` (a scenario's `baselines_file`;
+        /// `react-learner evaluate --baselines` reads every row of it).
+        #[arg(long)]
+        tuned_out: Option<std::path::PathBuf>,
+        /// Exit 0 when the study ran but a headroom check failed (the checks still print):
+        /// for pipelines that use the tuned rows, not the model's verdict.
+        #[arg(long)]
+        checks_advisory: bool,
     },
     /// Print benchmark results as JSON lines.
     Bench {
@@ -127,6 +135,8 @@ fn main() -> ExitCode {
             grid,
             out,
             json,
+            tuned_out,
+            checks_advisory,
         }) => {
             let o = headroom::HeadroomOptions {
                 u_mps: u,
@@ -140,7 +150,10 @@ fn main() -> ExitCode {
             };
             let checked = o.validate().and_then(|()| params_with(model, &params));
             match checked.and_then(|p| Ok((p, headroom::grids_from_scenario(&grid)?))) {
-                Ok((p, grids)) => run_headroom(p, &o, &grids, out.as_deref(), json),
+                Ok((p, grids)) => {
+                    let outputs = HeadroomOutputs { table: out, json, tuned: tuned_out, checks_advisory };
+                    run_headroom(p, &o, &grids, &outputs)
+                }
                 Err(e) => {
                     eprintln!("react-wake-sim headroom: {e}");
                     ExitCode::from(2)
@@ -224,12 +237,19 @@ fn params_with(model: ModelVersion, overrides: &[String]) -> Result<WakeParams, 
     Ok(p)
 }
 
+/// Where a headroom study's results go besides the printed table.
+struct HeadroomOutputs {
+    table: Option<String>,
+    json: bool,
+    tuned: Option<std::path::PathBuf>,
+    checks_advisory: bool,
+}
+
 fn run_headroom(
     params: WakeParams,
     o: &headroom::HeadroomOptions,
     grids: &headroom::Grids,
-    out: Option<&str>,
-    json: bool,
+    outputs: &HeadroomOutputs,
 ) -> ExitCode {
     let proto = match react_wake_sim::WakeModel::new(
         params,
@@ -253,20 +273,27 @@ fn run_headroom(
     };
     let table = headroom::markdown(&h);
     print!("{table}");
-    if json {
+    if outputs.json {
         for r in &h.rows {
             println!("{}", serde_json::to_string(r).unwrap_or_default());
         }
     }
     let checks = calibrate::headroom_checks(&h);
     calibrate::print(&checks, false);
-    if let Some(path) = out {
+    if let Some(path) = &outputs.table {
         if let Err(e) = std::fs::write(path, &table) {
             eprintln!("react-wake-sim headroom: writing {path}: {e}");
             return ExitCode::FAILURE;
         }
     }
-    if checks.iter().all(|c| c.pass) {
+    if let Some(path) = &outputs.tuned {
+        let written = headroom::tuned_toml(&h).and_then(|t| std::fs::write(path, t).map_err(|e| e.to_string()));
+        if let Err(e) = written {
+            eprintln!("react-wake-sim headroom: writing {}: {e}", path.display());
+            return ExitCode::FAILURE;
+        }
+    }
+    if outputs.checks_advisory || checks.iter().all(|c| c.pass) {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
