@@ -60,6 +60,38 @@ pub enum Cmd {
         #[arg(long)]
         no_report: bool,
     },
+    /// Reproduce the paper on the simulator: tune the baselines, train REACT, evaluate it
+    /// against them (in-process and on the bus), the open-loop replay, the ablations, offline
+    /// training from 15 and 17 m/s and the sweep from 6 to 36 m/s; writes OUT/REPRODUCTION.md.
+    /// Resumable: a rerun skips finished tasks.
+    ///
+    /// Examples: react reproduce --budget 1h    react reproduce --budget smoke --out /tmp/r --check
+    Reproduce {
+        /// smoke (CI, minutes), 1h or 2h (the main training's wall time), full (the paper's
+        /// 300 episodes; hours).
+        #[arg(long, default_value = "2h")]
+        budget: crate::reproduce::Budget,
+        #[arg(long, default_value = "results")]
+        out: PathBuf,
+        /// The simulated graph the bus runs start.
+        #[arg(long, default_value = "deploy/sim.toml")]
+        deploy: PathBuf,
+        /// Where the scenario files are.
+        #[arg(long, default_value = "scenarios")]
+        scenarios: PathBuf,
+        /// Replace the bus endpoint of every bus run (e.g. tcp/127.0.0.1:7600).
+        #[arg(long)]
+        endpoint: Option<String>,
+        /// Ablation trainings that run at once (each uses one core).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// List the tasks, their commands and which are done; run nothing.
+        #[arg(long)]
+        check: bool,
+        /// Forget what finished earlier and run every task again.
+        #[arg(long)]
+        fresh: bool,
+    },
     /// Compute a run's benchmark table and figures into <run>/report.md.
     Report { run: PathBuf },
     /// Print every sample on a key expression, decoded by its topic's type.
@@ -411,6 +443,10 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Cmd::Run { scenario, deploy, out, seed, sets, endpoint, check, no_report } => {
             let opts = conductor::RunOptions { scenario, deploy, out, seed, sets, endpoint, check, no_report };
             conductor::run(opts).await
+        }
+        Cmd::Reproduce { budget, out, deploy, scenarios, endpoint, jobs, check, fresh } => {
+            let o = crate::reproduce::ReproduceOptions { budget, out, deploy, scenarios, endpoint, jobs, check, fresh };
+            crate::reproduce::run(o).await
         }
         Cmd::Report { run } => {
             let path = report::write_report(&run)?;

@@ -20,6 +20,7 @@ mod plan;
 mod play;
 mod progress;
 mod report;
+mod reproduce;
 mod scenario;
 mod supervisor;
 

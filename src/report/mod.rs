@@ -87,7 +87,46 @@ pub fn write_report(run_dir: &Path) -> anyhow::Result<PathBuf> {
     }
     let path = run_dir.join("report.md");
     std::fs::write(&path, &r.md).with_context(|| format!("writing {}", path.display()))?;
+    write_json(run_dir, &data, &groups)?;
     Ok(path)
+}
+
+/// The benchmark groups, machine-readable (`report.json`): what `react reproduce` and
+/// other tools read instead of parsing the Markdown.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct ReportJson {
+    pub scenario: String,
+    pub protocol: String,
+    pub complete: bool,
+    pub groups: Vec<GroupJson>,
+}
+
+/// One row of the benchmark table.
+#[derive(Debug, serde::Serialize, serde::Deserialize)]
+pub struct GroupJson {
+    pub label: String,
+    pub u_inf_mps: f64,
+    pub summary: Summary,
+    pub actuation: ActuationSummary,
+}
+
+fn write_json(run_dir: &Path, data: &RunData, groups: &[Group]) -> anyhow::Result<()> {
+    let j = ReportJson {
+        scenario: data.log.scenario.clone(),
+        protocol: format!("{:?}", data.log.protocol).to_lowercase(),
+        complete: data.log.complete,
+        groups: groups
+            .iter()
+            .map(|g| GroupJson {
+                label: g.label.clone(),
+                u_inf_mps: g.u_inf_mps,
+                summary: g.summary,
+                actuation: g.actuation,
+            })
+            .collect(),
+    };
+    let path = run_dir.join("report.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&j)?).with_context(|| format!("writing {}", path.display()))
 }
 
 fn header(r: &mut Report<'_>) {

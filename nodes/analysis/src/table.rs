@@ -34,7 +34,9 @@ fn metrics(s: &Summary) -> [Option<Stat>; 5] {
     [s.st_max, s.delta_drag_pct, s.delta_pressure_pct, s.actuation_pct_of_saved, s.e_net_10min_j]
 }
 
-pub(crate) fn cell(stat: Option<Stat>, row_n: usize, decimals: usize) -> String {
+/// One table cell: `mean ± std` (just the mean for one repeat), `(n=k)` when the metric
+/// had fewer repeats than the row.
+pub fn cell(stat: Option<Stat>, row_n: usize, decimals: usize) -> String {
     match stat {
         Some(s) if s.mean.is_finite() && s.std.is_finite() => {
             let mut c = if s.n > 1 {

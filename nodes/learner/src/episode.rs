@@ -82,6 +82,9 @@ struct Baseline {
 #[derive(Debug)]
 struct Interaction {
     episode: u64,
+    /// The baseline phase before it, taken when it starts (the next baseline may begin
+    /// before this interaction's last frames are in, as in a paired benchmark).
+    baseline: Option<Baseline>,
     start: u64,
     end: Option<u64>,
     frames: Vec<Option<SensorFrame>>,
@@ -123,6 +126,7 @@ impl Assembler {
             {
                 self.current = Some(Interaction {
                     episode: e.episode,
+                    baseline: self.baseline.take(),
                     start: e.seq,
                     end: None,
                     frames: Vec::with_capacity(e.phase_ticks as usize + 1),
@@ -189,7 +193,7 @@ impl Assembler {
     fn build(&mut self, c: Interaction, end: u64) -> Result<RecordedEpisode, EpisodeError> {
         let episode = c.episode;
         // A baseline serves the one interaction after it.
-        let (baseline_abs_cd, baseline_drag) = match self.baseline.take() {
+        let (baseline_abs_cd, baseline_drag) = match c.baseline {
             Some(b) if b.episode == episode && b.n > 0 && b.start < c.start => {
                 (b.sum_abs_cd / b.n as f64, b.sum_drag / b.n as f64)
             }
@@ -383,5 +387,40 @@ mod tests {
         }
         a.on_event(&event(4, EpisodePhase::Interaction, PhaseEvent::End, 51));
         assert!(matches!(a.take_ready(60, false).unwrap(), Err(EpisodeError::Gaps { episode: 4, .. })));
+    }
+
+    /// A paired benchmark: the next reference phase starts right after a controlled one,
+    /// before that one's settle ticks have passed; each controlled phase keeps its own
+    /// reference.
+    #[test]
+    fn back_to_back_reference_and_evaluation_phases_each_keep_their_baseline() {
+        let mut a = assembler();
+        a.config.include_evaluation = true;
+        let mut built = Vec::new();
+        for (k, drag) in [(0u64, 1.4f32), (1, 1.6)] {
+            let t0 = k * 21;
+            a.on_event(&event(0, EpisodePhase::Baseline, PhaseEvent::Start, t0));
+            for s in t0..t0 + 10 {
+                a.on_frame(&frame(s, drag));
+                if let Some(e) = a.take_ready(s, false) {
+                    built.push(e);
+                }
+            }
+            a.on_event(&event(0, EpisodePhase::Baseline, PhaseEvent::End, t0 + 10));
+            a.on_event(&event(0, EpisodePhase::Evaluation, PhaseEvent::Start, t0 + 10));
+            for s in t0 + 10..=t0 + 20 {
+                a.on_frame(&frame(s, drag));
+                a.on_command(&cmd(s, 0.1));
+            }
+            a.on_event(&event(0, EpisodePhase::Evaluation, PhaseEvent::End, t0 + 20));
+        }
+        built.extend(a.take_ready(0, true));
+        let episodes: Vec<RecordedEpisode> = built.into_iter().collect::<Result<_, _>>().unwrap();
+        assert_eq!(episodes.len(), 2);
+        let ratio = episodes[1].baseline_abs_cd / episodes[0].baseline_abs_cd;
+        assert!((ratio - 1.6 / 1.4).abs() < 1e-4, "second reference's drag: ratio {ratio}");
+        for e in &episodes {
+            assert!(e.drag_change_pct.abs() < 1e-3, "each phase against its own reference: {}", e.drag_change_pct);
+        }
     }
 }

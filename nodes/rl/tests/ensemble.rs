@@ -120,3 +120,17 @@ fn aggregation_configs_are_validated() {
     assert_eq!(a, TargetAggregation::Pessimism { subset: 2, beta: 0.5 });
     assert!(serde_json::from_str::<TargetAggregation>(r#"{"kind":"redq","subset":2,"m":1}"#).is_err());
 }
+
+#[test]
+fn aggregations_parse_from_their_command_line_form() {
+    assert_eq!("min".parse::<TargetAggregation>().unwrap(), TargetAggregation::Min);
+    assert_eq!("redq:2".parse::<TargetAggregation>().unwrap(), TargetAggregation::Redq { subset: 2 });
+    assert_eq!(
+        "pessimism:3:0.5".parse::<TargetAggregation>().unwrap(),
+        TargetAggregation::Pessimism { subset: 3, beta: 0.5 }
+    );
+    for bad in ["max", "redq", "redq:x", "pessimism:2", "pessimism:2:b", "min:1"] {
+        let e = bad.parse::<TargetAggregation>().unwrap_err();
+        assert!(e.contains(bad), "{bad}: {e}");
+    }
+}

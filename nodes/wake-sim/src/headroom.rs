@@ -558,6 +558,35 @@ mod tests {
         assert!((x[0] - 1.5).abs() < 1e-3 && (x[1] + 0.5).abs() < 1e-3 && fx < 1e-5, "{x:?} {fx}");
     }
 
+    /// Every tuned row comes back from its tuned.toml with its controller and parameters;
+    /// a bus scenario reads the policy server's baselines from the same file.
+    #[test]
+    fn tuned_toml_round_trips_every_row() {
+        let row =
+            |role: &str, c: Candidate| Row { role: role.into(), candidate: c, tuned_score: 1.0, runs: Vec::new() };
+        let h = Headroom {
+            options: HeadroomOptions::default(),
+            rows: vec![
+                row("filtered", Candidate::new("filtered", &[("gain", 20.0), ("corner_hz", 4.0), ("offset", 0.4)])),
+                row("static", Candidate::new("static", &[("offset", 0.6)])),
+                row("estimator", Candidate::new("estimator", &[("gain", 10.0)])),
+                row("privileged-replay", Candidate::new("replay", &[])),
+            ],
+        };
+        let text = tuned_toml(&h).unwrap();
+        let back = candidates_from_tuned(&text).unwrap();
+        assert_eq!(back.len(), 3, "the replay row is not a controller: {text}");
+        for r in h.rows.iter().take(3) {
+            let (_, c) = back.iter().find(|(role, _)| *role == r.role).unwrap();
+            assert_eq!(c, &r.candidate, "{}", r.role);
+        }
+        let bus: toml::Table = toml::from_str(&text).unwrap();
+        let params = bus["params"].as_table().unwrap();
+        assert_eq!(params.keys().collect::<Vec<_>>(), vec!["filtered"], "only the policy server's laws: {text}");
+        assert!(candidates_from_tuned("[in_process.x]\ngain = 1.0\n").unwrap_err().contains("no `controller`"));
+        assert!(candidates_from_tuned("").is_err());
+    }
+
     #[test]
     fn a_grid_is_the_product_of_its_values() {
         let grid: BTreeMap<String, Vec<f64>> =
