@@ -7,7 +7,7 @@ CARGO ?= cargo
 ENV = venv="$$(scripts/setup.sh)" && export VIRTUAL_ENV="$$venv" PATH="$$venv/bin:$$PATH" \
       LIBTORCH_USE_PYTORCH=1 REACT_PYTHON="$$venv/bin/python"
 
-.PHONY: all setup build test lint bench faults run clean
+.PHONY: all setup build test lint bench faults run reproduce clean
 
 all: build
 
@@ -42,6 +42,13 @@ SOAK ?= 600
 faults:
 	@$(ENV) && $(CARGO) build --release --workspace --bins && \
 	  mkdir -p runs && ./target/release/react faults --soak-seconds $(SOAK) --markdown runs/faults-table.md --trace runs/faults-soak-worst.jsonl
+
+# The paper's experiments on the simulator, resumable (README "Reproducing the paper");
+# BUDGET=smoke|1h|2h|full, results in results/REPRODUCTION.md.
+BUDGET ?= 2h
+reproduce:
+	@$(ENV) && $(CARGO) build --release --workspace --bins && \
+	  ./target/release/react reproduce --budget $(BUDGET)
 
 # The main job: the simulated tunnel (see README).
 run:

@@ -145,6 +145,14 @@ async fn every_controller_answers_every_lockstep_tick_and_a_release_swaps_in_bet
                 "no command for 30 s after {} ticks; sim:\n{}\nserver:\n{}", by_seq.len(), sim.output(), server.output()),
         }
     }
+    // The last ticks' setpoints may still be on their way when the last command arrives.
+    let drain_until = tokio::time::Instant::now() + Duration::from_secs(5);
+    while sp_count < total - 1 && tokio::time::Instant::now() < drain_until {
+        if let Ok(Some(s)) = tokio::time::timeout(Duration::from_millis(500), setpoints.recv()).await {
+            assert!(s.msg.action.iter().all(|a| a.is_finite()));
+            sp_count += 1;
+        }
+    }
     let seqs: Vec<u64> = by_seq.keys().copied().collect();
     assert_eq!(seqs, (1..=total).collect::<Vec<_>>(), "every frame answered, in order, none twice");
     // Each controller ran (a switch lands within a few ticks of its announcement).

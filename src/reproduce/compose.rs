@@ -240,8 +240,9 @@ fn training(md: &mut String, l: &Layout, best: Option<&(String, f64)>) {
         .unwrap_or((0, f64::NAN));
     let _ = writeln!(
         md,
-        "{} loops of episodes, {} updates in {:.1} min; last {window}: return {:.1}, ΔD {:+.2} % (stochastic policy), α {:.3}. \
-         Best {window}-loop mean ΔD {:+.2} % at {:.1} min (time to best).",
+        "{} loops (one episode on each in-process simulator per loop), {} updates in {:.1} min; mean of the last {window} loops: \
+         return {:.1}, ΔD {:+.2} % (stochastic policy); α {:.3} at the end. Best {window}-loop mean ΔD {:+.2} % at {:.1} min \
+         (time to best).",
         curve.len(),
         last.updates,
         last.wall_s / 60.0,
@@ -348,7 +349,7 @@ fn regime(a: &ActuationSummary) -> &'static str {
     let us = mean(a.sym_mean);
     let sa = mean(a.anti_std);
     let corr = mean(a.anti_cop_corr).abs();
-    if us > 0.3 && (sa < 0.05 || !(corr >= 0.3)) {
+    if us > 0.3 && (sa < 0.05 || corr.is_nan() || corr < 0.3) {
         "mean-flow"
     } else {
         "feedback"

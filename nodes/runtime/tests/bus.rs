@@ -52,8 +52,11 @@ async fn pub_sub_roundtrip(publisher_bus: Bus, subscriber_bus: Bus) {
     let base = first.msg.seq + 1;
     // Drain anything still in flight from the discovery loop.
     while let Ok(Some(_)) = tokio::time::timeout(Duration::from_millis(100), sub.recv()).await {}
+    // At about the loop's rate: frames use the drop-on-congestion policy, so a burst with
+    // no spacing on a loaded machine may lose some by design (seen once in a full suite run).
     for i in 0..50 {
         publisher.put(&frame(base + 1000 + i)).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(2)).await;
     }
     for i in 0..50 {
         let r = tokio::time::timeout(WAIT, sub.recv()).await.unwrap().unwrap();
