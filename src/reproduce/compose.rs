@@ -7,7 +7,8 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use react_analysis::actuation::{render_actuation_table, render_state_action_table, ActuationSummary, StateActionMap};
-use react_analysis::metrics::{Stat, Summary};
+use react_analysis::evaluation::EvalRow;
+use react_analysis::metrics::Stat;
 use react_analysis::table::{cell, render_table, TableRow};
 use serde::Deserialize;
 
@@ -27,18 +28,6 @@ const PAPER: [(&str, &str, &str, &str, &str, &str); 4] = [
 /// symmetric deflection (the estimator and the privileged law are references the policy
 /// server cannot run).
 const BASELINES: [&str; 4] = ["filtered", "loop-shaped", "proportional", "static"];
-
-/// A row of `react-learner evaluate`'s JSON (the fields read here).
-#[derive(Debug, Deserialize)]
-pub struct EvalRow {
-    pub role: String,
-    pub source: String,
-    pub u_mps: f64,
-    pub summary: Summary,
-    pub actuation: ActuationSummary,
-    pub state_action: Option<StateActionMap>,
-    pub neutral_ticks: usize,
-}
 
 #[derive(Debug, Deserialize)]
 struct Evaluation {

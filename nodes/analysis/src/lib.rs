@@ -14,6 +14,7 @@
 
 pub mod actuation;
 mod error;
+pub mod evaluation;
 pub mod figures;
 pub mod flow;
 pub mod metrics;

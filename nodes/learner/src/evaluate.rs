@@ -15,6 +15,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use react_analysis::actuation::{render_actuation_table, Actuation, ActuationSummary, StateActionMap};
+use react_analysis::evaluation::EvalRow;
 use react_analysis::metrics::{Stat, Summary};
 use react_analysis::table::{render_table, TableRow};
 use react_messages::rig::RigGeometry;
@@ -71,28 +72,6 @@ impl EvaluateOptions {
         }
         Ok(())
     }
-}
-
-/// One controller at one speed.
-#[derive(Debug, Clone, Serialize)]
-pub struct EvalRow {
-    /// The policy's label, or the baseline's role in `tuned.toml`.
-    pub role: String,
-    /// `policy` or the baseline's controller.
-    pub controller: String,
-    /// The checkpoint, or the baseline's parameters.
-    pub source: String,
-    pub u_mps: f64,
-    /// The report's conventions: ΔD negative = less drag, ΔP positive = recovery.
-    pub summary: Summary,
-    pub actuation: ActuationSummary,
-    /// Over every run of the row together.
-    pub state_action: Option<StateActionMap>,
-    /// Ticks at which the controller gave no finite action (neutral was held instead).
-    pub neutral_ticks: usize,
-    /// The runs themselves (not written: their ΔD has the opposite sign convention).
-    #[serde(skip)]
-    pub runs: Vec<Paired>,
 }
 
 /// Everything one evaluation measured.
@@ -211,7 +190,6 @@ fn row(
         actuation,
         state_action,
         neutral_ticks: neutral,
-        runs,
     })
 }
 
