@@ -56,9 +56,29 @@ pub struct CurvePoint {
     pub critic_loss: f64,
     pub actor_loss: f64,
     pub alpha: f64,
+    /// The policy's entropy `−E[log π]` over the update batches.
+    pub entropy: f64,
     /// Std of Q across the ensemble (critic disagreement).
     pub disagreement: f64,
     pub updates: u64,
+    /// Mean over the envs of the interaction's mean symmetric command `(a_l + a_r)/2`
+    /// (where the policy holds the flaps: near ±1 is near saturation).
+    pub sym_mean: f64,
+    /// Mean over the envs of the std of the antisymmetric command `(a_l − a_r)/2`.
+    pub anti_std: f64,
+}
+
+/// `(⟨u_s⟩, std u_a)` of the episodes' commands, averaged over the episodes.
+fn command_moments(eps: &[RecordedEpisode]) -> (f64, f64) {
+    let one = |e: &RecordedEpisode| {
+        let n = e.actions.len().max(1) as f64;
+        let sym = e.actions.iter().map(|a| f64::from(a[0] + a[1]) / 2.0).sum::<f64>() / n;
+        let anti: Vec<f64> = e.actions.iter().map(|a| f64::from(a[0] - a[1]) / 2.0).collect();
+        let m = anti.iter().sum::<f64>() / n;
+        (sym, (anti.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt())
+    };
+    let n = eps.len().max(1) as f64;
+    eps.iter().map(one).fold((0.0, 0.0), |(s, a), (s1, a1)| (s + s1 / n, a + a1 / n))
 }
 
 struct Env {
@@ -124,6 +144,7 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
         let n = eps.len().max(1) as f64;
         let ret = eps.iter().map(RecordedEpisode::episode_return).sum::<f64>() / n;
         let dd = eps.iter().map(|e| e.drag_change_pct).sum::<f64>() / n;
+        let (sym_mean, anti_std) = command_moments(&eps);
         for e in &eps {
             trainer.add(e)?;
         }
@@ -136,13 +157,16 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
             critic_loss: s.critic_loss,
             actor_loss: s.actor_loss,
             alpha: s.alpha,
+            entropy: s.entropy,
             disagreement: s.disagreement,
             updates: trainer.updates_done(),
+            sym_mean,
+            anti_std,
         };
         writeln!(curve_file, "{}", serde_json::to_string(&p)?)?;
         bar.set_position(episode as u64);
         bar.set_message(format!(
-            "return {ret:+.3}  ΔD {dd:+.2} %  critic disagreement {:.3}  α {:.3}  {:.0} s",
+            "return {ret:+.3}  ΔD {dd:+.2} %  u_s {sym_mean:+.2}  critic disagreement {:.3}  α {:.3}  {:.0} s",
             p.disagreement, p.alpha, p.wall_s
         ));
         info!(
@@ -276,4 +300,32 @@ fn plot(curve: &[CurvePoint], out: &std::path::Path) -> anyhow::Result<()> {
     };
     learning_curve_png(out.join("learning-curve.png"), &c)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn episode(actions: Vec<[f32; 2]>) -> RecordedEpisode {
+        RecordedEpisode {
+            episode: 1,
+            obs: Vec::new(),
+            rewards: vec![0.0; actions.len()],
+            actions,
+            gaps: 0,
+            baseline_abs_cd: 0.25,
+            u_inf_mps: 15.0,
+            drag_change_pct: 0.0,
+            first_seq: 0,
+        }
+    }
+
+    #[test]
+    fn command_moments_are_the_symmetric_mean_and_antisymmetric_std_over_envs() {
+        // u_s = 0.75 throughout, u_a = ±0.25 (std 0.25); the second env holds neutral.
+        let eps = [episode(vec![[1.0, 0.5], [0.5, 1.0]]), episode(vec![[0.0, 0.0], [0.0, 0.0]])];
+        let (sym, anti) = command_moments(&eps);
+        assert!((sym - 0.375).abs() < 1e-9, "{sym}");
+        assert!((anti - 0.125).abs() < 1e-9, "{anti}");
+    }
 }

@@ -72,6 +72,10 @@ enum Cmd {
         /// A fixed temperature α instead of the automatic one.
         #[arg(long)]
         alpha: Option<f64>,
+        /// Weight of E[Σ μ²] on the actor's pre-tanh mean (SAC v1 used 1e-3) [default: 0,
+        /// the lab's].
+        #[arg(long)]
+        mean_penalty: Option<f64>,
         /// Feed the actor raw Cp, as the lab did (no running observation normaliser).
         #[arg(long)]
         no_obs_norm: bool,
@@ -158,10 +162,12 @@ fn main() -> ExitCode {
             checkpoint_every,
             target_entropy,
             alpha,
+            mean_penalty,
             no_obs_norm,
             exploration,
         } => TrainerConfig::preset(&preset, &critic, seed)
             .and_then(|t| t.with_temperature(target_entropy, alpha))
+            .and_then(|t| t.with_mean_penalty(mean_penalty))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))
             .and_then(|t| t.with_ensemble(critics, aggregation))
             .and_then(|trainer| {

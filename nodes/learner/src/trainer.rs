@@ -122,6 +122,17 @@ impl TrainerConfig {
         Ok(self)
     }
 
+    /// The preset's SAC settings with a penalty on the actor's pre-tanh mean
+    /// ([`react_rl::SacConfig::mean_penalty`]).
+    pub fn with_mean_penalty(mut self, weight: Option<f64>) -> anyhow::Result<Self> {
+        let Some(w) = weight else { return Ok(self) };
+        let mut s = self.sac_config()?;
+        s.mean_penalty = w;
+        self.sac = Some(s);
+        self.validate()?;
+        Ok(self)
+    }
+
     /// The preset's SAC settings with the observation normaliser on or off.
     pub fn with_obs_norm(mut self, on: bool) -> anyhow::Result<Self> {
         let mut s = self.sac_config()?;
@@ -380,8 +391,9 @@ impl Trainer {
             None => format!("target entropy {}", self.sac.target_entropy()),
         };
         let norm = if s.normalise_observations { "taps normalised" } else { "raw Cp" };
+        let penalty = if s.mean_penalty > 0.0 { format!(", mean penalty {}", s.mean_penalty) } else { String::new() };
         format!(
-            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}",
+            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}",
             self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch
         )
     }

@@ -220,3 +220,26 @@ fn the_learner_can_move_to_another_thread() {
     send::<ReplayBuffer>();
     send::<Box<dyn react_rl::Critic>>();
 }
+
+#[test]
+fn the_mean_penalty_pulls_a_saturated_policy_back_towards_the_centre() {
+    let _serial = serial();
+    let buf = replay(2, 30, 4);
+    // μ = 2 everywhere (tanh 2 = 0.96, where the critics' gradient is attenuated 14×).
+    let mean_after = |penalty: f64| {
+        let mut sac = small_sac(SacConfig { mean_penalty: penalty, ..config() }, CriticKind::Mlp);
+        pin_policy(&sac.actor, 2.0, -2.0);
+        let first = sac.update_from(&buf, 1).unwrap().remove(0);
+        sac.update_from(&buf, 300).unwrap();
+        let b = buf.sample(&sac.sample_spec(), &mut <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(0), Device::Cpu).unwrap();
+        let (mu, _, _) = sac.actor.forward(&b.obs, &b.prev_action, &sac.actor.zero_state(b.dims().0));
+        (first.mean_penalty, mu.abs().mean(Kind::Double).double_value(&[]))
+    };
+    let (off_stat, off_mu) = mean_after(0.0);
+    let (on_stat, on_mu) = mean_after(1.0);
+    assert!(off_stat.is_none());
+    // E[Σ μ²] at the pinned policy: 2 flaps × 2².
+    let on_stat = on_stat.expect("reported when on");
+    assert!((on_stat - 8.0).abs() < 1e-4, "{on_stat}");
+    assert!(on_mu < 0.7 * off_mu, "penalised mean {on_mu} against unpenalised {off_mu}");
+}

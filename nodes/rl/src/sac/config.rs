@@ -70,6 +70,13 @@ pub struct SacConfig {
     /// Weight of the behaviour-cloning term `mean((ã − a_data)²)` in the actor loss, `ã`
     /// the policy's sampled action (as the lab); 0 = off (online).
     pub bc_weight: f64,
+    /// Weight of `E[Σ μ²]`, the actor's pre-tanh mean, in the actor loss (SAC v1's mean
+    /// regulariser, 1e-3 there); 0 = off (the lab's). Near saturation `tanh′(μ)` is
+    /// small, so the critics' gradient hardly moves a saturated command back, while
+    /// the entropy term's `−log(1 − tanh²)` pushes with a constant force: this term
+    /// adds a pull towards the centre that grows with |μ|.
+    #[serde(default)]
+    pub mean_penalty: f64,
     /// Merge every episode added into the actor's running observation statistics (taps
     /// only: `obs::NORMALISED_CHANNELS`). Not the lab's (it fed raw Cp: a ±0.025
     /// asymmetry signal beside a mean of −0.1 and a context value ≈ 2); `false` is.
@@ -103,6 +110,7 @@ impl SacConfig {
             target_entropy: None,
             fixed_alpha: None,
             bc_weight: 0.0,
+            mean_penalty: 0.0,
             normalise_observations: true,
             max_grad_norm: None,
             seed: 0,
@@ -204,6 +212,7 @@ impl SacConfig {
             check_real("fixed_alpha", a, 0.0, 1e6)?;
         }
         check_real("bc_weight", self.bc_weight, 0.0, 1e6)?;
+        check_real("mean_penalty", self.mean_penalty, 0.0, 1e6)?;
         if let Some(g) = self.max_grad_norm {
             check_real("max_grad_norm", g, 1e-12, 1e12)?;
         }

@@ -15,7 +15,7 @@
 //!    masked MSE to `y`; one Adam step per critic;
 //! 4. actor: the updated critics' sequence contexts (no gradient; they do not depend on
 //!    the current action) and their heads at `ã_t`: loss `E[α log π − min_i Q_i] +
-//!    w_bc·E[(ã − a_data)²]`;
+//!    w_bc·E[(ã − a_data)²] + w_μ·E[Σ μ²]`;
 //! 5. temperature (when not fixed): loss `−log α · E[log π + H̄]`, `H̄` the lab's target
 //!    in our units by default ([`config::lab_target_entropy`]);
 //! 6. Polyak step of the targets.
@@ -86,6 +86,9 @@ pub struct UpdateStats {
     /// The behaviour-cloning term (before its weight), when on.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub bc_loss: Option<f64>,
+    /// `E[Σ μ²]` of the actor's pre-tanh mean (before its weight), when penalised.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mean_penalty: Option<f64>,
     /// Target critics that entered the aggregation.
     pub target_critics: Vec<usize>,
     /// Transitions in the losses.
@@ -302,6 +305,11 @@ impl Sac {
             actor_loss = &actor_loss + &bc * self.config.bc_weight;
             bc.double_value(&[])
         });
+        let mean_penalty = (self.config.mean_penalty > 0.0).then(|| {
+            let m = masked_mean(&mean.narrow(1, 0, s).square().sum_dim_intlist(-1, true, Kind::Float), &mask);
+            actor_loss = &actor_loss + &m * self.config.mean_penalty;
+            m.double_value(&[])
+        });
         self.actor_opt.zero_grad();
         crate::scan::backward(&actor_loss);
         self.actor_opt.step();
@@ -333,6 +341,7 @@ impl Sac {
             q_std,
             target_mean: masked_mean(&y, &mask).double_value(&[]),
             bc_loss,
+            mean_penalty,
             target_critics,
             transitions: transitions as u64,
         })
