@@ -114,6 +114,21 @@ enum Cmd {
         #[arg(long, default_value = "runs/evaluate")]
         out: PathBuf,
     },
+    /// What a learner's critics believe along the symmetric command: min_i Q_i(s, (u, u))
+    /// at replayed states for u over [−1, 1], beside where its actor holds the flaps (JSON
+    /// lines: one per grid point, then a summary).
+    ///
+    /// Example: react-learner probe --state results/train/learner --points 21
+    Probe {
+        /// A learner state directory (OUT/learner of `train`).
+        #[arg(long)]
+        state: PathBuf,
+        #[arg(long, default_value_t = 21)]
+        points: usize,
+        /// Batches of replayed states (each as the update samples it).
+        #[arg(long, default_value_t = 4)]
+        batches: usize,
+    },
     /// Critic-ensemble update and scan throughput (fused, chunked, naive scan) and actor batch inference (JSON lines).
     Bench {
         #[arg(long, default_value = "small", value_parser = ["paper", "small"])]
@@ -217,6 +232,7 @@ fn main() -> ExitCode {
                 react_learner::evaluate::write(&e, &out)
             })
         }
+        Cmd::Probe { state, points, batches } => probe(&state, points, batches),
         Cmd::Bench { preset, batch, seq_len, no_naive, no_chunked } => {
             react_learner::trainer::bench(&preset, batch, seq_len, !no_naive, !no_chunked)
         }
@@ -228,6 +244,20 @@ fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+fn probe(state: &std::path::Path, points: usize, batches: usize) -> anyhow::Result<()> {
+    let mut trainer = react_learner::trainer::Trainer::load(state)?;
+    let p = trainer.probe_symmetric(batches, points)?;
+    for point in &p.points {
+        println!("{}", serde_json::to_string(point)?);
+    }
+    let best = p.best().map(|b| b.u_s);
+    println!(
+        "{}",
+        serde_json::json!({ "critics_best_u_s": best, "policy_u_s": p.policy_u_s, "states": p.states })
+    );
+    Ok(())
 }
 
 /// `LABEL=PATH`.

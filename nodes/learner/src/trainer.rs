@@ -481,6 +481,13 @@ impl Trainer {
         })
     }
 
+    /// The critics along the symmetric command at `batches` batches of replayed states
+    /// ([`react_rl::sac::Probe`]); changes nothing but the learner's RNG position.
+    pub fn probe_symmetric(&mut self, batches: usize, points: usize) -> anyhow::Result<react_rl::sac::Probe> {
+        anyhow::ensure!(!self.replay.is_empty(), "the replay buffer is empty");
+        Ok(self.sac.probe_symmetric(&self.replay, batches, points)?)
+    }
+
     /// The current actor as a policy checkpoint (what the policy server loads).
     pub fn policy_checkpoint(&self, version: u64, provenance: Provenance) -> anyhow::Result<Checkpoint> {
         Ok(Checkpoint::from_actor(&self.sac.actor, version, provenance)?)

@@ -243,3 +243,33 @@ fn the_mean_penalty_pulls_a_saturated_policy_back_towards_the_centre() {
     assert!((on_stat - 8.0).abs() < 1e-4, "{on_stat}");
     assert!(on_mu < 0.7 * off_mu, "penalised mean {on_mu} against unpenalised {off_mu}");
 }
+
+#[test]
+fn the_probe_finds_the_symmetric_command_the_reward_prefers() {
+    let _serial = serial();
+    // Uniform commands; the reward prefers both flaps at 0.5:
+    // r = −(a_l − 0.5)² − (a_r − 0.5)². With γ = 0 a critic regresses r on (s, a).
+    tch::manual_seed(5);
+    let l = 200usize;
+    let mut buf = ReplayBuffer::new(1 << 26);
+    for id in 0..8 {
+        // Constant states: the critic cannot tell transitions apart but by their command.
+        let obs = vec![0.1f32; (l + 1) * 65];
+        let act = Vec::<f32>::try_from(Tensor::rand([l as i64 * 2], (Kind::Float, Device::Cpu)) * 2 - 1).unwrap();
+        let rew: Vec<f32> = act.chunks(2).map(|a| -(a[0] - 0.5).powi(2) - (a[1] - 0.5).powi(2)).collect();
+        let meta = EpisodeMeta { id, speed_mps: 15.0, policy_version: 0, source: "test".into(), terminal: false };
+        buf.push(Episode::new(&obs, &act, &rew, (65, 2), meta).unwrap()).unwrap();
+    }
+    let cfg = SacConfig { gamma: 0.0, lr_critic: 3e-3, ..config() };
+    let mut sac = small_sac(cfg, CriticKind::Mlp);
+    sac.update_from(&buf, 2000).unwrap();
+    let probe = sac.probe_symmetric(&buf, 4, 21).unwrap();
+    assert_eq!(probe.points.len(), 21);
+    assert_eq!((probe.points[0].u_s, probe.points[20].u_s), (-1.0, 1.0));
+    let best = probe.best().unwrap();
+    assert!((best.u_s - 0.5).abs() <= 0.2, "critics peak at {best:?}: {:?}", probe.points);
+    // The curve falls away from the peak on both sides.
+    assert!(probe.points[0].q_min < best.q_min - 0.5 && probe.points[20].q_min < best.q_min - 0.1, "{probe:?}");
+    assert!(probe.states > 0 && probe.policy_u_s.abs() < 1.0);
+    assert!(sac.probe_symmetric(&buf, 4, 1).is_err());
+}

@@ -26,9 +26,11 @@
 
 mod batch;
 mod config;
+mod probe;
 mod state;
 
 pub use batch::Batch;
+pub use probe::{Probe, ProbePoint};
 pub use config::{lab_target_entropy, RewardStandardisation, SacConfig, LAB_ACTION_RANGE, LAB_BC_WEIGHT};
 pub use state::{LearnerMeta, LEARNER_FORMAT};
 
