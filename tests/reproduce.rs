@@ -96,10 +96,14 @@ fn the_smoke_pipeline_writes_every_table_and_resumes() {
     assert!(status.success(), "{status}\n{log}");
     let skipped = log.lines().filter(|l| l.contains("done earlier")).count();
     assert_eq!(skipped, 19, "every task but compose skipped:\n{log}");
-    // A changed command (here the bus endpoint) reruns its task and everything after it.
+    // A changed command (here the bus endpoint) reruns the bus runs and what reads them.
     let (status, log) = reproduce(&out, &free_endpoint(), &["--check"]);
     assert!(status.success(), "{status}\n{log}");
-    let to_run: Vec<&str> = log.lines().filter(|l| l.contains(" to run ")).collect();
-    assert_eq!(to_run.len(), 15, "bus-benchmark (task 6) and the 14 after it:\n{log}");
-    assert!(to_run[0].contains("bus-benchmark"), "{to_run:?}");
+    let to_run: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains(" to run "))
+        .filter_map(|l| l.split_whitespace().nth(1))
+        .collect();
+    let expected = ["bus-benchmark", "bus-replay", "record-15-17", "offline", "evaluate-reynolds", "compose"];
+    assert_eq!(to_run, expected, "\n{log}");
 }

@@ -1,6 +1,7 @@
 //! Runs the tasks in order, each child's output in `logs/<task>.log`, a stamp in
 //! `.state/<task>.json` when it succeeds. A rerun skips every task whose stamp names the
-//! same command, and restarts the others from an empty folder. Ctrl-C forwards SIGINT to
+//! same command, whose proof holds and whose needed tasks are skipped too, and restarts
+//! the others from an empty folder. Ctrl-C forwards SIGINT to
 //! the running children (a `react run` then stops its graph cleanly), waits for them and
 //! leaves no stamp for what was interrupted.
 
@@ -63,17 +64,16 @@ impl Runner {
         }
     }
 
-    /// Which tasks can be skipped: a task is done when its stamp names the same command and
-    /// nothing before its batch has to run (a task that runs again may change what every
-    /// later one reads).
+    /// Which tasks can be skipped: a task is done when its stamp names the same command,
+    /// its proof (if any) still holds, and none of the tasks it needs has to run.
     pub fn states(&self, tasks: &[Task]) -> Vec<Option<Stamp>> {
-        let mut out = Vec::with_capacity(tasks.len());
-        let mut dirty = false;
-        for batch in batches(tasks) {
-            let states: Vec<Option<Stamp>> =
-                batch.clone().map(|i| if dirty { None } else { self.stamp(&tasks[i]) }).collect();
-            dirty |= states.iter().any(Option::is_none);
-            out.extend(states);
+        let mut out: Vec<Option<Stamp>> = Vec::with_capacity(tasks.len());
+        for t in tasks {
+            let upstream_runs = t.needs.iter().any(|n| {
+                tasks[..out.len()].iter().position(|x| &x.name == n).is_none_or(|j| out[j].is_none())
+            });
+            let proven = t.proof.as_ref().is_none_or(super::stages::Proof::holds);
+            out.push(if upstream_runs || !proven { None } else { self.stamp(t) });
         }
         out
     }
@@ -312,8 +312,12 @@ mod tests {
         assert!(raw["base_dir"].as_str().unwrap().ends_with("deploy"), "relative paths resolve against the original");
     }
 
+    fn done(states: &[Option<Stamp>], tasks: &[Task]) -> Vec<String> {
+        tasks.iter().zip(states).filter(|(_, s)| s.is_some()).map(|(t, _)| t.name.clone()).collect()
+    }
+
     #[test]
-    fn a_changed_command_reruns_its_task_and_every_later_one() {
+    fn a_rerun_redoes_a_changed_or_unproven_task_and_only_what_reads_it() {
         let dir = tempfile::tempdir().unwrap();
         let layout = Layout {
             out: dir.path().into(),
@@ -323,26 +327,37 @@ mod tests {
             budget: "smoke".into(),
         };
         let tasks = super::super::stages::tasks(&"smoke".parse().unwrap(), &layout);
-        let runner = Runner::new(layout, "/bin".into(), 2, tasks.len());
+        let runner = Runner::new(layout.clone(), "/bin".into(), 2, tasks.len());
         for t in &tasks {
             runner.write_stamp(t, 1.0).unwrap();
         }
-        let states = runner.states(&tasks);
-        let compose = tasks.len() - 1;
-        assert!(states[..compose].iter().all(Option::is_some), "every stamped task is done");
-        assert!(states[compose].is_none(), "the report is always written again");
-        // An ablation's stamp from another command: it reruns, its group-mates stay done,
-        // everything after the group reruns.
+        // Stamps alone: the manifests and the recordings are not on disk.
+        let names: Vec<String> = tasks.iter().map(|t| t.name.clone()).collect();
+        let not_done = |states: &[Option<Stamp>]| -> Vec<String> {
+            let d = done(states, &tasks);
+            names.iter().filter(|n| !d.contains(n)).cloned().collect()
+        };
+        let missing = not_done(&runner.states(&tasks));
+        for n in ["manifest-policy", "bus-benchmark", "bus-replay", "record-15-17", "offline", "evaluate-reynolds"] {
+            assert!(missing.contains(&n.to_string()), "{n} must rerun without its inputs: {missing:?}");
+        }
+        assert!(!missing.iter().any(|n| n.starts_with("ablation-") || n == "train" || n == "evaluate"), "{missing:?}");
+        for f in ["deploy/policy.toml", "deploy/policy-stochastic.toml", "record-15-17/run/r.mcap"] {
+            let p = layout.path(f);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, "x").unwrap();
+        }
+        assert_eq!(not_done(&runner.states(&tasks)), ["compose"], "every stamped and proven task is done");
+        // An ablation's stamp from another command: it and the ablations' evaluation rerun.
         let k = tasks.iter().position(|t| t.name == "ablation-mlp").unwrap();
         let mut other = tasks[k].clone();
         other.action = Action::Exec { program: "react-learner", args: vec!["other".into()] };
         runner.write_stamp(&other, 1.0).unwrap();
-        let states = runner.states(&tasks);
-        let group_end = k + tasks[k..].iter().take_while(|t| t.group.is_some()).count();
-        for (i, s) in states.iter().enumerate() {
-            let expected_done = i < group_end && i != k;
-            assert_eq!(s.is_some(), expected_done, "task {i} {}", tasks[i].name);
-        }
+        assert_eq!(not_done(&runner.states(&tasks)), ["ablation-mlp", "evaluate-ablations", "compose"]);
+        runner.write_stamp(&tasks[k], 1.0).unwrap();
+        // Recordings deleted: they are made again, and what was trained from them.
+        std::fs::remove_file(layout.path("record-15-17/run/r.mcap")).unwrap();
+        assert_eq!(not_done(&runner.states(&tasks)), ["record-15-17", "offline", "evaluate-reynolds", "compose"]);
     }
 
     #[test]

@@ -1,6 +1,8 @@
 //! The reproduction as a list of tasks: each a child process of one of the project's
-//! binaries (or a small in-process step), with the folder it owns, so that a rerun after
-//! Ctrl-C skips what finished and redoes what did not from scratch.
+//! binaries (or a small in-process step), with the folder it owns, the earlier tasks whose
+//! outputs it reads, and what must still be on disk for it to count as done, so that a
+//! rerun after Ctrl-C (or on another day, from the committed results) skips what finished
+//! and redoes from scratch only what did not and what reads it.
 
 use std::path::{Path, PathBuf};
 
@@ -44,6 +46,53 @@ pub struct Task {
     pub owns: Option<PathBuf>,
     /// Consecutive tasks of one group may run at the same time.
     pub group: Option<&'static str>,
+    /// Earlier tasks whose outputs this one reads: when one of them runs, this one does.
+    pub needs: Vec<String>,
+    /// What must still exist for a finished task to count as done (outputs that results/
+    /// does not keep in git, such as recordings, are gone on a fresh clone).
+    pub proof: Option<Proof>,
+}
+
+/// An output a later task reads, checked before a finished task is skipped.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Proof {
+    /// This file.
+    File(PathBuf),
+    /// At least one file with this extension under this folder (any depth up to 4).
+    AnyWithExtension { dir: PathBuf, extension: &'static str },
+}
+
+impl Proof {
+    pub fn holds(&self) -> bool {
+        match self {
+            Proof::File(p) => p.is_file(),
+            Proof::AnyWithExtension { dir, extension } => any_with_extension(dir, extension, 4),
+        }
+    }
+}
+
+fn any_with_extension(dir: &Path, extension: &str, depth: usize) -> bool {
+    let Ok(entries) = std::fs::read_dir(dir) else { return false };
+    entries.flatten().any(|e| {
+        let p = e.path();
+        if p.is_dir() {
+            depth > 0 && any_with_extension(&p, extension, depth - 1)
+        } else {
+            p.extension().is_some_and(|x| x == extension)
+        }
+    })
+}
+
+impl Task {
+    fn after(mut self, names: &[&str]) -> Self {
+        self.needs = strings(names);
+        self
+    }
+
+    fn proven_by(mut self, proof: Proof) -> Self {
+        self.proof = Some(proof);
+        self
+    }
 }
 
 /// Where the pipeline reads and writes.
@@ -75,7 +124,15 @@ fn strings(v: &[&str]) -> Vec<String> {
 }
 
 fn exec(name: &str, what: &str, program: &'static str, args: Vec<String>, owns: Option<PathBuf>) -> Task {
-    Task { name: name.into(), what: what.into(), action: Action::Exec { program, args }, owns, group: None }
+    Task {
+        name: name.into(),
+        what: what.into(),
+        action: Action::Exec { program, args },
+        owns,
+        group: None,
+        needs: Vec::new(),
+        proof: None,
+    }
 }
 
 /// `react-learner train --in-process` arguments for a training budget.
@@ -132,6 +189,8 @@ pub fn tasks(b: &Budget, l: &Layout) -> Vec<Task> {
         action: Action::Compose,
         owns: None,
         group: None,
+        needs: Vec::new(),
+        proof: None,
     });
     t
 }
@@ -204,6 +263,7 @@ fn evaluate_main(b: &Budget, l: &Layout) -> Task {
     let policies = [("REACT".to_string(), policy(l, "train"))];
     let args = evaluate_args(l, &policies, true, &[15.0], b.eval_seconds, b.eval_repeats, "evaluate/main");
     exec("evaluate", "REACT against every tuned baseline on the same seeds (in-process)", "react-learner", args, None)
+        .after(&["baselines", "train"])
 }
 
 fn manifest(name: &str, l: &Layout, checkpoint: PathBuf, deterministic: bool) -> Task {
@@ -211,9 +271,11 @@ fn manifest(name: &str, l: &Layout, checkpoint: PathBuf, deterministic: bool) ->
     Task {
         name: format!("manifest-{name}"),
         what: format!("deploy manifest with the policy server on {}", checkpoint.display()),
-        action: Action::PolicyManifest { checkpoint, deterministic, out },
+        action: Action::PolicyManifest { checkpoint, deterministic, out: out.clone() },
         owns: None,
         group: None,
+        needs: strings(&["train"]),
+        proof: Some(Proof::File(out)),
     }
 }
 
@@ -247,21 +309,25 @@ fn bus(b: &Budget, l: &Layout) -> Vec<Task> {
             "react",
             run_args(l, "reproduce-benchmark.toml", &det, &out("bus-benchmark"), &bench_sets),
             Some(out("bus-benchmark")),
-        ),
+        )
+        .after(&["baselines", "manifest-policy"]),
         exec(
             "bus-replay",
             "closed loop, then its commands replayed open loop (bus)",
             "react",
             run_args(l, "open-loop-replay.toml", &det, &out("bus-replay"), &replay_sets),
             Some(out("bus-replay")),
-        ),
+        )
+        .after(&["manifest-policy"]),
         exec(
             "record-15-17",
             "recordings of the stochastic policy at 15 and 17 m/s for offline training (bus)",
             "react",
             run_args(l, "paired-benchmark.toml", &sto, &out("record-15-17"), &record_sets),
             Some(out("record-15-17")),
-        ),
+        )
+        .after(&["manifest-policy-stochastic"])
+        .proven_by(Proof::AnyWithExtension { dir: out("record-15-17"), extension: "mcap" }),
     ]
 }
 
@@ -285,13 +351,11 @@ fn ablations(b: &Budget, l: &Layout) -> Vec<Task> {
     let policies: Vec<(String, PathBuf)> =
         ABLATIONS.iter().map(|(label, _)| ((*label).to_string(), policy(l, &format!("ablations/{label}")))).collect();
     let args = evaluate_args(l, &policies, false, &[15.0], b.eval_seconds, b.eval_repeats, "evaluate/ablations");
-    t.push(exec(
-        "evaluate-ablations",
-        "every ablation variant on the same seeds (in-process)",
-        "react-learner",
-        args,
-        None,
-    ));
+    let variants: Vec<String> = ABLATIONS.iter().map(|(label, _)| format!("ablation-{label}")).collect();
+    let mut evaluate =
+        exec("evaluate-ablations", "every ablation variant on the same seeds (in-process)", "react-learner", args, None);
+    evaluate.needs = variants;
+    t.push(evaluate);
     t
 }
 
@@ -305,14 +369,16 @@ fn reynolds(b: &Budget, l: &Layout) -> Vec<Task> {
         [("REACT-offline".to_string(), policy(l, "offline")), ("REACT-online".to_string(), policy(l, "train"))];
     let sweep = evaluate_args(l, &policies, true, &SWEEP_SPEEDS, b.sweep_seconds, b.sweep_repeats, "evaluate/reynolds");
     vec![
-        exec("offline", "offline training from the 15 and 17 m/s recordings only", "react-learner", args, Some(out)),
+        exec("offline", "offline training from the 15 and 17 m/s recordings only", "react-learner", args, Some(out))
+            .after(&["record-15-17"]),
         exec(
             "evaluate-reynolds",
             "offline, online and tuned baselines from 6 to 36 m/s (in-process)",
             "react-learner",
             sweep,
             None,
-        ),
+        )
+        .after(&["baselines", "train", "offline"]),
     ]
 }
 
@@ -340,6 +406,19 @@ mod tests {
         names.dedup();
         assert_eq!(names.len(), n, "duplicate task names");
         assert!(n >= 18, "{n} tasks");
+    }
+
+    #[test]
+    fn every_need_names_an_earlier_task() {
+        let t = tasks(&"1h".parse().unwrap(), &layout());
+        for (i, task) in t.iter().enumerate() {
+            for n in &task.needs {
+                assert!(t[..i].iter().any(|x| &x.name == n), "{}: needs {n}, not an earlier task", task.name);
+            }
+        }
+        let needs = |name: &str| t.iter().find(|x| x.name == name).unwrap().needs.clone();
+        assert_eq!(needs("offline"), ["record-15-17"]);
+        assert_eq!(needs("evaluate-ablations").len(), ABLATIONS.len());
     }
 
     #[test]
