@@ -76,6 +76,10 @@ enum Cmd {
         /// the lab's].
         #[arg(long)]
         mean_penalty: Option<f64>,
+        /// Replay budget, MiB [default: 2048]; the oldest episodes are evicted beyond it
+        /// (an in-process episode of 4097 ticks is ≈ 1.1 MiB).
+        #[arg(long)]
+        replay_mib: Option<u64>,
         /// Feed the actor raw Cp, as the lab did (no running observation normaliser).
         #[arg(long)]
         no_obs_norm: bool,
@@ -178,9 +182,11 @@ fn main() -> ExitCode {
             target_entropy,
             alpha,
             mean_penalty,
+            replay_mib,
             no_obs_norm,
             exploration,
         } => TrainerConfig::preset(&preset, &critic, seed)
+            .and_then(|t| t.with_replay_budget(replay_mib))
             .and_then(|t| t.with_temperature(target_entropy, alpha))
             .and_then(|t| t.with_mean_penalty(mean_penalty))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))

@@ -143,6 +143,17 @@ impl TrainerConfig {
         Ok(self)
     }
 
+    /// Another replay budget, MiB (a 4097-tick episode of 65 channels is ≈ 1.1 MiB): the
+    /// oldest episodes are evicted beyond it, so a small budget learns from recent
+    /// policies only.
+    pub fn with_replay_budget(mut self, mib: Option<u64>) -> anyhow::Result<Self> {
+        if let Some(m) = mib {
+            self.replay_budget_mib = m;
+            self.validate()?;
+        }
+        Ok(self)
+    }
+
     fn err(field: &str, e: impl std::fmt::Display) -> TrainerConfigError {
         TrainerConfigError { field: field.into(), problem: e.to_string() }
     }

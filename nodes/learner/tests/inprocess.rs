@@ -143,3 +143,12 @@ fn pink_exploration_correlates_the_collected_actions_in_time_and_white_does_not(
     assert!(white < 0.3, "white: lag-1 autocorrelation {white:.2}");
     assert!(pink > 0.7, "pink: lag-1 autocorrelation {pink:.2}");
 }
+
+#[test]
+fn a_replay_budget_is_validated_by_name_and_kept() {
+    let small = || TrainerConfig::preset("small", "mamba", 3).unwrap();
+    let e = small().with_replay_budget(Some(8)).unwrap_err();
+    assert!(format!("{e:#}").contains("replay_budget_mib"), "{e:#}");
+    assert_eq!(small().with_replay_budget(Some(64)).unwrap().replay_budget_mib, 64);
+    assert_eq!(small().with_replay_budget(None).unwrap().replay_budget_mib, small().replay_budget_mib);
+}
