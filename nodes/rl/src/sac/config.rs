@@ -71,10 +71,8 @@ pub struct SacConfig {
     /// the policy's sampled action (as the lab); 0 = off (online).
     pub bc_weight: f64,
     /// Weight of `E[Σ μ²]`, the actor's pre-tanh mean, in the actor loss (SAC v1's mean
-    /// regulariser, 1e-3 there); 0 = off (the lab's). Near saturation `tanh′(μ)` is
-    /// small, so the critics' gradient hardly moves a saturated command back, while
-    /// the entropy term's `−log(1 − tanh²)` pushes with a constant force: this term
-    /// adds a pull towards the centre that grows with |μ|.
+    /// regulariser, 1e-3 there); 0 = off (the lab's). A pull towards the centre that grows
+    /// with |μ|, against critics whose slope drives a command into saturation.
     #[serde(default)]
     pub mean_penalty: f64,
     /// Merge every episode added into the actor's running observation statistics (taps
