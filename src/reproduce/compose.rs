@@ -412,7 +412,7 @@ fn files(md: &mut String, l: &Layout) {
         ("the offline policy", "offline/policy.safetensors"),
         ("in-process evaluations (JSON and Markdown)", "evaluate/"),
         ("deploy manifests with the policy", "deploy/"),
-        ("each task's log", "logs/"),
+        ("each task's log (on the machine that ran it; not kept in git)", "logs/"),
     ] {
         let there = if l.path(rel).exists() { "" } else { " (missing)" };
         let _ = writeln!(md, "- {what}: [`{rel}`]({rel}){there}");
