@@ -19,6 +19,7 @@ pub mod v2;
 
 pub use model::{FlowSetting, ModalState, WakeModel, TICK_S};
 pub use params::{ModelVersion, ParamError, WakeParams};
+pub mod advantage;
 pub mod bench;
 pub mod bench_controllers;
 pub mod calibrate;

@@ -1,10 +1,12 @@
-//! `react-wake-sim`: the simulator node (default), plus `calibrate` and `bench`.
+//! `react-wake-sim`: the simulator node (default), plus its tools (`calibrate`, `headroom`,
+//! `advantage`, `bench`, `plot`).
 
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use react_runtime::NodeArgs;
-use react_wake_sim::{bench, calibrate, headroom, node, ModelVersion, WakeParams};
+use react_wake_sim::advantage::{self, AdvantageOptions, Axis};
+use react_wake_sim::{bench, calibrate, headroom, node, ModelVersion, WakeModel, WakeParams};
 
 #[derive(Debug, Parser)]
 #[command(name = "react-wake-sim", version, about = "Wake simulator: the stand-in for the tunnel")]
@@ -79,6 +81,41 @@ enum Cmd {
         /// for pipelines that use the tuned rows, not the model's verdict.
         #[arg(long)]
         checks_advisory: bool,
+    },
+    /// The true advantage of deviating from a held command (Monte Carlo, common random
+    /// numbers, the learner's reward): what a critic of that static policy should learn.
+    /// Prints a table, or one JSON object per (δ, γ) with --json.
+    Advantage {
+        #[arg(long, default_value = "v1")]
+        model: ModelVersion,
+        /// Override a coefficient, e.g. `--param v2.bubble_lag_star=5` (repeatable).
+        #[arg(long = "param")]
+        params: Vec<String>,
+        #[arg(long, default_value_t = 15.0)]
+        u: f64,
+        /// The held symmetric command on both flaps (normalised).
+        #[arg(long, default_value_t = 0.5)]
+        hold: f64,
+        #[arg(long, value_enum, default_value = "symmetric")]
+        axis: Axis,
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, default_value = "-0.3,-0.1,-0.03,0.03,0.1")]
+        deltas: Vec<f64>,
+        #[arg(long, value_delimiter = ',', default_value = "0.99,0.995,0.999,1")]
+        gammas: Vec<f64>,
+        #[arg(long, default_value_t = 1)]
+        deviation_ticks: usize,
+        #[arg(long, default_value_t = 3000)]
+        horizon_ticks: usize,
+        #[arg(long, default_value_t = 200)]
+        states: usize,
+        #[arg(long, default_value_t = 97)]
+        spacing_ticks: usize,
+        #[arg(long, default_value_t = 2000)]
+        warmup_ticks: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
     },
     /// Print benchmark results as JSON lines.
     Bench {
@@ -160,6 +197,45 @@ fn main() -> ExitCode {
                 }
             }
         }
+        Some(Cmd::Advantage {
+            model,
+            params,
+            u,
+            hold,
+            axis,
+            deltas,
+            gammas,
+            deviation_ticks,
+            horizon_ticks,
+            states,
+            spacing_ticks,
+            warmup_ticks,
+            seed,
+            json,
+        }) => {
+            let o = AdvantageOptions {
+                hold,
+                axis,
+                deltas,
+                deviation_ticks,
+                horizon_ticks,
+                gammas,
+                states,
+                spacing_ticks,
+                warmup_ticks,
+                reward: Default::default(),
+            };
+            match run_advantage(model, &params, u, seed, &o) {
+                Ok(a) => {
+                    print_advantage(&a, json);
+                    ExitCode::SUCCESS
+                }
+                Err(e) => {
+                    eprintln!("react-wake-sim advantage: {e}");
+                    ExitCode::from(2)
+                }
+            }
+        }
         Some(Cmd::Calibrate { model, params, u, seconds, seed, json }) => {
             let params = match params_with(model, &params) {
                 Ok(p) => p,
@@ -212,6 +288,39 @@ fn plot(p: WakeParams, out: &str, shapes: Option<&str>, u: &[f64], seconds: f64,
         println!("wrote {path}");
     }
     Ok(())
+}
+
+fn run_advantage(
+    model: ModelVersion,
+    params: &[String],
+    u: f64,
+    seed: u64,
+    o: &AdvantageOptions,
+) -> Result<advantage::Advantage, String> {
+    let p = params_with(model, params)?;
+    let mut m = WakeModel::new(p, Default::default(), Default::default(), seed).map_err(|e| e.to_string())?;
+    m.set_speed(u).map_err(|e| e.to_string())?;
+    advantage::advantage(m, o)
+}
+
+fn print_advantage(a: &advantage::Advantage, json: bool) {
+    if json {
+        for r in &a.rows {
+            println!("{}", serde_json::json!({ "hold": a.options.hold, "axis": a.options.axis, "row": r }));
+        }
+        return;
+    }
+    let o = &a.options;
+    println!(
+        "hold {} ({:?}), {} states, deviation {} ticks, horizon {} ticks",
+        o.hold, o.axis, o.states, o.deviation_ticks, o.horizon_ticks
+    );
+    println!("| δ | γ | A (mean ± se) | A / δ | slope on CoP_z/σ | std of return |\n|---:|---:|---:|---:|---:|---:|");
+    for r in &a.rows {
+        let slope = r.cop_slope.map_or(String::new(), |(b, se)| format!("{b:+.3e} ± {se:.1e}"));
+        let (d, g, m, se, sd) = (r.delta, r.gamma, r.mean, r.stderr, r.return_std);
+        println!("| {d:+} | {g} | {m:+.3e} ± {se:.1e} | {:+.3e} | {slope} | {sd:.3e} |", m / d);
+    }
 }
 
 fn params_of(model: ModelVersion) -> WakeParams {
