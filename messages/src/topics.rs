@@ -340,6 +340,12 @@ impl MessageKind {
         }
     }
 
+    /// [`MessageKind::json_schema`] with every local `$ref` (`#/$defs/…`) replaced by the
+    /// definition it names and `$defs` dropped: for viewers that do not resolve references.
+    pub fn json_schema_inlined(self) -> serde_json::Value {
+        inline_refs(self.json_schema())
+    }
+
     /// Decodes a payload of this type (strictly, as nodes do) into JSON.
     pub fn decode_to_json(self, bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
         fn typed<M: Message>(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
@@ -400,6 +406,41 @@ impl MessageKind {
 }
 
 /// Decodes any MessagePack payload into JSON without knowing its type (for unknown keys).
+/// `schema` with its local `$ref`s inlined from its `$defs` (recursive types are not
+/// expanded past their first repetition: the inner reference is left as `{}`, any value).
+pub fn inline_refs(mut schema: serde_json::Value) -> serde_json::Value {
+    let defs = schema.as_object_mut().and_then(|o| o.remove("$defs")).unwrap_or_default();
+    fn walk(v: &mut serde_json::Value, defs: &serde_json::Value, seen: &mut Vec<String>) {
+        match v {
+            serde_json::Value::Object(o) => {
+                if let Some(name) = o.get("$ref").and_then(|r| r.as_str()).and_then(|r| r.strip_prefix("#/$defs/")) {
+                    let name = name.to_string();
+                    let mut def = if seen.contains(&name) {
+                        serde_json::json!({})
+                    } else {
+                        defs.get(&name).cloned().unwrap_or_else(|| serde_json::json!({}))
+                    };
+                    seen.push(name);
+                    walk(&mut def, defs, seen);
+                    seen.pop();
+                    o.remove("$ref");
+                    if let serde_json::Value::Object(d) = def {
+                        for (k, val) in d {
+                            o.entry(k).or_insert(val);
+                        }
+                    }
+                } else {
+                    o.values_mut().for_each(|c| walk(c, defs, seen));
+                }
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(|c| walk(c, defs, seen)),
+            _ => {}
+        }
+    }
+    walk(&mut schema, &defs, &mut Vec::new());
+    schema
+}
+
 pub fn decode_untyped_to_json(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
     rmp_serde::from_slice(bytes).map_err(|e| DecodeError {
         type_name: "MessagePack value",
@@ -501,6 +542,20 @@ mod tests {
         let s = MessageKind::SensorFrame.json_schema();
         assert_eq!(s["properties"]["pressure_pa"]["minItems"], 64);
         assert!(s["required"].as_array().expect("required").iter().any(|r| r == "seq"));
+    }
+
+    #[test]
+    fn inlined_schemas_have_no_references_and_keep_the_definitions() {
+        let mut refs = 0;
+        for k in MessageKind::ALL {
+            refs += k.json_schema().to_string().matches("$ref").count();
+            let s = k.json_schema_inlined().to_string();
+            assert!(!s.contains("$ref") && !s.contains("$defs"), "{}: {s}", k.name());
+        }
+        assert!(refs > 0, "no type has a reference: the test would check nothing");
+        // EpisodeEvent's phase is an enum defined once under $defs: inlined, its variants stay.
+        let e = MessageKind::EpisodeEvent.json_schema_inlined().to_string();
+        assert!(e.contains("evaluation") && e.contains("interaction"), "{e}");
     }
 
     #[test]
