@@ -259,10 +259,7 @@ fn probe(state: &std::path::Path, points: usize, batches: usize) -> anyhow::Resu
         println!("{}", serde_json::to_string(point)?);
     }
     let best = p.best().map(|b| b.u_s);
-    println!(
-        "{}",
-        serde_json::json!({ "critics_best_u_s": best, "policy_u_s": p.policy_u_s, "states": p.states })
-    );
+    println!("{}", serde_json::json!({ "critics_best_u_s": best, "policy_u_s": p.policy_u_s, "states": p.states }));
     Ok(())
 }
 

@@ -231,7 +231,13 @@ fn the_mean_penalty_pulls_a_saturated_policy_back_towards_the_centre() {
         pin_policy(&sac.actor, 2.0, -2.0);
         let first = sac.update_from(&buf, 1).unwrap().remove(0);
         sac.update_from(&buf, 300).unwrap();
-        let b = buf.sample(&sac.sample_spec(), &mut <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(0), Device::Cpu).unwrap();
+        let b = buf
+            .sample(
+                &sac.sample_spec(),
+                &mut <rand_xoshiro::Xoshiro256PlusPlus as rand::SeedableRng>::seed_from_u64(0),
+                Device::Cpu,
+            )
+            .unwrap();
         let (mu, _, _) = sac.actor.forward(&b.obs, &b.prev_action, &sac.actor.zero_state(b.dims().0));
         (first.mean_penalty, mu.abs().mean(Kind::Double).double_value(&[]))
     };

@@ -30,8 +30,8 @@ mod probe;
 mod state;
 
 pub use batch::Batch;
-pub use probe::{Probe, ProbePoint};
 pub use config::{lab_target_entropy, RewardStandardisation, SacConfig, LAB_ACTION_RANGE, LAB_BC_WEIGHT};
+pub use probe::{Probe, ProbePoint};
 pub use state::{LearnerMeta, LEARNER_FORMAT};
 
 use rand::SeedableRng;

@@ -43,12 +43,7 @@ impl Sac {
     /// `batches` batches sampled from `replay` as the update samples them (the learner's
     /// RNG), the critics evaluated at `points` symmetric commands evenly spaced over
     /// [−1, 1] with the recorded previous actions and contexts. No gradient, no update.
-    pub fn probe_symmetric(
-        &mut self,
-        replay: &ReplayBuffer,
-        batches: usize,
-        points: usize,
-    ) -> Result<Probe, SacError> {
+    pub fn probe_symmetric(&mut self, replay: &ReplayBuffer, batches: usize, points: usize) -> Result<Probe, SacError> {
         if points < 2 || batches == 0 {
             return Err(SacError::Batch(format!("probe needs ≥ 2 points and ≥ 1 batch, got {points} and {batches}")));
         }
