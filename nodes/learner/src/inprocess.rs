@@ -42,6 +42,11 @@ pub struct InProcessOptions {
     pub checkpoint_every: usize,
     /// How the behaviour policy's noise is correlated in time while collecting.
     pub exploration: Exploration,
+    /// Half-width W of a symmetric offset drawn per episode and env from U(−W, W) and added
+    /// to both flaps' commands (then clamped to [−1, 1]); what is applied is what is
+    /// recorded. 0 = off (the lab's). Varies the held deflection between the episodes a
+    /// batch compares, which per-tick noise around a slowly moving mean cannot.
+    pub offset_exploration: f64,
 }
 
 /// One point of the learning curve (curve.jsonl).
@@ -95,6 +100,11 @@ fn event(episode: u64, phase: EpisodePhase, event: PhaseEvent, seq: u64, ticks: 
 pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
     anyhow::ensure!(opts.envs >= 1 && opts.envs <= 64, "--envs must be 1 to 64, got {}", opts.envs);
     anyhow::ensure!(!opts.speeds.is_empty(), "give at least one speed");
+    anyhow::ensure!(
+        (0.0..=2.0).contains(&opts.offset_exploration),
+        "--offset-exploration must be 0 to 2, got {}",
+        opts.offset_exploration
+    );
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut trainer = Trainer::new(&opts.trainer)?;
     info!(
@@ -235,8 +245,9 @@ fn run_episode(
             let a = react_rl::actor::squashed_from_noise(&mean, &log_std, &e).action;
             Ok(Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1))?)
         })?;
+        let applied = behaviour_actions(&actions, opts, episode);
         for (i, e) in envs.iter_mut().enumerate() {
-            let a = [actions[2 * i], actions[2 * i + 1]];
+            let a = [applied[2 * i], applied[2 * i + 1]];
             let cmd = FlapCommand {
                 seq: e.frame.seq,
                 t_ns: 0,
@@ -249,7 +260,7 @@ fn run_episode(
             e.assembler.on_command(&cmd);
             e.model.step_into(a, &mut e.frame);
         }
-        prev.copy_from_slice(&actions);
+        prev.copy_from_slice(&applied);
     }
     let mut out = Vec::new();
     for (i, e) in envs.iter_mut().enumerate() {
@@ -263,6 +274,35 @@ fn run_episode(
         }
     }
     Ok(out)
+}
+
+/// The symmetric offset of env `env` in `episode`: `W·(2u − 1)`, `u` uniform from a hash of
+/// the run's seed, the episode and the env (reproducible, independent of the noise stream).
+fn episode_offset(opts: &InProcessOptions, episode: u64, env: usize) -> f32 {
+    if opts.offset_exploration <= 0.0 {
+        return 0.0;
+    }
+    let mut z =
+        opts.seed ^ episode.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ (env as u64).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    // splitmix64's finaliser.
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^= z >> 31;
+    let u = (z >> 11) as f64 / (1u64 << 53) as f64;
+    (opts.offset_exploration * (2.0 * u - 1.0)) as f32
+}
+
+/// The commands applied (and recorded): the policy's, `[l0, r0, l1, r1, …]` per env,
+/// shifted by each env's episode offset and clamped.
+fn behaviour_actions(policy: &[f32], opts: &InProcessOptions, episode: u64) -> Vec<f32> {
+    policy
+        .chunks(2)
+        .enumerate()
+        .flat_map(|(i, a)| {
+            let off = episode_offset(opts, episode, i);
+            a.iter().map(move |x| (x + off).clamp(-1.0, 1.0))
+        })
+        .collect()
 }
 
 fn checkpoint(trainer: &Trainer, out: &std::path::Path, episode: usize) -> anyhow::Result<()> {
@@ -327,5 +367,50 @@ mod tests {
         let (sym, anti) = command_moments(&eps);
         assert!((sym - 0.375).abs() < 1e-9, "{sym}");
         assert!((anti - 0.125).abs() < 1e-9, "{anti}");
+    }
+
+    fn options(w: f64) -> InProcessOptions {
+        InProcessOptions {
+            trainer: TrainerConfig::default(),
+            envs: 2,
+            speeds: vec![15.0],
+            seed: 1,
+            episodes: 1,
+            max_minutes: None,
+            baseline_ticks: 1,
+            interaction_ticks: 1,
+            updates_per_episode: 0,
+            out: PathBuf::new(),
+            checkpoint_every: 1,
+            exploration: Exploration::White,
+            offset_exploration: w,
+        }
+    }
+
+    #[test]
+    fn episode_offsets_cover_the_band_reproducibly_and_differ_between_envs() {
+        let o = options(0.5);
+        let draws: Vec<f32> = (1..=200).flat_map(|ep| [episode_offset(&o, ep, 0), episode_offset(&o, ep, 1)]).collect();
+        assert!(draws.iter().all(|d| d.abs() < 0.5), "inside ±W");
+        let (lo, hi) = draws.iter().fold((1.0f32, -1.0f32), |(l, h), d| (l.min(*d), h.max(*d)));
+        assert!(lo < -0.4 && hi > 0.4, "spread over the band: {lo}..{hi}");
+        let mean = draws.iter().sum::<f32>() / draws.len() as f32;
+        assert!(mean.abs() < 0.06, "centred: {mean}");
+        assert_ne!(episode_offset(&o, 7, 0), episode_offset(&o, 7, 1));
+        assert_eq!(episode_offset(&o, 7, 1), episode_offset(&options(0.5), 7, 1));
+        assert_eq!(episode_offset(&options(0.0), 7, 1), 0.0);
+    }
+
+    #[test]
+    fn behaviour_actions_shift_each_envs_flaps_by_its_offset_and_clamp() {
+        let o = options(0.8);
+        let policy = [0.1, -0.2, 0.95, 0.0];
+        let (o0, o1) = (episode_offset(&o, 3, 0), episode_offset(&o, 3, 1));
+        let expected = [(0.1 + o0).clamp(-1.0, 1.0), (-0.2 + o0).clamp(-1.0, 1.0), (0.95 + o1).clamp(-1.0, 1.0), o1];
+        assert_eq!(behaviour_actions(&policy, &o, 3), expected);
+        assert!(o0 != 0.0 && o1 != 0.0);
+        assert_eq!(behaviour_actions(&policy, &options(0.0), 3), policy);
+        // Offsets change between episodes.
+        assert_ne!(behaviour_actions(&policy, &o, 4), behaviour_actions(&policy, &o, 3));
     }
 }

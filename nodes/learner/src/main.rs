@@ -87,6 +87,11 @@ enum Cmd {
         /// independent draws, the lab's), pink (power ∝ 1/f) or red:<ticks> (AR(1)).
         #[arg(long, default_value = "white", value_parser = |s: &str| s.parse::<react_rl::Exploration>())]
         exploration: react_rl::Exploration,
+        /// In-process: add a symmetric offset drawn per episode from U(−W, W) to both
+        /// flaps (clamped; recorded as applied), so the batches compare episodes held at
+        /// different deflections. 0: off (the lab's).
+        #[arg(long, default_value_t = 0.0)]
+        offset_exploration: f64,
     },
     /// Deterministic policies and tuned baselines on the same seeds, in-process (the
     /// policy server's controllers on the wake model); writes OUT.json and OUT.md.
@@ -185,6 +190,7 @@ fn main() -> ExitCode {
             replay_mib,
             no_obs_norm,
             exploration,
+            offset_exploration,
         } => TrainerConfig::preset(&preset, &critic, seed)
             .and_then(|t| t.with_replay_budget(replay_mib))
             .and_then(|t| t.with_temperature(target_entropy, alpha))
@@ -206,6 +212,7 @@ fn main() -> ExitCode {
                         out,
                         checkpoint_every,
                         exploration,
+                        offset_exploration,
                     };
                     react_learner::inprocess::train(&opts).map(|_| ())
                 } else if !from.is_empty() {

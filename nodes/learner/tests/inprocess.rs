@@ -22,6 +22,7 @@ fn in_process_training_writes_curve_figure_and_resumable_state() {
         out: dir.path().to_path_buf(),
         checkpoint_every: 1,
         exploration: Exploration::White,
+        offset_exploration: 0.0,
     };
     let curve = train(&opts).unwrap();
     assert_eq!(curve.len(), 2);
@@ -96,6 +97,7 @@ fn without_the_normaliser_the_policy_sees_raw_cp() {
         out: dir.path().to_path_buf(),
         checkpoint_every: 1,
         exploration: Exploration::White,
+        offset_exploration: 0.0,
     };
     train(&opts).unwrap();
     let ck = react_rl::Checkpoint::load(&dir.path().join("policy.safetensors")).unwrap();
@@ -121,6 +123,7 @@ fn action_autocorrelation(exploration: Exploration) -> f64 {
         out: dir.path().to_path_buf(),
         checkpoint_every: 1,
         exploration,
+        offset_exploration: 0.0,
     };
     train(&opts).unwrap();
     let t = Trainer::load(&dir.path().join("learner")).unwrap();
