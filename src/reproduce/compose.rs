@@ -12,6 +12,7 @@ use react_analysis::metrics::Stat;
 use react_analysis::table::{cell, render_table, TableRow};
 use serde::Deserialize;
 
+use super::runner::Stamp;
 use super::stages::{Layout, ABLATIONS, SWEEP_SPEEDS};
 use crate::report::ReportJson;
 
@@ -84,40 +85,41 @@ fn git(args: &[&str]) -> Option<String> {
 }
 
 fn header(md: &mut String, l: &Layout) {
-    let commit = git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown (no git)".into());
+    let commit = git(&["rev-parse", "--short=12", "HEAD"]).unwrap_or_else(|| "unknown (no git)".into());
     let dirty = git(&["status", "--porcelain", "--untracked-files=no"]).is_some_and(|s| !s.is_empty());
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     let _ = writeln!(md, "# Reproduction of REACT on the simulator\n");
     let _ = writeln!(
         md,
-        "Written by `react reproduce --budget {}` from the files in this folder. Commit `{commit}`{}; {cores} CPU cores; \
-         wake model v1 (what in-process training runs). Every number below comes from this run's files; the paper's \
+        "Written by `react reproduce --budget {}` from the files in this folder, composed at commit `{commit}`{}; {cores} CPU cores; \
+         wake model v1 (what in-process training runs). Each task's binaries were built at the commit in the table below. \
+         Every number below comes from this run's files; the paper's \
          numbers are its Table \"Benchmark of REACT against model-based baselines\" (wind tunnel, 15 m/s).\n",
         l.budget,
         if dirty { " with uncommitted changes" } else { "" }
     );
-    let _ = writeln!(md, "| task | wall |\n|---|---:|");
+    let _ = writeln!(md, "| task | wall | built at |\n|---|---:|---|");
     let mut total = 0.0;
     for (name, s) in stamps(l) {
-        total += s;
-        let _ = writeln!(md, "| {name} | {:.1} min |", s / 60.0);
+        total += s.wall_s;
+        let built = s.built_at.as_deref().unwrap_or("not recorded");
+        let _ = writeln!(md, "| {name} | {:.1} min | `{built}` |", s.wall_s / 60.0);
     }
-    let _ = writeln!(md, "| **total** | **{:.1} min** |\n", total / 60.0);
+    let _ = writeln!(md, "| **total** | **{:.1} min** | |\n", total / 60.0);
 }
 
-/// Task names and wall seconds from the stamps, oldest first.
-fn stamps(l: &Layout) -> Vec<(String, f64)> {
+/// Task names and stamps, oldest first.
+fn stamps(l: &Layout) -> Vec<(String, Stamp)> {
     let Ok(dir) = std::fs::read_dir(l.path(".state")) else { return Vec::new() };
-    let mut v: Vec<(u64, String, f64)> = dir
+    let mut v: Vec<(String, Stamp)> = dir
         .filter_map(Result::ok)
         .filter_map(|e| {
-            let s: super::runner::Stamp = serde_json::from_str(&std::fs::read_to_string(e.path()).ok()?).ok()?;
-            let name = e.path().file_stem()?.to_string_lossy().into_owned();
-            Some((s.finished_unix_s, name, s.wall_s))
+            let s: Stamp = serde_json::from_str(&std::fs::read_to_string(e.path()).ok()?).ok()?;
+            Some((e.path().file_stem()?.to_string_lossy().into_owned(), s))
         })
         .collect();
-    v.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.cmp(&b.1)));
-    v.into_iter().map(|(_, n, s)| (n, s)).collect()
+    v.sort_by(|a, b| a.1.finished_unix_s.cmp(&b.1.finished_unix_s).then(a.0.cmp(&b.0)));
+    v
 }
 
 fn mean(s: Option<Stat>) -> f64 {

@@ -23,6 +23,10 @@ pub struct Stamp {
     pub command: String,
     pub wall_s: f64,
     pub finished_unix_s: u64,
+    /// The commit the binaries that ran it were built from (`-dirty`: with local edits);
+    /// `None` in stamps written before it was recorded.
+    #[serde(default)]
+    pub built_at: Option<String>,
 }
 
 /// The run's shared state.
@@ -69,9 +73,10 @@ impl Runner {
     pub fn states(&self, tasks: &[Task]) -> Vec<Option<Stamp>> {
         let mut out: Vec<Option<Stamp>> = Vec::with_capacity(tasks.len());
         for t in tasks {
-            let upstream_runs = t.needs.iter().any(|n| {
-                tasks[..out.len()].iter().position(|x| &x.name == n).is_none_or(|j| out[j].is_none())
-            });
+            let upstream_runs = t
+                .needs
+                .iter()
+                .any(|n| tasks[..out.len()].iter().position(|x| &x.name == n).is_none_or(|j| out[j].is_none()));
             let proven = t.proof.as_ref().is_none_or(super::stages::Proof::holds);
             out.push(if upstream_runs || !proven { None } else { self.stamp(t) });
         }
@@ -144,7 +149,8 @@ impl Runner {
     fn write_stamp(&self, task: &Task, wall_s: f64) -> anyhow::Result<()> {
         let finished_unix_s =
             std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs());
-        let stamp = Stamp { command: describe(task), wall_s, finished_unix_s };
+        let built_at = Some(env!("REACT_BUILD_COMMIT").to_string());
+        let stamp = Stamp { command: describe(task), wall_s, finished_unix_s, built_at };
         let path = self.stamp_path(task);
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;

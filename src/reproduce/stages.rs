@@ -352,8 +352,13 @@ fn ablations(b: &Budget, l: &Layout) -> Vec<Task> {
         ABLATIONS.iter().map(|(label, _)| ((*label).to_string(), policy(l, &format!("ablations/{label}")))).collect();
     let args = evaluate_args(l, &policies, false, &[15.0], b.eval_seconds, b.eval_repeats, "evaluate/ablations");
     let variants: Vec<String> = ABLATIONS.iter().map(|(label, _)| format!("ablation-{label}")).collect();
-    let mut evaluate =
-        exec("evaluate-ablations", "every ablation variant on the same seeds (in-process)", "react-learner", args, None);
+    let mut evaluate = exec(
+        "evaluate-ablations",
+        "every ablation variant on the same seeds (in-process)",
+        "react-learner",
+        args,
+        None,
+    );
     evaluate.needs = variants;
     t.push(evaluate);
     t
