@@ -17,8 +17,11 @@
 //! counted in this node's NodeStats), and the server keeps a bounded backlog per client,
 //! dropping a slow client's oldest messages.
 //!
+//! [`client`] is a minimal client of the protocol, for tests and health checks.
+//!
 //! Depends on react-messages and react-runtime. Never on tch.
 
+pub mod client;
 pub mod derived;
 pub mod node;
 

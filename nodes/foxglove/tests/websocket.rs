@@ -1,44 +1,20 @@
-//! The bridge on the in-memory bus, read by a WebSocket client that speaks the Foxglove
-//! protocol (`foxglove.sdk.v1`): advertisements with inlined JSON Schemas, subscriptions,
-//! binary message frames decoded as JSON. A 100 Hz frame stream must arrive whole.
+//! The bridge on the in-memory bus, read by a client that speaks the Foxglove protocol
+//! (`foxglove.sdk.v1`): advertisements with inlined JSON Schemas, subscriptions, binary
+//! message frames decoded as JSON. A 100 Hz frame stream must arrive whole.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::collections::HashMap;
 use std::sync::Arc;
 use std::time::Duration;
 
-use futures_util::{SinkExt, StreamExt};
+use react_foxglove::client::Client;
 use react_foxglove::{run, FoxgloveConfig};
 use react_messages::aero::cop_z;
 use react_messages::rig::RigGeometry;
 use react_messages::*;
 use react_runtime::{Bus, Shutdown, StatsRecorder};
-use serde_json::{json, Value};
-use tokio::net::TcpStream;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
-use tokio_tungstenite::tungstenite::Message as Ws;
-use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
-
-type Client = WebSocketStream<MaybeTlsStream<TcpStream>>;
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
-async fn connect(port: u16) -> Client {
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
-    loop {
-        let mut req = format!("ws://127.0.0.1:{port}").into_client_request().unwrap();
-        req.headers_mut().insert("sec-websocket-protocol", "foxglove.sdk.v1".parse().unwrap());
-        match tokio_tungstenite::connect_async(req).await {
-            Ok((ws, resp)) => {
-                assert_eq!(resp.headers()["sec-websocket-protocol"], "foxglove.sdk.v1");
-                return ws;
-            }
-            Err(e) if tokio::time::Instant::now() > deadline => panic!("no Foxglove server on {port}: {e}"),
-            Err(_) => tokio::time::sleep(Duration::from_millis(50)).await,
-        }
-    }
 }
 
 /// A frame whose left half reads lower pressure than the right, changing with `seq`.
@@ -51,107 +27,89 @@ fn frame(seq: u64) -> SensorFrame {
     f
 }
 
-/// Reads text messages until the channels named in `topics` are all advertised.
-async fn advertised(ws: &mut Client, topics: &[&str]) -> HashMap<String, Value> {
-    let mut found = HashMap::new();
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(10);
-    while topics.iter().any(|t| !found.contains_key(*t)) {
-        let m = tokio::time::timeout_at(deadline, ws.next()).await.expect("advertisements in time").unwrap().unwrap();
-        let Ws::Text(t) = m else { continue };
-        let v: Value = serde_json::from_str(&t).unwrap();
-        if v["op"] == "advertise" {
-            for c in v["channels"].as_array().unwrap() {
-                found.insert(c["topic"].as_str().unwrap().to_string(), c.clone());
-            }
-        }
-    }
-    found
+struct Bridge {
+    bus: Bus,
+    stats: Arc<StatsRecorder>,
+    shutdown: Shutdown,
+    node: tokio::task::JoinHandle<anyhow::Result<()>>,
+    client: Client,
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_foxglove_client_sees_every_frame_and_the_derived_cop_z() {
-    let bus = Bus::memory();
-    let stats = Arc::new(StatsRecorder::new("foxglove"));
-    let shutdown = Shutdown::new();
-    let port = free_port();
-    let config = FoxgloveConfig { port, ..FoxgloveConfig::default() };
-    let (node_bus, s) = (bus.for_node(stats.clone()), shutdown.clone());
-    let node = tokio::spawn(async move { run(config, node_bus, s).await });
-    let mut ws = connect(port).await;
-
-    let rig = RigName::new("sim0").unwrap();
-    let frames = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
-    // Channels appear with their first message: publish until both are advertised.
-    let publisher = tokio::spawn(async move {
-        let mut tick = tokio::time::interval(Duration::from_millis(10));
-        for seq in 0..400u64 {
-            tick.tick().await;
-            frames.put(&frame(seq)).await.unwrap();
-        }
-    });
-    let chans = advertised(&mut ws, &["react/sim0/sensors", "derived/sim0/aero"]).await;
-    let raw = &chans["react/sim0/sensors"];
-    let aero = &chans["derived/sim0/aero"];
-    for c in [raw, aero] {
-        assert_eq!((c["encoding"].as_str(), c["schemaEncoding"].as_str()), (Some("json"), Some("jsonschema")), "{c}");
-        assert!(!c["schema"].as_str().unwrap().contains("$ref"), "{c}");
-    }
-    let sub = json!({"op": "subscribe", "subscriptions": [
-        {"id": 1, "channelId": raw["id"]}, {"id": 2, "channelId": aero["id"]}]});
-    ws.send(Ws::Text(sub.to_string().into())).await.unwrap();
-
-    // One second of messages: opcode 1, subscription id, log time, JSON payload.
-    let (mut raw_seqs, mut aero_seen) = (Vec::new(), Vec::new());
-    let until = tokio::time::Instant::now() + Duration::from_millis(1500);
-    while let Ok(Some(Ok(m))) = tokio::time::timeout_at(until, ws.next()).await {
-        let Ws::Binary(b) = m else { continue };
-        assert_eq!(b[0], 1, "message data opcode");
-        let sub_id = u32::from_le_bytes(b[1..5].try_into().unwrap());
-        let v: Value = serde_json::from_slice(&b[13..]).unwrap();
-        match sub_id {
-            1 => raw_seqs.push(v["seq"].as_u64().unwrap()),
-            2 => aero_seen.push((v["seq"].as_u64().unwrap(), v["cop_z"].as_f64().unwrap())),
-            other => panic!("unknown subscription {other}"),
-        }
-    }
-    publisher.abort();
-    assert!(raw_seqs.len() >= 100, "{} frames in 1.5 s of a 100 Hz stream", raw_seqs.len());
-    assert!(raw_seqs.windows(2).all(|w| w[1] == w[0] + 1), "a frame was lost: {raw_seqs:?}");
-    assert!(aero_seen.len() >= 100, "{}", aero_seen.len());
-    let geometry = RigGeometry::default();
-    for (seq, c) in &aero_seen {
-        let expected = f64::from(cop_z(&frame(*seq).pressure_pa, &geometry).unwrap());
-        assert!((c - expected).abs() < 1e-6, "seq {seq}: cop_z {c} vs {expected}");
-    }
-    assert!(aero_seen.iter().any(|(_, c)| *c != aero_seen[0].1), "CoP_z should vary with seq");
-    shutdown.trigger();
-    tokio::time::timeout(Duration::from_secs(5), node).await.expect("stops").unwrap().unwrap();
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_payload_that_does_not_decode_is_counted_and_the_stream_goes_on() {
-    let bus = Bus::memory();
-    let stats = Arc::new(StatsRecorder::new("foxglove"));
-    let shutdown = Shutdown::new();
+async fn start() -> Bridge {
+    let (bus, stats, shutdown) = (Bus::memory(), Arc::new(StatsRecorder::new("foxglove")), Shutdown::new());
     let port = free_port();
     let (node_bus, s) = (bus.for_node(stats.clone()), shutdown.clone());
     let node =
         tokio::spawn(async move { run(FoxgloveConfig { port, ..FoxgloveConfig::default() }, node_bus, s).await });
-    let mut ws = connect(port).await;
-    let rig = RigName::new("sim0").unwrap();
-    bus.put_raw(&topics::sensors(&rig), vec![0xc1, 0x00, 0x01]).await.unwrap();
-    let frames = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
-    let publisher = tokio::spawn(async move {
-        for seq in 0..300u64 {
-            frames.put(&frame(seq)).await.unwrap();
-            tokio::time::sleep(Duration::from_millis(10)).await;
+    let client = Client::connect(&format!("ws://127.0.0.1:{port}"), Duration::from_secs(10)).await.unwrap();
+    Bridge { bus, stats, shutdown, node, client }
+}
+
+impl Bridge {
+    /// Publishes `n` frames 10 ms apart on sim0 in the background.
+    async fn feed(&self, n: u64) -> tokio::task::JoinHandle<()> {
+        let frames = self.bus.publisher::<SensorFrame>(&topics::sensors(&RigName::new("sim0").unwrap())).await.unwrap();
+        tokio::spawn(async move {
+            let mut tick = tokio::time::interval(Duration::from_millis(10));
+            for seq in 0..n {
+                tick.tick().await;
+                frames.put(&frame(seq)).await.unwrap();
+            }
+        })
+    }
+
+    async fn stop(self) {
+        self.shutdown.trigger();
+        tokio::time::timeout(Duration::from_secs(5), self.node).await.expect("stops").unwrap().unwrap();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_foxglove_client_sees_every_frame_and_the_derived_cop_z() {
+    let mut b = start().await;
+    // Channels appear with their first message.
+    let feeder = b.feed(400).await;
+    let chans = b.client.channels(&["react/sim0/sensors", "derived/sim0/aero"], Duration::from_secs(10)).await.unwrap();
+    for c in &chans {
+        assert_eq!((c.encoding.as_str(), c.schema_encoding.as_str()), ("json", "jsonschema"), "{c:?}");
+        assert!(!c.schema.contains("$ref"), "{c:?}");
+    }
+    b.client.subscribe(&[(1, chans[0].id), (2, chans[1].id)]).await.unwrap();
+
+    let (mut raw_seqs, mut aero) = (Vec::new(), Vec::new());
+    let until = tokio::time::Instant::now() + Duration::from_millis(1500);
+    while let Some(m) = b.client.next_message(until).await.unwrap() {
+        match m.subscription {
+            1 => raw_seqs.push(m.json["seq"].as_u64().unwrap()),
+            2 => aero.push((m.json["seq"].as_u64().unwrap(), m.json["cop_z"].as_f64().unwrap())),
+            other => panic!("unknown subscription {other}"),
         }
-    });
-    let chans = advertised(&mut ws, &["react/sim0/sensors"]).await;
-    assert!(chans.contains_key("react/sim0/sensors"));
-    publisher.abort();
-    let (_, _, decode_errors, _, _) = stats.counts();
+    }
+    feeder.abort();
+    assert!(raw_seqs.len() >= 100, "{} frames in 1.5 s of a 100 Hz stream", raw_seqs.len());
+    assert!(raw_seqs.windows(2).all(|w| w[1] == w[0] + 1), "a frame was lost: {raw_seqs:?}");
+    assert!(aero.len() >= 100, "{}", aero.len());
+    let geometry = RigGeometry::default();
+    for (seq, c) in &aero {
+        let expected = f64::from(cop_z(&frame(*seq).pressure_pa, &geometry).unwrap());
+        assert!((c - expected).abs() < 1e-6, "seq {seq}: cop_z {c} vs {expected}");
+    }
+    assert!(aero.iter().any(|(_, c)| *c != aero[0].1), "CoP_z should vary with seq");
+    b.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_payload_that_does_not_decode_is_counted_and_the_stream_goes_on() {
+    let mut b = start().await;
+    b.bus.put_raw(&topics::sensors(&RigName::new("sim0").unwrap()), vec![0xc1, 0x00, 0x01]).await.unwrap();
+    let feeder = b.feed(300).await;
+    let chans = b.client.channels(&["react/sim0/sensors"], Duration::from_secs(10)).await.unwrap();
+    b.client.subscribe(&[(7, chans[0].id)]).await.unwrap();
+    let until = tokio::time::Instant::now() + Duration::from_secs(5);
+    let m = b.client.next_message(until).await.unwrap().expect("frames after the bad payload");
+    assert_eq!(m.subscription, 7);
+    feeder.abort();
+    let (_, _, decode_errors, _, _) = b.stats.counts();
     assert_eq!(decode_errors, 1, "the malformed payload is counted once");
-    shutdown.trigger();
-    tokio::time::timeout(Duration::from_secs(5), node).await.expect("stops").unwrap().unwrap();
+    b.stop().await;
 }
