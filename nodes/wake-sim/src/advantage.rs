@@ -16,6 +16,7 @@
 //! CoP_z (in units of its standard deviation over the sampled states): the slope is what
 //! feedback is worth per tick of deviation, and its sign says which way opposes the wake.
 
+use react_analysis::signal::{mean, sample_std};
 use react_messages::aero::cop_z;
 use react_messages::reward::{PowerReward, RewardConfig, RewardInput};
 use serde::Serialize;
@@ -137,13 +138,13 @@ pub fn advantage(mut model: WakeModel, opts: &AdvantageOptions) -> Result<Advant
     let mut rows = Vec::new();
     for (d, per_d) in opts.deltas.iter().zip(&per) {
         for ((g, a), r) in opts.gammas.iter().zip(per_d).zip(&returns) {
-            let (mean, stderr) = mean_and_stderr(a);
-            let return_std = mean_and_stderr(r).1 * (r.len() as f64).sqrt();
+            let (avg, stderr) = (mean(a), sample_std(a) / (a.len() as f64).sqrt());
+            let return_std = sample_std(r);
             let cop_slope = match opts.axis {
                 Axis::Symmetric => None,
                 Axis::Antisymmetric => Some(slope(&cop_scaled, a)),
             };
-            rows.push(AdvantageRow { delta: *d, gamma: *g, mean, stderr, cop_slope, return_std });
+            rows.push(AdvantageRow { delta: *d, gamma: *g, mean: avg, stderr, cop_slope, return_std });
         }
     }
     Ok(Advantage { options: opts.clone(), rows })
@@ -172,17 +173,9 @@ fn discounted(rewards: &[f64], gamma: f64) -> f64 {
     rewards.iter().rev().fold(0.0, |acc, r| r + gamma * acc)
 }
 
-fn mean_and_stderr(x: &[f64]) -> (f64, f64) {
-    let n = x.len() as f64;
-    let mean = x.iter().sum::<f64>() / n;
-    let var = x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    (mean, (var / n).sqrt())
-}
-
 fn standardised(x: &[f64]) -> Vec<f64> {
-    let (mean, se) = mean_and_stderr(x);
-    let sd = se * (x.len() as f64).sqrt();
-    x.iter().map(|v| if sd > 0.0 { (v - mean) / sd } else { 0.0 }).collect()
+    let (m, sd) = (mean(x), sample_std(x));
+    x.iter().map(|v| if sd > 0.0 { (v - m) / sd } else { 0.0 }).collect()
 }
 
 /// Least-squares slope of `y` on `x` (`x` already centred) and its standard error.
@@ -192,7 +185,7 @@ fn slope(x: &[f64], y: &[f64]) -> (f64, f64) {
         return (0.0, f64::INFINITY);
     }
     let b = x.iter().zip(y).map(|(a, c)| a * c).sum::<f64>() / sxx;
-    let my = y.iter().sum::<f64>() / y.len() as f64;
+    let my = mean(y);
     let rss: f64 = x.iter().zip(y).map(|(a, c)| (c - my - b * a).powi(2)).sum();
     (b, (rss / (x.len() as f64 - 2.0) / sxx).sqrt())
 }
