@@ -8,7 +8,7 @@ use foxglove::{ChannelBuilder, Context, RawChannel, Schema, WebSocketServer};
 use react_messages::rig::RigGeometry;
 use react_messages::topics::{self, MessageKind};
 use react_messages::{decode, FlapCommand, RigName, SensorFrame};
-use react_runtime::{Bus, FieldError, NodeConfig, RawSample, Shutdown, SubscribeOptions};
+use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, RawSample, Shutdown, SubscribeOptions};
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
@@ -103,15 +103,13 @@ impl Channels {
     /// Logs `msg` (JSON) on `name`, stamped with `log_ns`.
     fn log_json<T: Serialize + JsonSchema>(&mut self, name: &str, msg: &T, log_ns: u64) {
         let type_name = std::any::type_name::<T>().rsplit("::").next().unwrap_or("derived");
-        let schema = || inline(schemars::schema_for!(T).to_value());
-        if let (Some(c), Ok(bytes)) = (self.get(name, type_name, schema), serde_json::to_vec(msg)) {
-            c.log_with_meta(&bytes, foxglove::PartialMetadata { log_time: Some(log_ns) });
+        let schema = || topics::inline_refs(schemars::schema_for!(T).to_value());
+        let Some(c) = self.get(name, type_name, schema).filter(|c| c.has_sinks()) else { return };
+        match serde_json::to_vec(msg) {
+            Ok(bytes) => c.log_with_meta(&bytes, foxglove::PartialMetadata { log_time: Some(log_ns) }),
+            Err(e) => warn!(channel = name, "not sent: {e}"),
         }
     }
-}
-
-fn inline(v: serde_json::Value) -> serde_json::Value {
-    topics::inline_refs(v)
 }
 
 pub async fn run(config: FoxgloveConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
@@ -133,6 +131,7 @@ pub async fn run(config: FoxgloveConfig, bus: Bus, shutdown: Shutdown) -> anyhow
         views: HashMap::new(),
         geometry: config.geometry.clone(),
         stats: bus.stats().clone(),
+        decode_log: RateLimited::per_second(),
     };
     loop {
         tokio::select! {
@@ -153,34 +152,48 @@ struct Bridge {
     views: HashMap<RigName, RigView>,
     geometry: RigGeometry,
     stats: Arc<react_runtime::StatsRecorder>,
+    decode_log: RateLimited,
 }
 
 impl Bridge {
+    /// Forwards a sample as JSON if a client subscribes to its key, then updates the
+    /// rig's derived views. JSON is built only for channels with a subscriber, so an
+    /// unwatched bridge costs a decode of the frames and commands, nothing more.
     fn on_sample(&mut self, s: &RawSample) {
         self.stats.received();
         let Some(kind) = MessageKind::of_key(&s.key) else { return };
-        let json = match kind.decode_to_json(&s.payload) {
-            Ok(j) => j,
-            Err(e) => {
-                self.stats.decode_error();
-                warn!(key = %s.key, "not forwarded: {e}");
-                return;
+        let channel = self.channels.get(&s.key, kind.name(), || kind.json_schema_inlined());
+        if let Some(c) = channel.filter(|c| c.has_sinks()) {
+            match kind.decode_to_json(&s.payload).map(|j| serde_json::to_vec(&j)) {
+                Ok(Ok(bytes)) => c.log_with_meta(&bytes, foxglove::PartialMetadata { log_time: Some(s.recv_ns) }),
+                Ok(Err(e)) => warn!(key = %s.key, "not forwarded: {e}"),
+                Err(e) => return self.undecodable(&s.key, &e),
             }
-        };
-        let schema = || kind.json_schema_inlined();
-        if let (Some(c), Ok(bytes)) = (self.channels.get(&s.key, kind.name(), schema), serde_json::to_vec(&json)) {
-            c.log_with_meta(&bytes, foxglove::PartialMetadata { log_time: Some(s.recv_ns) });
         }
         if let Some(rig) = topics::rig_of_key(&s.key) {
             self.derive(kind, &rig, s);
         }
     }
 
-    /// The derived views of a frame or a command (already known to decode).
+    /// Counted in NodeStats (`decode_errors`); logged at most once a second.
+    fn undecodable(&self, key: &str, e: &react_messages::DecodeError) {
+        self.stats.decode_error();
+        if let Some(suppressed) = self.decode_log.allow() {
+            warn!(key, suppressed, "not forwarded: {e}");
+        }
+    }
+
+    /// The derived views of a frame or a command. A payload that does not decode is
+    /// counted here when no client took the raw key (which counts it otherwise).
     fn derive(&mut self, kind: MessageKind, rig: &RigName, s: &RawSample) {
+        let raw_checked = self.channels.by_name.get(&s.key).is_some_and(|c| c.has_sinks());
         match kind {
             MessageKind::SensorFrame => {
-                let Ok(f) = decode::<SensorFrame>(&s.payload) else { return };
+                let f = match decode::<SensorFrame>(&s.payload) {
+                    Ok(f) => f,
+                    Err(e) if !raw_checked => return self.undecodable(&s.key, &e),
+                    Err(_) => return,
+                };
                 let view = self.views.entry(rig.clone()).or_insert_with(|| RigView::new(self.geometry.clone()));
                 let (aero, grid): (Aero, TapGrid) = view.on_frame(&f, s.recv_ns);
                 let slow = view.decimate(aero);
@@ -191,7 +204,11 @@ impl Bridge {
                 }
             }
             MessageKind::FlapCommand => {
-                let Ok(c) = decode::<FlapCommand>(&s.payload) else { return };
+                let c = match decode::<FlapCommand>(&s.payload) {
+                    Ok(c) => c,
+                    Err(e) if !raw_checked => return self.undecodable(&s.key, &e),
+                    Err(_) => return,
+                };
                 let d: Controller = derived::controller(&c);
                 self.channels.log_json(&derived_channel(rig, "controller"), &d, s.recv_ns);
             }
