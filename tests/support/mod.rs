@@ -154,6 +154,15 @@ impl Proc {
 
 impl Drop for Proc {
     fn drop(&mut self) {
+        // A graceful stop first, so that a `react run` or `react up` dropped by a failing
+        // test takes its graph down instead of leaving its nodes running (holding ports).
+        if matches!(self.child.try_wait(), Ok(None)) {
+            let _ = nix::sys::signal::kill(nix::unistd::Pid::from_raw(self.pid()), nix::sys::signal::Signal::SIGINT);
+            let deadline = Instant::now() + Duration::from_secs(10);
+            while Instant::now() < deadline && matches!(self.child.try_wait(), Ok(None)) {
+                std::thread::sleep(Duration::from_millis(50));
+            }
+        }
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
