@@ -18,7 +18,9 @@ build:
 	@$(ENV) && $(CARGO) build --workspace --bins
 
 # The test suite: unit, integration and system tests (real processes on loopback).
+# scripts/browser.sh installs Debian's chromium for the monitoring page's browser test.
 test:
+	@scripts/browser.sh
 	@$(ENV) && $(CARGO) build --workspace --bins && $(CARGO) test --workspace
 
 lint:

@@ -6,11 +6,9 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use react_messages::RigName;
-use react_runtime::{BusArgs, Mode, Shutdown};
+use react_runtime::{estop, BusArgs, Mode, Shutdown};
 
-use crate::{
-    access, bench_bus, bench_tunnel, check_rig, checks, conductor, estop, faults, inspect, play, report, supervisor,
-};
+use crate::{access, bench_bus, bench_tunnel, check_rig, checks, conductor, faults, inspect, play, report, supervisor};
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
 #[derive(Debug, Parser)]

@@ -12,7 +12,6 @@ mod checks;
 mod cli;
 mod conductor;
 mod derive;
-mod estop;
 mod faults;
 mod inspect;
 mod manifest;

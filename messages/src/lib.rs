@@ -15,6 +15,7 @@ pub mod aero;
 mod codec;
 mod control;
 mod learner;
+pub mod live;
 mod piv;
 pub mod pxi;
 pub mod reward;

@@ -120,7 +120,7 @@ async fn settle() {
 async fn estop(h: &Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
     let bus = h.bus();
     let t = now_ns();
-    let latched = crate::estop::engage(bus, &h.rig, "react faults", "fault suite").await?;
+    let latched = react_runtime::estop::engage(bus, &h.rig, "react faults", "fault suite").await?;
     let latch = latched.latch.context("engaged but no latch")?.id;
     settle().await;
     let heard = h.heard();
@@ -141,7 +141,7 @@ async fn estop(h: &Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
     let reset = EStopReset { t_ns: now_ns(), operator: "intruder".into(), latch_id: latch, reason: "forged".into() };
     bus.publisher::<EStopReset>(&topics::estop_reset(&h.rig)).await?.put(&reset).await?;
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let status = crate::estop::status(bus, &h.rig).await?;
+    let status = react_runtime::estop::status(bus, &h.rig).await?;
     let moved = not_neutral_between(&h.datagrams(), t_forged, now_ns());
     rows.push(check(
         "e-stop: engage=false and a non-operator's reset refused",
@@ -154,7 +154,7 @@ async fn estop(h: &Harness, j: Judging) -> anyhow::Result<Vec<Check>> {
         "still latched, 0 moved, ≥ 1 refused",
     ));
     let t_reset = now_ns();
-    crate::estop::reset(bus, &h.rig, OPERATOR, latch, "fault suite done").await?;
+    react_runtime::estop::reset(bus, &h.rig, OPERATOR, latch, "fault suite done").await?;
     let back = h.steady(t_reset, 20, RECOVERY).await;
     rows.push(check(
         "e-stop: the operator's reset releases it",

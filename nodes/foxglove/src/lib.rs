@@ -7,7 +7,7 @@
 //! viewers that do not resolve references decode it too). Payloads are decoded with the
 //! topic's type as `react tap` does; one that does not decode is counted and not sent.
 //! Derived channels carry what a plot panel needs directly, per rig
-//! ([`derived`]): `derived/<rig>/aero` (CoP_z, C_d, the flaps' C_P, mean base Cp, drag
+//! ([`react_messages::live`]): `derived/<rig>/aero` (CoP_z, C_d, the flaps' C_P, mean base Cp, drag
 //! and its 0.6 s mean, the frame's bus latency), `derived/<rig>/aero_10hz` (10-frame means
 //! for slow links), `derived/<rig>/taps` (the base Cp as rows × columns) and
 //! `derived/<rig>/controller` (who commands the flaps: controller, policy version, u_s,
@@ -22,7 +22,6 @@
 //! Depends on react-messages and react-runtime. Never on tch.
 
 pub mod client;
-pub mod derived;
 pub mod node;
 
 pub use node::{run, FoxgloveConfig};

@@ -13,7 +13,7 @@ use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
 
-use crate::derived::{self, Aero, Controller, RigView, TapGrid};
+use react_messages::live::{self, Aero, Controller, RigView, TapGrid};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -209,7 +209,7 @@ impl Bridge {
                     Err(e) if !raw_checked => return self.undecodable(&s.key, &e),
                     Err(_) => return,
                 };
-                let d: Controller = derived::controller(&c);
+                let d: Controller = live::controller(&c);
                 self.channels.log_json(&derived_channel(rig, "controller"), &d, s.recv_ns);
             }
             _ => {}

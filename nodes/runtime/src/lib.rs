@@ -19,6 +19,7 @@ mod certs;
 mod config;
 pub mod denials;
 mod error;
+pub mod estop;
 mod memory;
 mod node;
 mod ratelimit;

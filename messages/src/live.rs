@@ -1,10 +1,10 @@
-//! Derived channels: the quantities a lab plots, computed per frame from the raw messages
-//! with the project's own definitions (`react_messages::aero`), so the plot and the
-//! analysis agree.
+//! Live views of a rig: the quantities a lab plots, computed per frame from the raw
+//! messages with the project's own definitions ([`crate::aero`]), so the Foxglove bridge's
+//! derived channels, the monitoring page and the analysis agree.
 
-use react_messages::aero::{cop_z, drag_coefficient, dynamic_pressure, power_coefficient};
-use react_messages::rig::RigGeometry;
-use react_messages::{FlapCommand, SensorFrame};
+use crate::aero::{cop_z, drag_coefficient, dynamic_pressure, power_coefficient};
+use crate::rig::RigGeometry;
+use crate::{FlapCommand, SensorFrame};
 use schemars::JsonSchema;
 use serde::Serialize;
 

@@ -1,4 +1,5 @@
-//! `react estop`: engage, inspect and deliberately reset a rig's e-stop.
+//! Engage, inspect and deliberately reset a rig's e-stop from any tool on the bus
+//! (`react estop`, `react faults`, the monitoring page).
 //!
 //! Engaging needs nothing but the bus. A reset names the operator and the latch id that
 //! `react estop status` shows, so it releases only the stop its operator has looked at; the
@@ -6,16 +7,22 @@
 
 use std::time::{Duration, Instant};
 
+use crate::Bus;
 use anyhow::{bail, Context};
 use react_messages::{decode, now_ns, topics, ActuatorStatus, EStop, EStopReset, RigName};
-use react_runtime::Bus;
 
 /// How long the bridge may take to answer a status query or record a reset.
 const ANSWER: Duration = Duration::from_secs(3);
 
+/// The actuator bridge's status, asking for up to 3 s.
 pub async fn status(bus: &Bus, rig: &RigName) -> anyhow::Result<ActuatorStatus> {
+    status_within(bus, rig, ANSWER).await
+}
+
+/// The actuator bridge's status, asking for up to `answer`.
+pub async fn status_within(bus: &Bus, rig: &RigName, answer: Duration) -> anyhow::Result<ActuatorStatus> {
     let key = topics::actuator_status(rig);
-    let deadline = Instant::now() + ANSWER;
+    let deadline = Instant::now() + answer;
     let mut problems = Vec::new();
     // A session that has just joined may not know the bridge's queryable yet (its query
     // then ends at once without replies): ask again until the deadline.
@@ -32,7 +39,7 @@ pub async fn status(bus: &Bus, rig: &RigName) -> anyhow::Result<ActuatorStatus> 
         }
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-    bail!("no actuator bridge answered on {key} within {ANSWER:?} {problems:?} (is the rig's graph running?)")
+    bail!("no actuator bridge answered on {key} within {answer:?} {problems:?} (is the rig's graph running?)")
 }
 
 /// Engages and waits (bounded) until the bridge reports the latch.
