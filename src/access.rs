@@ -83,7 +83,8 @@ fn base_rights(user: &str) -> Rights {
         user: user.to_string(),
         publish: [Some(any_rig(topics::estop)), own.as_ref().map(topics::stats)].into_iter().flatten().collect(),
         query: vec![any_rig(topics::actuator_status), topics::learner_checkpoint_all()],
-        alive: own.as_ref().map(topics::alive).into_iter().collect(),
+        // Its liveliness token and the graph tokens of its publishers and subscribers.
+        alive: own.iter().flat_map(|n| [topics::alive(n), topics::graph_of(n)]).collect(),
         ..Rights::default()
     }
 }

@@ -7,7 +7,7 @@ use std::io::Write;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use react_messages::topics::{self, decode_untyped_to_json, MessageKind};
+use react_messages::topics::{self, decode_untyped_to_json, Endpoint, MessageKind};
 use react_messages::NodeStats;
 use react_runtime::{Bus, BusArgs, Mode, Shutdown, SubscribeOptions};
 use serde_json::json;
@@ -159,8 +159,40 @@ impl Gaps {
     }
 }
 
-/// `react topics`: live keys with message rate and mean size over a window.
+/// `react topics`: live keys with message rate and mean size over a window, with the
+/// nodes that publish and subscribe to each (their graph tokens); keys a node declared a
+/// publisher on but that stayed silent in the window are listed too.
 pub async fn topics_report(bus: &Bus, keyexpr: &str, window: Duration, as_json: bool) -> anyhow::Result<()> {
+    let (mut rates, secs) = sample_rates(bus, keyexpr, window).await?;
+    let graph = bus.graph(Duration::from_millis(500)).await.unwrap_or_else(|e| {
+        eprintln!("warning: publishers and subscribers unknown: {e}");
+        Vec::new()
+    });
+    for (_, endpoint, key) in &graph {
+        if *endpoint == Endpoint::Publisher && topics::key_matches(keyexpr, key) {
+            rates.entry(key.clone()).or_default();
+        }
+    }
+    let mut out = std::io::stdout().lock();
+    if !as_json {
+        writeln!(
+            out,
+            "{:<40} {:<14} {:>9} {:>10} {:>11} {:>7} {:>22} {:>5} {:>5}",
+            "KEY", "TYPE", "RATE_HZ", "MEAN_B", "KIB_PER_S", "ERRORS", "GAP_MS min/max/std", "PUBS", "SUBS"
+        )?;
+    }
+    for (key, r) in &rates {
+        let (pubs, subs) = endpoints_of(&graph, key);
+        writeln!(out, "{}", topic_row(key, r, secs, &pubs, &subs, as_json))?;
+    }
+    if rates.is_empty() && !as_json {
+        writeln!(out, "(no samples on {keyexpr} in {:.1} s)", secs)?;
+    }
+    Ok(())
+}
+
+/// Every sample on `keyexpr` for `window`: per-key counts, sizes, gaps, decode errors.
+async fn sample_rates(bus: &Bus, keyexpr: &str, window: Duration) -> anyhow::Result<(BTreeMap<String, KeyRate>, f64)> {
     let mut sub = bus.subscribe_raw(keyexpr, SubscribeOptions { capacity: 1 << 18 }).await?;
     let mut rates: BTreeMap<String, KeyRate> = BTreeMap::new();
     let t0 = Instant::now();
@@ -176,39 +208,43 @@ pub async fn topics_report(bus: &Bus, keyexpr: &str, window: Duration, as_json: 
             }
         }
     }
-    let secs = t0.elapsed().as_secs_f64().max(1e-3);
-    let mut out = std::io::stdout().lock();
-    if !as_json {
-        writeln!(
-            out,
-            "{:<40} {:<14} {:>9} {:>10} {:>11} {:>7} {:>22}",
-            "KEY", "TYPE", "RATE_HZ", "MEAN_B", "KIB_PER_S", "ERRORS", "GAP_MS min/max/std"
-        )?;
+    Ok((rates, t0.elapsed().as_secs_f64().max(1e-3)))
+}
+
+/// The nodes publishing on `key` and those whose subscriptions match it.
+fn endpoints_of(graph: &[(String, Endpoint, String)], key: &str) -> (Vec<String>, Vec<String>) {
+    let nodes = |e: Endpoint, hit: &dyn Fn(&str) -> bool| -> Vec<String> {
+        let mut n: Vec<String> =
+            graph.iter().filter(|(_, end, k)| *end == e && hit(k)).map(|(node, _, _)| node.clone()).collect();
+        n.dedup();
+        n
+    };
+    (nodes(Endpoint::Publisher, &|k| k == key), nodes(Endpoint::Subscriber, &|k| topics::key_matches(k, key)))
+}
+
+/// One line of `react topics` (a JSON object with `as_json`).
+fn topic_row(key: &str, r: &KeyRate, secs: f64, pubs: &[String], subs: &[String], as_json: bool) -> String {
+    let type_name = MessageKind::of_key(key).map(MessageKind::name).unwrap_or("unknown");
+    let hz = r.count as f64 / secs;
+    let mean = if r.count == 0 { 0.0 } else { r.bytes as f64 / r.count as f64 };
+    let kibs = r.bytes as f64 / secs / 1024.0;
+    let gaps = r.gaps.summary();
+    if as_json {
+        let (gap_min, gap_max, gap_std) = (gaps.map(|g| g.0), gaps.map(|g| g.1), gaps.map(|g| g.2));
+        return json!({"key": key, "type": type_name, "count": r.count, "rate_hz": hz, "mean_bytes": mean,
+                      "kib_per_s": kibs, "decode_errors": r.errors, "window_s": secs,
+                      "gap_min_ms": gap_min, "gap_max_ms": gap_max, "gap_std_ms": gap_std,
+                      "publishers": pubs, "subscribers": subs, "silent": r.count == 0})
+        .to_string();
     }
-    for (key, r) in &rates {
-        let type_name = MessageKind::of_key(key).map(MessageKind::name).unwrap_or("unknown");
-        let hz = r.count as f64 / secs;
-        let mean = r.bytes as f64 / r.count as f64;
-        let kibs = r.bytes as f64 / secs / 1024.0;
-        let gaps = r.gaps.summary();
-        if as_json {
-            let (gap_min, gap_max, gap_std) = (gaps.map(|g| g.0), gaps.map(|g| g.1), gaps.map(|g| g.2));
-            writeln!(
-                out,
-                "{}",
-                json!({"key": key, "type": type_name, "count": r.count, "rate_hz": hz, "mean_bytes": mean, "kib_per_s": kibs,
-                       "decode_errors": r.errors, "window_s": secs,
-                       "gap_min_ms": gap_min, "gap_max_ms": gap_max, "gap_std_ms": gap_std})
-            )?;
-        } else {
-            let g = gaps.map_or_else(|| "-".to_string(), |(lo, hi, sd)| format!("{lo:.1}/{hi:.1}/{sd:.2}"));
-            writeln!(out, "{key:<40} {type_name:<14} {hz:>9.1} {mean:>10.0} {kibs:>11.1} {:>7} {g:>22}", r.errors)?;
-        }
-    }
-    if rates.is_empty() && !as_json {
-        writeln!(out, "(no samples on {keyexpr} in {:.1} s)", secs)?;
-    }
-    Ok(())
+    let g = gaps.map_or_else(|| "-".to_string(), |(lo, hi, sd)| format!("{lo:.1}/{hi:.1}/{sd:.2}"));
+    let silent = if r.count == 0 { "  (declared, silent)" } else { "" };
+    format!(
+        "{key:<40} {type_name:<14} {hz:>9.1} {mean:>10.0} {kibs:>11.1} {:>7} {g:>22} {:>5} {:>5}{silent}",
+        r.errors,
+        pubs.len(),
+        subs.len()
+    )
 }
 
 /// `react nodes`: live nodes (liveliness) with their latest stats.

@@ -11,6 +11,7 @@ use std::process::Command;
 use std::time::Duration;
 
 use nix::sys::signal::Signal;
+use react_messages::topics::Endpoint;
 use react_messages::*;
 use react_runtime::{Bus, BusArgs, Mode, SubscribeOptions, Subscriber};
 use support::*;
@@ -232,6 +233,11 @@ where
     // Without credentials there is no link at all (open fails, or nothing arrives).
     let stranger = BusArgs::connect_to(ep.clone(), Mode::Client);
     assert_eq!(frames_within(&stranger, Duration::from_secs(2)).await, 0, "an unauthenticated process receives frames");
+    // Graph tokens pass the rules: the observer sees who publishes the setpoints.
+    let declared = observer.graph(Duration::from_secs(1)).await.unwrap();
+    let setpoint =
+        (String::from("actuator-bridge"), Endpoint::Publisher, topics::setpoint(&RigName::new("sim0").unwrap()));
+    assert!(declared.contains(&setpoint), "{declared:?}");
     more(ep.clone(), dir.path().to_path_buf()).await;
 
     // Anyone authenticated engages; the observer cannot release it by naming the operator.

@@ -17,6 +17,9 @@ async fn nodes_and_topics_report_a_live_node() {
         Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.clone()], ..Default::default() }).await.unwrap();
     let node_bus = Bus::open(&BusArgs::connect_to(ep.clone(), Mode::Peer)).await.unwrap();
     let node = Node::join(NodeName::new("probe-node").unwrap(), &node_bus).await.unwrap();
+    // A publisher that never publishes and a wildcard subscriber: graph tokens only.
+    let _quiet = node.bus().publisher::<react_messages::EStop>("react/probe9/estop").await.unwrap();
+    let _listen = node.bus().subscribe_raw("react/probe9/**", Default::default()).await.unwrap();
     tokio::time::sleep(Duration::from_millis(1200)).await;
 
     let ep1 = ep.clone();
@@ -54,6 +57,19 @@ async fn nodes_and_topics_report_a_live_node() {
     // About 1 s between two stats messages (several gaps in 2.5 s).
     let (lo, hi) = (stats["gap_min_ms"].as_f64().unwrap(), stats["gap_max_ms"].as_f64().unwrap());
     assert!(300.0 < lo && lo <= hi && hi < 3000.0, "stats gaps {lo}..{hi} ms: {stats}");
+
+    // The silent declared topic is listed with its publisher and the matching subscriber;
+    // the live stats key counts this node as publisher and no subscriber of its own.
+    let quiet: serde_json::Value = topics
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .find(|v: &serde_json::Value| v["key"] == "react/probe9/estop")
+        .unwrap_or_else(|| panic!("the declared, silent topic is not listed: {topics}"));
+    assert_eq!((quiet["silent"].clone(), quiet["count"].clone()), (serde_json::json!(true), serde_json::json!(0)));
+    assert_eq!(quiet["publishers"], serde_json::json!(["probe-node"]));
+    assert_eq!(quiet["subscribers"], serde_json::json!(["probe-node"]));
+    assert_eq!(stats["publishers"], serde_json::json!(["probe-node"]));
+    assert_eq!(stats["subscribers"], serde_json::json!([]), "{stats}");
 
     node.finish(Duration::from_secs(2)).await.unwrap();
     router.close(Duration::from_secs(2)).await.unwrap();

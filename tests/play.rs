@@ -50,8 +50,8 @@ fn record(dir: &Path) -> std::path::PathBuf {
 }
 
 /// Plays `run` with `args`; returns the frames and the number of commands heard on rig
-/// sim7, and how long the player took.
-async fn play(ep: &str, run: &Path, args: &[&str]) -> (Vec<SensorFrame>, usize, Duration) {
+/// sim7, how long the player took, and the frames' median inter-arrival time.
+async fn play(ep: &str, run: &Path, args: &[&str]) -> (Vec<SensorFrame>, usize, Duration, Duration) {
     let listener = router(ep).await;
     let mut sensors =
         listener.subscribe_with::<SensorFrame>("react/sim7/sensors", SubscribeOptions::default()).await.unwrap();
@@ -67,16 +67,20 @@ async fn play(ep: &str, run: &Path, args: &[&str]) -> (Vec<SensorFrame>, usize, 
     assert!(p.wait_exit(Duration::from_secs(60)).success(), "{}", p.output());
     let took = t0.elapsed();
     tokio::time::sleep(Duration::from_millis(300)).await;
-    let mut frames = Vec::new();
+    let (mut frames, mut arrivals) = (Vec::new(), Vec::new());
     while let Some(r) = sensors.try_recv() {
         frames.push(r.msg);
+        arrivals.push(r.recv_ns);
     }
+    let mut gaps: Vec<u64> = arrivals.windows(2).map(|w| w[1].saturating_sub(w[0])).collect();
+    gaps.sort_unstable();
+    let median_gap = Duration::from_nanos(gaps.get(gaps.len() / 2).copied().unwrap_or(0));
     let mut n_cmd = 0;
     while cmds.try_recv().is_some() {
         n_cmd += 1;
     }
     listener.close(Duration::from_secs(1)).await.ok();
-    (frames, n_cmd, took)
+    (frames, n_cmd, took, median_gap)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -84,14 +88,17 @@ async fn a_recording_plays_back_remapped_in_order_paced_and_without_commands() {
     let dir = tempfile::tempdir().unwrap();
     let run = record(dir.path());
     let ep = react_runtime::free_loopback_endpoint().unwrap();
-    let (frames, n_cmd, took) = play(&ep, &run, &["--rate", "2"]).await;
+    let (frames, n_cmd, took, gap) = play(&ep, &run, &["--rate", "2"]).await;
     assert_eq!(frames, (1..=TICKS).map(frame).collect::<Vec<_>>(), "every frame as recorded, in order, as rig sim7");
     assert_eq!(n_cmd, 0, "flap commands are not played by default");
     // 99 intervals of 10 ms at twice the pace cannot take less than 0.495 s.
     assert!(took >= Duration::from_millis(495), "played too fast: {took:?}");
+    // Recorded 10 ms apart: at twice the pace the typical gap is 5 ms (the median, so a
+    // stall of the shared machine does not decide it).
+    assert!((4..=7).contains(&gap.as_millis()), "median gap {gap:?} at --rate 2 (recorded: 10 ms)");
 
     let ep = react_runtime::free_loopback_endpoint().unwrap();
-    let (frames, n_cmd, _) = play(&ep, &run, &["--rate", "20", "--allow-actuation", "--start", "0.5"]).await;
+    let (frames, n_cmd, _, _) = play(&ep, &run, &["--rate", "20", "--allow-actuation", "--start", "0.5"]).await;
     let seqs: Vec<u64> = frames.iter().map(|f| f.seq).collect();
     // The first frame is 10 ms into the run: 0.5 s later is frame 51.
     assert_eq!(seqs, (51..=TICKS).collect::<Vec<_>>(), "from 0.5 s into the run");

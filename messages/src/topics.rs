@@ -181,6 +181,52 @@ pub fn alive(node: &NodeName) -> String {
 pub fn alive_all() -> String {
     format!("{ROOT}/@alive/*")
 }
+
+/// What a node declared on a key, as its graph token announces it (`react topics` counts
+/// publishers and subscribers per key from these, as ROS 2's graph does).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Endpoint {
+    Publisher,
+    Subscriber,
+}
+
+impl Endpoint {
+    fn chunk(self) -> &'static str {
+        match self {
+            Self::Publisher => "pub",
+            Self::Subscriber => "sub",
+        }
+    }
+}
+
+/// `react/@graph/<node>/<pub|sub>/<key expression>`: the liveliness token a node holds
+/// while it has a publisher or subscriber on `keyexpr`. Wildcards and `%` are
+/// percent-escaped, so the token is a plain key.
+pub fn graph_token(node: &NodeName, endpoint: Endpoint, keyexpr: &str) -> String {
+    let escaped = keyexpr.replace('%', "%25").replace('*', "%2A").replace('$', "%24");
+    format!("{ROOT}/@graph/{node}/{}/{escaped}", endpoint.chunk())
+}
+
+/// `react/@graph/<node>/**`: every graph token of `node` (its liveliness rights).
+pub fn graph_of(node: &NodeName) -> String {
+    format!("{ROOT}/@graph/{node}/**")
+}
+
+/// `react/@graph/**`: every node's graph tokens.
+pub fn graph_all() -> String {
+    format!("{ROOT}/@graph/**")
+}
+
+/// (node, endpoint, key expression) of a graph token; None for any other key.
+pub fn parse_graph_token(key: &str) -> Option<(String, Endpoint, String)> {
+    let rest = key.strip_prefix(ROOT)?.strip_prefix("/@graph/")?;
+    let (node, rest) = rest.split_once('/')?;
+    let (chunk, escaped) = rest.split_once('/')?;
+    let endpoint = [Endpoint::Publisher, Endpoint::Subscriber].into_iter().find(|e| e.chunk() == chunk)?;
+    let keyexpr = escaped.replace("%2A", "*").replace("%24", "$").replace("%25", "%");
+    (!node.is_empty() && !keyexpr.is_empty()).then(|| (node.to_string(), endpoint, keyexpr))
+}
+
 /// `react/**`: every topic of the system (not liveliness, whose chunk is verbatim).
 pub fn everything() -> String {
     format!("{ROOT}/**")
@@ -456,6 +502,23 @@ mod tests {
 
     fn rig() -> RigName {
         RigName::new("sim0").expect("valid")
+    }
+
+    #[test]
+    fn a_graph_token_round_trips_wildcards_and_names_its_node() {
+        let node = NodeName::new("logger").unwrap();
+        for (e, k) in [
+            (Endpoint::Subscriber, "react/**"),
+            (Endpoint::Publisher, "react/sim0/sensors"),
+            (Endpoint::Subscriber, "react/*/a%b/$*x"),
+        ] {
+            let token = graph_token(&node, e, k);
+            assert!(!token.contains('*') && !token.contains('$'), "{token}");
+            assert!(key_matches(&graph_all(), &token) && key_matches(&graph_of(&node), &token), "{token}");
+            assert_eq!(parse_graph_token(&token), Some(("logger".to_string(), e, k.to_string())));
+        }
+        assert_eq!(parse_graph_token("react/@alive/logger"), None);
+        assert_eq!(parse_graph_token("react/@graph/logger/put/react/x"), None);
     }
 
     #[test]

@@ -91,7 +91,7 @@ impl Proof {
 /// name, as `proof` says.
 pub fn access_control(identities: &[Rights], proof: Proof) -> Value {
     // `**` does not cover verbatim chunks: the liveliness space is named on its own.
-    let everything = ["**".to_string(), react_messages::topics::alive_all()];
+    let everything = ["**".to_string(), react_messages::topics::alive_all(), react_messages::topics::graph_all()];
     let mut rules = vec![
         rule(
             "read",

@@ -4,6 +4,7 @@ use std::marker::PhantomData;
 use std::sync::Arc;
 use std::time::Duration;
 
+use react_messages::topics::Endpoint;
 use react_messages::{decode, encode, now_ns, topics, Message, NodeName};
 use tokio::sync::mpsc;
 use tracing::warn;
@@ -17,6 +18,9 @@ use crate::memory::{MemoryBus, MemoryQueryResponder, MemorySubscription};
 use crate::ratelimit::RateLimited;
 use crate::stats::StatsRecorder;
 use crate::Result;
+
+/// The counters' name of a bus no node has claimed (tools): it announces no graph tokens.
+const UNNAMED: &str = "unnamed";
 
 /// One payload as it arrived, before decoding.
 #[derive(Debug, Clone)]
@@ -84,13 +88,13 @@ impl Bus {
     pub async fn open(args: &BusArgs) -> Result<Bus> {
         let config = args.to_zenoh_config()?;
         let session = zenoh::open(config).await.map_err(|e| RuntimeError::zenoh("opening session", e))?;
-        Ok(Bus { backend: Backend::Zenoh(session), stats: Arc::new(StatsRecorder::new("unnamed")) })
+        Ok(Bus { backend: Backend::Zenoh(session), stats: Arc::new(StatsRecorder::new(UNNAMED)) })
     }
 
     /// A fresh in-memory bus (one per test); clone it or use [`Bus::for_node`] to give
     /// several nodes their own handles.
     pub fn memory() -> Bus {
-        Bus { backend: Backend::Memory(MemoryBus::default()), stats: Arc::new(StatsRecorder::new("unnamed")) }
+        Bus { backend: Backend::Memory(MemoryBus::default()), stats: Arc::new(StatsRecorder::new(UNNAMED)) }
     }
 
     /// The same bus with another node's counters.
@@ -122,7 +126,8 @@ impl Bus {
             }
             Backend::Memory(m) => PublisherInner::Memory(m.clone(), key.to_string()),
         };
-        Ok(Publisher { key: key.to_string(), inner, stats: self.stats.clone(), _type: PhantomData })
+        let graph = self.announce(Endpoint::Publisher, key).await;
+        Ok(Publisher { key: key.to_string(), inner, stats: self.stats.clone(), _graph: graph, _type: PhantomData })
     }
 
     /// A typed subscriber on a key expression (wildcards allowed).
@@ -164,7 +169,8 @@ impl Bus {
             }
             Backend::Memory(m) => SubscriptionGuard::Memory(m.subscribe(ke, tx, self.stats.clone())),
         };
-        Ok(RawSubscriber { rx, _guard: guard })
+        let graph = self.announce(Endpoint::Subscriber, keyexpr).await;
+        Ok(RawSubscriber { rx, _guard: guard, _graph: graph })
     }
 
     /// Publishes already-encoded bytes (tools that relay or inject payloads). Waits on a
@@ -187,7 +193,24 @@ impl Bus {
 
     /// Declares `react/@alive/<node>`; the token lives until dropped or undeclared.
     pub async fn declare_alive(&self, node: &NodeName) -> Result<AliveToken> {
-        let key = topics::alive(node);
+        self.declare_token(topics::alive(node)).await
+    }
+
+    /// The graph token of a node's publisher or subscriber (`topics::graph_token`), held
+    /// as long as it is. Tools (an unnamed bus) announce nothing; a token the bus refuses
+    /// is logged and the endpoint works without it.
+    async fn announce(&self, endpoint: Endpoint, keyexpr: &str) -> Option<AliveToken> {
+        let node = Some(self.stats.node()).filter(|n| *n != UNNAMED).and_then(|n| NodeName::new(n).ok())?;
+        match self.declare_token(topics::graph_token(&node, endpoint, keyexpr)).await {
+            Ok(t) => Some(t),
+            Err(e) => {
+                warn!(keyexpr, "the {endpoint:?} is not announced to `react topics`: {e}");
+                None
+            }
+        }
+    }
+
+    async fn declare_token(&self, key: String) -> Result<AliveToken> {
         match &self.backend {
             Backend::Zenoh(s) => {
                 let token = s
@@ -206,32 +229,43 @@ impl Bus {
 
     /// Names of the nodes whose liveliness token is visible now.
     pub async fn alive_nodes(&self, timeout: Duration) -> Result<Vec<String>> {
-        let pattern = topics::alive_all();
-        let mut names = match &self.backend {
-            Backend::Zenoh(s) => {
-                let replies = s
-                    .liveliness()
-                    .get(key_expr(&pattern)?)
-                    .timeout(timeout)
-                    .await
-                    .map_err(|e| RuntimeError::zenoh("liveliness query", e))?;
-                let mut names = Vec::new();
-                while let Ok(reply) = replies.recv_async().await {
-                    if let Ok(sample) = reply.result() {
-                        if let Some(n) = topics::node_of_key(sample.key_expr().as_str()) {
-                            names.push(n.to_string());
-                        }
-                    }
-                }
-                names
-            }
-            Backend::Memory(m) => {
-                m.alive_keys().iter().filter_map(|k| topics::node_of_key(k).map(str::to_string)).collect()
-            }
-        };
+        let keys = self.liveliness_keys(&topics::alive_all(), timeout).await?;
+        let mut names: Vec<String> = keys.iter().filter_map(|k| topics::node_of_key(k).map(str::to_string)).collect();
         names.sort();
         names.dedup();
         Ok(names)
+    }
+
+    /// Every node's declared publishers and subscribers now: (node, endpoint, key
+    /// expression), sorted, from their graph tokens.
+    pub async fn graph(&self, timeout: Duration) -> Result<Vec<(String, Endpoint, String)>> {
+        let keys = self.liveliness_keys(&topics::graph_all(), timeout).await?;
+        let mut graph: Vec<_> = keys.iter().filter_map(|k| topics::parse_graph_token(k)).collect();
+        graph.sort();
+        graph.dedup();
+        Ok(graph)
+    }
+
+    /// The keys of the liveliness tokens `pattern` matches.
+    async fn liveliness_keys(&self, pattern: &str, timeout: Duration) -> Result<Vec<String>> {
+        match &self.backend {
+            Backend::Zenoh(s) => {
+                let replies = s
+                    .liveliness()
+                    .get(key_expr(pattern)?)
+                    .timeout(timeout)
+                    .await
+                    .map_err(|e| RuntimeError::zenoh("liveliness query", e))?;
+                let mut keys = Vec::new();
+                while let Ok(reply) = replies.recv_async().await {
+                    if let Ok(sample) = reply.result() {
+                        keys.push(sample.key_expr().as_str().to_string());
+                    }
+                }
+                Ok(keys)
+            }
+            Backend::Memory(m) => Ok(m.alive_keys().into_iter().filter(|k| topics::key_matches(pattern, k)).collect()),
+        }
     }
 
     /// Waits until `node`'s liveliness token is visible (a child process has joined).
@@ -372,6 +406,7 @@ pub struct Publisher<M> {
     key: String,
     inner: PublisherInner,
     stats: Arc<StatsRecorder>,
+    _graph: Option<AliveToken>,
     _type: PhantomData<fn(&M)>,
 }
 
@@ -506,6 +541,7 @@ enum SubscriptionGuard {
 pub struct RawSubscriber {
     rx: mpsc::Receiver<RawSample>,
     _guard: SubscriptionGuard,
+    _graph: Option<AliveToken>,
 }
 
 impl std::fmt::Debug for RawSubscriber {
