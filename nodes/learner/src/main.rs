@@ -16,6 +16,8 @@ struct Cli {
     node: NodeArgs,
 }
 
+// Parsed once at start-up: the size of the `train` variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Train without the bus: in-process simulators (--in-process) or recordings (--from).
