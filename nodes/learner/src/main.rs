@@ -252,13 +252,7 @@ fn main() -> ExitCode {
             react_learner::trainer::bench(&preset, batch, seq_len, !no_naive, !no_chunked)
         }
     };
-    match r {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("react-learner: {e:#}");
-            ExitCode::from(1)
-        }
-    }
+    react_runtime::exit_status("react-learner", r)
 }
 
 fn probe(state: &std::path::Path, points: usize, batches: usize) -> anyhow::Result<()> {

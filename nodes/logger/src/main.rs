@@ -30,12 +30,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.cmd {
         None => react_runtime::run_node("logger", cli.node, react_logger::run),
-        Some(Cmd::Bench { rigs, seconds }) => match react_logger::bench::run(rigs, seconds) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("bench: {e:#}");
-                ExitCode::from(1)
-            }
-        },
+        Some(Cmd::Bench { rigs, seconds }) => {
+            react_runtime::exit_status("bench", react_logger::bench::run(rigs, seconds))
+        }
     }
 }

@@ -49,20 +49,11 @@ fn main() -> ExitCode {
         None => react_runtime::run_node("policy-server", cli.node, react_policy_server::run),
         Some(Cmd::Bench { preset, threads, ticks, no_pytorch }) => {
             let args = react_policy_server::bench::BenchArgs { preset, threads, ticks, pytorch: !no_pytorch };
-            report("bench", react_policy_server::bench::run(&args))
+            react_runtime::exit_status("bench", react_policy_server::bench::run(&args))
         }
-        Some(Cmd::InitCheckpoint { preset, seed, version, out }) => {
-            report("init-checkpoint", react_policy_server::policy::init_checkpoint(&preset, seed, version, &out))
-        }
-    }
-}
-
-fn report(what: &str, r: anyhow::Result<()>) -> ExitCode {
-    match r {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("{what}: {e:#}");
-            ExitCode::from(1)
-        }
+        Some(Cmd::InitCheckpoint { preset, seed, version, out }) => react_runtime::exit_status(
+            "init-checkpoint",
+            react_policy_server::policy::init_checkpoint(&preset, seed, version, &out),
+        ),
     }
 }

@@ -43,7 +43,7 @@ pub use ratelimit::RateLimited;
 pub use shutdown::Shutdown;
 pub use stats::{LatencyWindow, StatsRecorder};
 pub use telemetry::init_tracing;
-pub use tool::{block_on_tool, build_runtime};
+pub use tool::{block_on_tool, build_runtime, exit_status};
 
 /// Result type of this crate.
 pub type Result<T, E = RuntimeError> = std::result::Result<T, E>;

@@ -31,3 +31,15 @@ where
         }
     }
 }
+
+/// The exit status of a command that ran without the runtime: success, or the error (with
+/// its causes) printed as `<tool>: <error>` and status 1.
+pub fn exit_status<E: std::fmt::Display>(tool: &str, r: Result<(), E>) -> ExitCode {
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{tool}: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}
