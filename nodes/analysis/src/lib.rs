@@ -17,6 +17,7 @@ mod error;
 pub mod evaluation;
 pub mod figures;
 pub mod flow;
+pub mod holdcurve;
 pub mod metrics;
 pub mod phase;
 pub mod plot;

@@ -127,7 +127,9 @@ enum Cmd {
     },
     /// What a learner's critics believe along the symmetric command: min_i Q_i(s, (u, u))
     /// at replayed states for u over [−1, 1], beside where its actor holds the flaps (JSON
-    /// lines: one per grid point, then a summary).
+    /// lines: one per grid point, then a summary), and what the replay itself says: each
+    /// episode's mean reward against its held level, with and without its dither as a
+    /// covariate (`replay_hold_curve`, newer half of the replay).
     ///
     /// Example: react-learner probe --state results/train/learner --points 21
     Probe {
@@ -263,6 +265,7 @@ fn probe(state: &std::path::Path, points: usize, batches: usize) -> anyhow::Resu
     }
     let best = p.best().map(|b| b.u_s);
     println!("{}", serde_json::json!({ "critics_best_u_s": best, "policy_u_s": p.policy_u_s, "states": p.states }));
+    println!("{}", serde_json::json!({ "replay_hold_curve": trainer.replay_hold_curve()? }));
     Ok(())
 }
 

@@ -499,6 +499,21 @@ impl Trainer {
         Ok(self.sac.probe_symmetric(&self.replay, batches, points)?)
     }
 
+    /// Mean reward against held level and dither over the newer half of the replay
+    /// ([`react_analysis::holdcurve`]): what the critics' data says about the deflection.
+    pub fn replay_hold_curve(&self) -> anyhow::Result<react_analysis::holdcurve::HoldCurve> {
+        let episodes: Vec<&Episode> = self.replay.episodes().collect();
+        let newer = &episodes[episodes.len() / 2..];
+        let mut levels = Vec::with_capacity(newer.len());
+        for e in newer {
+            let action = Vec::<f32>::try_from(e.action.flatten(0, -1))?;
+            let reward = Vec::<f32>::try_from(&e.reward)?;
+            let pairs: Vec<[f32; 2]> = action.chunks_exact(2).map(|c| [c[0], c[1]]).collect();
+            levels.push(react_analysis::holdcurve::episode_level(&pairs, &reward)?);
+        }
+        Ok(react_analysis::holdcurve::hold_curve(&levels)?)
+    }
+
     /// The current actor as a policy checkpoint (what the policy server loads).
     pub fn policy_checkpoint(&self, version: u64, provenance: Provenance) -> anyhow::Result<Checkpoint> {
         Ok(Checkpoint::from_actor(&self.sac.actor, version, provenance)?)
