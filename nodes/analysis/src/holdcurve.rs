@@ -31,11 +31,9 @@ pub fn episode_level(actions: &[[f32; 2]], rewards: &[f32]) -> Result<EpisodeLev
     }
     let n = actions.len() as f64;
     let held = actions.iter().map(|a| f64::from(a[0] + a[1]) / 2.0).sum::<f64>() / n;
-    let dither = actions
-        .windows(2)
-        .map(|w| (0..2).map(|i| f64::from(w[1][i] - w[0][i]).powi(2)).sum::<f64>())
-        .sum::<f64>()
-        / (n - 1.0);
+    let dither =
+        actions.windows(2).map(|w| (0..2).map(|i| f64::from(w[1][i] - w[0][i]).powi(2)).sum::<f64>()).sum::<f64>()
+            / (n - 1.0);
     let reward = rewards.iter().map(|r| f64::from(*r)).sum::<f64>() / rewards.len() as f64;
     if !(held.is_finite() && dither.is_finite() && reward.is_finite()) {
         return Err(AnalysisError::NotFinite { what: "episode".into() });
@@ -84,7 +82,10 @@ pub struct HoldCurve {
 /// Fits both curves; needs at least 8 episodes and some spread in the held level.
 pub fn hold_curve(episodes: &[EpisodeLevel]) -> Result<HoldCurve, AnalysisError> {
     if episodes.len() < 8 {
-        return Err(AnalysisError::Invalid { what: "hold curve".into(), why: format!("{} episodes, need 8", episodes.len()) });
+        return Err(AnalysisError::Invalid {
+            what: "hold curve".into(),
+            why: format!("{} episodes, need 8", episodes.len()),
+        });
     }
     let mut held: Vec<f64> = episodes.iter().map(|e| e.held).collect();
     let dither: Vec<f64> = episodes.iter().map(|e| e.dither).collect();
@@ -123,7 +124,10 @@ fn fit(episodes: &[EpisodeLevel], with_dither: bool) -> Result<HoldFit, Analysis
     sorted.sort_by(f64::total_cmp);
     let median = sorted[n / 2];
     // d/du of the quadratic at the median: b_u + 2 b_uu u.
-    let (slope, var) = (beta[1] + 2.0 * beta[2] * median, cov[(1, 1)] + 4.0 * median * cov[(1, 2)] + 4.0 * median * median * cov[(2, 2)]);
+    let (slope, var) = (
+        beta[1] + 2.0 * beta[2] * median,
+        cov[(1, 1)] + 4.0 * median * cov[(1, 2)] + 4.0 * median * median * cov[(2, 2)],
+    );
     Ok(HoldFit {
         b_u: beta[1],
         b_uu: beta[2],

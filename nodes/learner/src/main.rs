@@ -78,6 +78,10 @@ enum Cmd {
         /// the lab's].
         #[arg(long)]
         mean_penalty: Option<f64>,
+        /// Critics' target on the actor's mean action, without the entropy term (the value
+        /// of the deterministic policy evaluated) [default: off, SAC's soft value, the lab's].
+        #[arg(long)]
+        mean_target: bool,
         /// Replay budget, MiB [default: 2048]; the oldest episodes are evicted beyond it
         /// (an in-process episode of 4097 ticks is ≈ 1.1 MiB).
         #[arg(long)]
@@ -191,6 +195,7 @@ fn main() -> ExitCode {
             target_entropy,
             alpha,
             mean_penalty,
+            mean_target,
             replay_mib,
             no_obs_norm,
             exploration,
@@ -199,6 +204,7 @@ fn main() -> ExitCode {
             .and_then(|t| t.with_replay_budget(replay_mib))
             .and_then(|t| t.with_temperature(target_entropy, alpha))
             .and_then(|t| t.with_mean_penalty(mean_penalty))
+            .and_then(|t| t.with_mean_target(mean_target))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))
             .and_then(|t| t.with_ensemble(critics, aggregation))
             .and_then(|trainer| {

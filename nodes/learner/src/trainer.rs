@@ -122,6 +122,19 @@ impl TrainerConfig {
         Ok(self)
     }
 
+    /// The preset's SAC settings with the critics' target on the actor's mean action
+    /// ([`react_rl::SacConfig::mean_target`]).
+    pub fn with_mean_target(mut self, on: bool) -> anyhow::Result<Self> {
+        if !on {
+            return Ok(self);
+        }
+        let mut s = self.sac_config()?;
+        s.mean_target = true;
+        self.sac = Some(s);
+        self.validate()?;
+        Ok(self)
+    }
+
     /// The preset's SAC settings with a penalty on the actor's pre-tanh mean
     /// ([`react_rl::SacConfig::mean_penalty`]).
     pub fn with_mean_penalty(mut self, weight: Option<f64>) -> anyhow::Result<Self> {
@@ -403,8 +416,9 @@ impl Trainer {
         };
         let norm = if s.normalise_observations { "taps normalised" } else { "raw Cp" };
         let penalty = if s.mean_penalty > 0.0 { format!(", mean penalty {}", s.mean_penalty) } else { String::new() };
+        let target = if s.mean_target { ", critics' target on the mean action" } else { "" };
         format!(
-            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}",
+            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}{target}",
             self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch
         )
     }

@@ -251,6 +251,23 @@ fn the_mean_penalty_pulls_a_saturated_policy_back_towards_the_centre() {
 }
 
 #[test]
+fn the_mean_target_takes_the_actors_mean_and_leaves_the_entropy_out() {
+    let _serial = serial();
+    let buf = replay(2, 30, 6);
+    let target_mean = |mean_target: bool, alpha: f64, log_std: f64| {
+        let mut sac = small_sac(SacConfig { mean_target, fixed_alpha: Some(alpha), ..config() }, CriticKind::Mlp);
+        pin_policy(&sac.actor, 1.5, log_std);
+        sac.update_from(&buf, 1).unwrap().remove(0).target_mean
+    };
+    // SAC's soft target moves with α (−γ α log π) and with the spread of the sampled
+    // action; the mean target with neither.
+    let soft = [target_mean(false, 1.0, -1.0), target_mean(false, 100.0, -1.0), target_mean(false, 1.0, 0.5)];
+    let mean = [target_mean(true, 1.0, -1.0), target_mean(true, 100.0, -1.0), target_mean(true, 1.0, 0.5)];
+    assert!((soft[1] - soft[0]).abs() > 1.0 && (soft[2] - soft[0]).abs() > 1e-3, "soft: {soft:?}");
+    assert!((mean[1] - mean[0]).abs() < 1e-9 && (mean[2] - mean[0]).abs() < 1e-9, "mean: {mean:?}");
+}
+
+#[test]
 fn the_probe_finds_the_symmetric_command_the_reward_prefers() {
     let _serial = serial();
     // Uniform commands; the reward prefers both flaps at 0.5:

@@ -75,6 +75,13 @@ pub struct SacConfig {
     /// with |μ|, against critics whose slope drives a command into saturation.
     #[serde(default)]
     pub mean_penalty: f64,
+    /// The critics' target takes the actor's mean action at the next state and no entropy
+    /// term: the value of the deterministic policy that is evaluated, not SAC's soft value
+    /// of the sampled one (the lab's, `false`). Near the bounds the tanh squash shrinks the
+    /// applied noise, and the noise costs servo power, so the soft value credits a held
+    /// deflection near saturation with the exploration it no longer pays for.
+    #[serde(default)]
+    pub mean_target: bool,
     /// Merge every episode added into the actor's running observation statistics (taps
     /// only: `obs::NORMALISED_CHANNELS`). Not the lab's (it fed raw Cp: a ±0.025
     /// asymmetry signal beside a mean of −0.1 and a context value ≈ 2); `false` is.
@@ -109,6 +116,7 @@ impl SacConfig {
             fixed_alpha: None,
             bc_weight: 0.0,
             mean_penalty: 0.0,
+            mean_target: false,
             normalise_observations: true,
             max_grad_norm: None,
             seed: 0,

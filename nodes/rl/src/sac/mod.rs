@@ -263,8 +263,11 @@ impl Sac {
             let _g = tch::no_grad_guard();
             let reward = self.scaled_reward(&batch.reward, &batch.mask).unsqueeze(-1);
             let not_done = (batch.done.ones_like() - &batch.done).unsqueeze(-1);
-            let a_next = pi.action.narrow(1, 1, s).detach();
-            let logp_next = pi.log_prob.narrow(1, 1, s).detach();
+            let (a_next, logp_next) = if self.config.mean_target {
+                (mean.tanh().narrow(1, 1, s).detach(), pi.log_prob.narrow(1, 1, s).zeros_like())
+            } else {
+                (pi.action.narrow(1, 1, s).detach(), pi.log_prob.narrow(1, 1, s).detach())
+            };
             let q: Vec<Tensor> = self
                 .ensemble
                 .targets
