@@ -93,6 +93,8 @@ pub enum Cmd {
     /// Compute a run's benchmark table and figures into <run>/report.md.
     Report { run: PathBuf },
     /// Print every sample on a key expression, decoded by its topic's type.
+    ///
+    /// Example: `react tap react/sim0/sensors --field msg.drag_n --count 100`.
     Tap {
         /// Key expression, e.g. react/sim0/sensors or 'react/**'.
         keyexpr: String,
@@ -113,18 +115,27 @@ pub enum Cmd {
         bus: BusArgs,
     },
     /// Live keys with message rate and mean size.
+    ///
+    /// Per key: rate, mean size, bandwidth, decode errors, inter-arrival min/max/std, and
+    /// the nodes publishing (PUBS) and subscribing (SUBS); keys a node declared a
+    /// publisher on that stayed silent are listed too.
+    ///
+    /// Example: `react topics --keyexpr 'react/sim0/**' --seconds 5`.
     Topics {
         #[arg(long, default_value_t = react_messages::topics::everything())]
         keyexpr: String,
         /// Measurement window, s.
         #[arg(long, default_value_t = 2.0)]
         seconds: f64,
+        /// One JSON object per key, with the publishers' and subscribers' names.
         #[arg(long)]
         json: bool,
         #[command(flatten)]
         bus: BusArgs,
     },
     /// Live nodes (liveliness tokens) with their latest stats.
+    ///
+    /// Example: `react nodes --json | jq .stats.deadline_misses`.
     Nodes {
         /// How long to wait for liveliness replies, s.
         #[arg(long, default_value_t = 1.0)]
