@@ -9,5 +9,7 @@ fi
 sudo=""
 [ "$(id -u)" -eq 0 ] || sudo="sudo"
 echo "setup: installing Debian's chromium for the browser test (about a minute)" >&2
-$sudo apt-get update -qq >&2
-DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq chromium >&2
+# A failed install leaves the other tests to run: only the browser test fails, naming it.
+if ! { $sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq chromium; } >&2; then
+  echo "setup: warning: could not install chromium; tests/monitor_page.rs will fail" >&2
+fi

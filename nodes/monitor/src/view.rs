@@ -129,11 +129,6 @@ impl View {
         }
     }
 
-    /// The keys a monitor of `rig` subscribes to.
-    pub fn keys(rig: &RigName) -> [String; 2] {
-        [topics::rig_all(rig), topics::stats_all()]
-    }
-
     /// Folds one sample in; returns false when its payload did not decode (counted).
     pub fn on_sample(&mut self, key: &str, payload: &[u8], recv_ns: u64) -> bool {
         let ok = match MessageKind::of_key(key) {
