@@ -35,4 +35,4 @@ pub mod ticks;
 
 pub use backend::{Backend, BackendKind, PxiOutput};
 pub use envelope::{Decision, Envelope, EnvelopeConfig, TickInput};
-pub use node::{run, BridgeConfig};
+pub use node::{run, ActuatorBridgeConfig};

@@ -22,7 +22,7 @@ const SETPOINT_QUEUE: usize = 10;
 /// The node's configuration (TOML). Every field has a default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct BridgeConfig {
+pub struct ActuatorBridgeConfig {
     /// Rig name in the topic keys.
     pub rig: String,
     /// `bus` (simulated tunnel) or `pxi-udp` (the lab's PXI).
@@ -51,7 +51,7 @@ pub struct BridgeConfig {
     pub operators: Vec<String>,
 }
 
-impl Default for BridgeConfig {
+impl Default for ActuatorBridgeConfig {
     fn default() -> Self {
         Self {
             rig: "sim0".into(),
@@ -68,7 +68,7 @@ impl Default for BridgeConfig {
     }
 }
 
-impl BridgeConfig {
+impl ActuatorBridgeConfig {
     /// The latch file this config names.
     pub fn latch_path(&self) -> PathBuf {
         if self.latch_file.as_os_str().is_empty() {
@@ -79,7 +79,7 @@ impl BridgeConfig {
     }
 }
 
-impl NodeConfig for BridgeConfig {
+impl NodeConfig for ActuatorBridgeConfig {
     fn validate(&self) -> Result<(), FieldError> {
         RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
         if !(1..=60_000).contains(&self.deadline_ms) {
@@ -119,7 +119,7 @@ impl NodeConfig for BridgeConfig {
 
 /// Runs the bridge until shutdown. On the way out (and whenever the source goes quiet)
 /// the backend is driven to neutral.
-pub async fn run(config: BridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(config: ActuatorBridgeConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone())?;
     let backend = Backend::open(config.backend, &config.pxi)?;
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;

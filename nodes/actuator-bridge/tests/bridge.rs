@@ -6,7 +6,7 @@ use std::net::UdpSocket;
 use std::sync::Arc;
 use std::time::Duration;
 
-use react_actuator_bridge::{run, BackendKind, BridgeConfig, EnvelopeConfig, PxiOutput};
+use react_actuator_bridge::{run, ActuatorBridgeConfig, BackendKind, EnvelopeConfig, PxiOutput};
 use react_messages::*;
 use react_runtime::{Bus, NodeConfig, Publisher, Shutdown, StatsRecorder, Subscriber};
 
@@ -30,7 +30,7 @@ struct Harness {
     _dir: Option<tempfile::TempDir>,
 }
 
-async fn start(mut config: BridgeConfig) -> Harness {
+async fn start(mut config: ActuatorBridgeConfig) -> Harness {
     let mut dir = None;
     if config.latch_file.as_os_str().is_empty() {
         let d = tempfile::tempdir().unwrap();
@@ -99,8 +99,13 @@ impl Harness {
 
 /// Slow ticks driven by the test, as the conductor configures lockstep: long deadlines and
 /// the envelope on ticks alone (rig time is the tick count).
-fn lockstep_like() -> BridgeConfig {
-    BridgeConfig { deadline_ms: 200, source_timeout_ms: 5_000, envelope: ticks_only(), ..BridgeConfig::default() }
+fn lockstep_like() -> ActuatorBridgeConfig {
+    ActuatorBridgeConfig {
+        deadline_ms: 200,
+        source_timeout_ms: 5_000,
+        envelope: ticks_only(),
+        ..ActuatorBridgeConfig::default()
+    }
 }
 
 fn ticks_only() -> EnvelopeConfig {
@@ -131,7 +136,7 @@ async fn every_frame_gets_exactly_one_setpoint_with_the_commanded_action() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_dead_controller_ends_at_neutral_within_the_watchdog_bound() {
-    let cfg = BridgeConfig { deadline_ms: 5, source_timeout_ms: 5_000, ..BridgeConfig::default() };
+    let cfg = ActuatorBridgeConfig { deadline_ms: 5, source_timeout_ms: 5_000, ..ActuatorBridgeConfig::default() };
     let bound = cfg.envelope.ticks_to_neutral() as u64;
     let mut h = start(cfg).await;
     for seq in 1..=10 {
@@ -163,7 +168,7 @@ async fn a_dead_controller_ends_at_neutral_within_the_watchdog_bound() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn estop_is_neutral_on_the_next_tick_and_only_an_operator_reset_naming_the_latch_releases_it() {
-    let cfg = BridgeConfig { operators: vec!["ada".into()], ..lockstep_like() };
+    let cfg = ActuatorBridgeConfig { operators: vec!["ada".into()], ..lockstep_like() };
     let mut h = start(cfg).await;
     assert_eq!(h.tick(1).await, SetpointReason::Ok);
     h.engage(true).await;
@@ -188,7 +193,7 @@ async fn estop_is_neutral_on_the_next_tick_and_only_an_operator_reset_naming_the
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_restarted_bridge_starts_stopped_and_an_unreadable_latch_file_stops_it_too() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = BridgeConfig { latch_file: dir.path().join("estop.json"), ..lockstep_like() };
+    let cfg = ActuatorBridgeConfig { latch_file: dir.path().join("estop.json"), ..lockstep_like() };
     let mut h = start(cfg.clone()).await;
     h.engage(true).await;
     assert_eq!(h.tick(1).await, SetpointReason::Estop);
@@ -232,14 +237,14 @@ async fn nan_commands_never_reach_a_setpoint() {
     h.stop().await;
 }
 
-fn pxi_config(pxi_addr: String) -> BridgeConfig {
-    BridgeConfig {
+fn pxi_config(pxi_addr: String) -> ActuatorBridgeConfig {
+    ActuatorBridgeConfig {
         backend: BackendKind::PxiUdp,
         deadline_ms: 200,
         source_timeout_ms: 300,
         pxi: PxiOutput { pxi_addr, bind_addr: "127.0.0.1:0".into(), ..PxiOutput::default() },
         envelope: ticks_only(),
-        ..BridgeConfig::default()
+        ..ActuatorBridgeConfig::default()
     }
 }
 
@@ -322,12 +327,12 @@ async fn a_silent_controller_whose_next_tick_is_late_is_driven_to_neutral_at_the
 
 #[test]
 fn config_errors_name_the_field() {
-    let bad: BridgeConfig = toml::from_str("backend = \"pxi-udp\"\n[pxi]\npxi_addr = \"nowhere\"\n").unwrap();
+    let bad: ActuatorBridgeConfig = toml::from_str("backend = \"pxi-udp\"\n[pxi]\npxi_addr = \"nowhere\"\n").unwrap();
     assert_eq!(bad.validate().unwrap_err().field, "pxi.pxi_addr");
-    let bad: BridgeConfig = toml::from_str("[envelope]\nmax = [2.0, 1.0]\n").unwrap();
+    let bad: ActuatorBridgeConfig = toml::from_str("[envelope]\nmax = [2.0, 1.0]\n").unwrap();
     assert!(bad.validate().unwrap_err().field.starts_with("envelope."));
-    assert!(toml::from_str::<BridgeConfig>("deadline = 3\n").is_err(), "unknown fields are refused");
-    assert!(toml::from_str::<BridgeConfig>("backend = \"serial\"\n").is_err());
+    assert!(toml::from_str::<ActuatorBridgeConfig>("deadline = 3\n").is_err(), "unknown fields are refused");
+    assert!(toml::from_str::<ActuatorBridgeConfig>("backend = \"serial\"\n").is_err());
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -349,7 +354,7 @@ async fn frames_of_a_second_clock_source_open_no_tick_and_are_counted() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stray_publisher_at_1_khz_gets_no_more_ticks_than_the_rate_limit() {
-    let cfg = BridgeConfig { max_frame_rate_hz: 150, ..lockstep_like() };
+    let cfg = ActuatorBridgeConfig { max_frame_rate_hz: 150, ..lockstep_like() };
     let mut h = start(cfg).await;
     let started = tokio::time::Instant::now();
     let mut seq = 0;
@@ -378,7 +383,7 @@ fn the_tunnel_manifests_neutral_is_zero_volts() {
     let manifest: toml::Table = toml::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let nodes = manifest["node"].as_array().unwrap();
     let bridge = nodes.iter().find(|n| n["bin"].as_str() == Some("react-actuator-bridge")).expect("a bridge");
-    let config: BridgeConfig = bridge["config"].clone().try_into().unwrap();
+    let config: ActuatorBridgeConfig = bridge["config"].clone().try_into().unwrap();
     config.validate().unwrap();
     let neutral = config.envelope.neutral;
     assert_eq!(config.pxi.outputs.to_outputs(neutral), [0.0; 4], "neutral {neutral:?}");

@@ -14,4 +14,4 @@ pub mod backend;
 pub mod node;
 pub mod schedule;
 
-pub use node::{run, PivConfig};
+pub use node::{run, PivTriggerConfig};

@@ -32,14 +32,14 @@ impl Default for PhaseAcquisition {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct PivConfig {
+pub struct PivTriggerConfig {
     pub rig: String,
     pub backend: BackendKind,
     pub tcp: TcpConfig,
     pub on_phase: PhaseAcquisition,
 }
 
-impl Default for PivConfig {
+impl Default for PivTriggerConfig {
     fn default() -> Self {
         Self {
             rig: "sim0".into(),
@@ -50,7 +50,7 @@ impl Default for PivConfig {
     }
 }
 
-impl NodeConfig for PivConfig {
+impl NodeConfig for PivTriggerConfig {
     fn validate(&self) -> Result<(), FieldError> {
         RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
         if self.backend == BackendKind::Tcp {
@@ -64,7 +64,7 @@ impl NodeConfig for PivConfig {
     }
 }
 
-pub async fn run(config: PivConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(config: PivTriggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone())?;
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
     let mut commands = bus.subscribe::<PivCommand>(&topics::piv_command(&rig)).await?;

@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use react_messages::*;
 use react_piv_trigger::backend::{BackendKind, TcpConfig};
 use react_piv_trigger::node::PhaseAcquisition;
-use react_piv_trigger::{run, PivConfig};
+use react_piv_trigger::{run, PivTriggerConfig};
 use react_runtime::{Bus, Shutdown, StatsRecorder};
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpListener;
@@ -46,7 +46,7 @@ struct Harness {
     handle: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
 
-async fn start(config: PivConfig) -> Harness {
+async fn start(config: PivTriggerConfig) -> Harness {
     let bus = Bus::memory();
     let stats = Arc::new(StatsRecorder::new("piv-trigger"));
     let node_bus = bus.for_node(stats.clone());
@@ -61,11 +61,11 @@ fn rig() -> RigName {
     RigName::new("sim0").unwrap()
 }
 
-fn tcp(addr: String, timeout_ms: u64) -> PivConfig {
-    PivConfig {
+fn tcp(addr: String, timeout_ms: u64) -> PivTriggerConfig {
+    PivTriggerConfig {
         backend: BackendKind::Tcp,
         tcp: TcpConfig { addr, timeout_ms, ..TcpConfig::default() },
-        ..PivConfig::default()
+        ..PivTriggerConfig::default()
     }
 }
 
@@ -140,7 +140,7 @@ async fn a_silent_or_absent_instrument_is_a_clear_error_and_no_burst_is_announce
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_scenario_phase_starts_an_acquisition_on_the_bus_backend() {
-    let cfg = PivConfig {
+    let cfg = PivTriggerConfig {
         on_phase: PhaseAcquisition {
             phases: vec![EpisodePhase::Evaluation],
             frames: 5,
@@ -148,7 +148,7 @@ async fn a_scenario_phase_starts_an_acquisition_on_the_bus_backend() {
             bursts: 1,
             interval_s: 0.0,
         },
-        ..PivConfig::default()
+        ..PivTriggerConfig::default()
     };
     let h = start(cfg).await;
     let mut trig = h.bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig())).await.unwrap();
@@ -178,8 +178,8 @@ async fn a_scenario_phase_starts_an_acquisition_on_the_bus_backend() {
 #[test]
 fn config_errors_name_the_field() {
     use react_runtime::NodeConfig;
-    let c: PivConfig = toml::from_str("backend = \"tcp\"\n[tcp]\naddr = \"dg645\"\n").unwrap();
+    let c: PivTriggerConfig = toml::from_str("backend = \"tcp\"\n[tcp]\naddr = \"dg645\"\n").unwrap();
     assert_eq!(c.validate().unwrap_err().field, "tcp.addr");
-    let c: PivConfig = toml::from_str("[on_phase]\nrate_hz = 0.0\n").unwrap();
+    let c: PivTriggerConfig = toml::from_str("[on_phase]\nrate_hz = 0.0\n").unwrap();
     assert_eq!(c.validate().unwrap_err().field, "on_phase");
 }

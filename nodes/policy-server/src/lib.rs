@@ -18,4 +18,4 @@ pub mod node;
 pub mod policy;
 
 pub use controllers::{ControlError, Controller};
-pub use node::{run, ServerConfig};
+pub use node::{run, PolicyServerConfig};

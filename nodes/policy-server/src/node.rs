@@ -20,7 +20,7 @@ use crate::policy::{self, LoadedPolicy, PolicyController};
 /// The node's configuration (TOML). Every field has a default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct ServerConfig {
+pub struct PolicyServerConfig {
     pub rig: String,
     /// Controller at start-up (`neutral`, `proportional`, `filtered`, `loop-shaped`,
     /// `replay`, `policy`); `mode` messages change it.
@@ -45,7 +45,7 @@ pub struct ServerConfig {
     pub baselines: BaselineConfig,
 }
 
-impl Default for ServerConfig {
+impl Default for PolicyServerConfig {
     fn default() -> Self {
         Self {
             rig: "sim0".into(),
@@ -63,7 +63,7 @@ impl Default for ServerConfig {
     }
 }
 
-impl NodeConfig for ServerConfig {
+impl NodeConfig for PolicyServerConfig {
     fn validate(&self) -> Result<(), FieldError> {
         RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
         if !(1..=64).contains(&self.threads) {
@@ -142,7 +142,7 @@ enum Active {
 
 /// Builds baselines from the config and a mode's parameters.
 struct Factory {
-    cfg: ServerConfig,
+    cfg: PolicyServerConfig,
     policy_loaded: bool,
 }
 
@@ -174,7 +174,7 @@ impl Factory {
 }
 
 /// Runs the server until shutdown.
-pub async fn run(config: ServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone())?;
     tch::set_num_threads(config.threads as i32);
     let mut policy: Option<PolicyController> = match &config.checkpoint {

@@ -6,7 +6,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use react_messages::*;
-use react_policy_server::{run, ServerConfig};
+use react_policy_server::{run, PolicyServerConfig};
 use react_rl::actor::{Actor, ActorConfig};
 use react_rl::{Checkpoint, Provenance};
 use react_runtime::{Bus, Publisher, Shutdown, StatsRecorder, Subscriber};
@@ -30,7 +30,7 @@ struct Harness {
     seq: u64,
 }
 
-async fn start(config: ServerConfig) -> Harness {
+async fn start(config: PolicyServerConfig) -> Harness {
     let bus = Bus::memory();
     let cmds = bus.subscribe::<FlapCommand>(&topics::cmd(&rig())).await.unwrap();
     let frames = bus.publisher::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
@@ -80,7 +80,7 @@ impl Harness {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn every_frame_is_answered_and_modes_switch_between_ticks() {
-    let mut h = start(ServerConfig::default()).await;
+    let mut h = start(PolicyServerConfig::default()).await;
     for _ in 0..20 {
         let c = h.tick().await;
         assert_eq!((c.controller.as_str(), c.action), ("neutral", [0.0, 0.0]));
@@ -144,7 +144,8 @@ async fn releases_swap_in_between_ticks_and_bad_ones_keep_the_old_policy() {
     let v1 = checkpoint(1, 1);
     let path = dir.path().join("v1.safetensors");
     v1.save(&path).unwrap();
-    let cfg = ServerConfig { controller: "policy".into(), checkpoint: Some(path), ..ServerConfig::default() };
+    let cfg =
+        PolicyServerConfig { controller: "policy".into(), checkpoint: Some(path), ..PolicyServerConfig::default() };
     let mut h = start(cfg).await;
     for _ in 0..10 {
         let c = h.tick().await;
@@ -201,7 +202,7 @@ async fn releases_swap_in_between_ticks_and_bad_ones_keep_the_old_policy() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn an_episode_start_resets_the_controller_state() {
-    let mut h = start(ServerConfig::default()).await;
+    let mut h = start(PolicyServerConfig::default()).await;
     h.mode("filtered", &[("corner_hz", 0.5), ("gain", 10.0)]).await;
     tokio::time::sleep(Duration::from_millis(50)).await;
     let first = h.tick().await.action;
@@ -238,7 +239,7 @@ async fn a_replay_is_read_off_the_tick_path_and_a_later_mode_supersedes_it() {
     let fifo = dir.path().join("slow.csv");
     assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
     std::fs::write(dir.path().join("quick.csv"), "0,0.5,-0.5\n1,0.5,-0.5\n").unwrap();
-    let mut config = ServerConfig::default();
+    let mut config = PolicyServerConfig::default();
     config.baselines.replay.dir = dir.path().display().to_string();
     let mut h = start(config).await;
     let replay = |source: &str| ControlMode {

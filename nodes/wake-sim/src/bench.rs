@@ -9,7 +9,7 @@ use react_runtime::{Bus, BusArgs, Mode, Shutdown};
 use serde_json::json;
 
 use crate::model::{FlowSetting, WakeModel};
-use crate::node::{Clock, SimConfig};
+use crate::node::{Clock, WakeSimConfig};
 use crate::params::{ModelVersion, WakeParams};
 
 /// Ticks per second of `WakeModel::step_into` on one thread.
@@ -49,12 +49,12 @@ pub async fn closed_loop(ticks: u64) -> anyhow::Result<f64> {
         .spawn()
         .context("starting the responder")?;
     bus.wait_for_node(&format!("responder-{rig}"), Duration::from_secs(20)).await?;
-    let config = SimConfig {
+    let config = WakeSimConfig {
         rig: rig.to_string(),
         clock: Clock::Lockstep,
         max_ticks: ticks,
         lockstep_timeout_ms: 2_000,
-        ..SimConfig::default()
+        ..WakeSimConfig::default()
     };
     let t0 = Instant::now();
     crate::node::run(config, bus.clone(), Shutdown::new()).await?;

@@ -37,7 +37,7 @@ pub enum Clock {
 /// The node's configuration (TOML). Every field has a default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct SimConfig {
+pub struct WakeSimConfig {
     /// Rig name in the topic keys (`react/<rig>/...`).
     pub rig: String,
     pub clock: Clock,
@@ -60,7 +60,7 @@ pub struct SimConfig {
     pub start_timeout_ms: u64,
 }
 
-impl Default for SimConfig {
+impl Default for WakeSimConfig {
     fn default() -> Self {
         Self {
             rig: "sim0".into(),
@@ -81,7 +81,7 @@ impl Default for SimConfig {
     }
 }
 
-impl NodeConfig for SimConfig {
+impl NodeConfig for WakeSimConfig {
     fn validate(&self) -> Result<(), FieldError> {
         RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
         if !(self.u_inf_mps.is_finite() && (1.0..=60.0).contains(&self.u_inf_mps)) {
@@ -120,7 +120,7 @@ impl NodeConfig for SimConfig {
 type ControlMsg = (SimControlRequest, oneshot::Sender<SimControlReply>);
 
 /// Runs the node until shutdown (or `max_ticks`).
-pub async fn run(config: SimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
+pub async fn run(config: WakeSimConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone())?;
     let flow = FlowSetting { u_inf_mps: config.u_inf_mps, air: config.air, no_flaps: config.no_flaps };
     let model = WakeModel::new(config.model.clone(), config.geometry.clone(), flow, config.seed)?;

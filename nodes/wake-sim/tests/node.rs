@@ -6,7 +6,7 @@ use std::time::Duration;
 
 use react_messages::*;
 use react_runtime::{Bus, Shutdown, StatsRecorder};
-use react_wake_sim::node::{run, Clock, SimConfig};
+use react_wake_sim::node::{run, Clock, WakeSimConfig};
 
 const WAIT: Duration = Duration::from_secs(20);
 
@@ -18,14 +18,14 @@ fn setpoint(seq: u64, a: [f32; 2]) -> FlapSetpoint {
     FlapSetpoint { seq, t_ns: now_ns(), action: a, angle_rad: [0.0; 2], limited: false, reason: SetpointReason::Ok }
 }
 
-fn lockstep(max_ticks: u64) -> SimConfig {
-    SimConfig { clock: Clock::Lockstep, max_ticks, lockstep_timeout_ms: 2_000, ..SimConfig::default() }
+fn lockstep(max_ticks: u64) -> WakeSimConfig {
+    WakeSimConfig { clock: Clock::Lockstep, max_ticks, lockstep_timeout_ms: 2_000, ..WakeSimConfig::default() }
 }
 
 /// Starts the node on its own handle of `bus`; returns its stats and join handle.
 fn start(
     bus: &Bus,
-    config: SimConfig,
+    config: WakeSimConfig,
 ) -> (std::sync::Arc<StatsRecorder>, Shutdown, tokio::task::JoinHandle<anyhow::Result<()>>) {
     let stats = std::sync::Arc::new(StatsRecorder::new("wake-sim"));
     let node_bus = bus.for_node(stats.clone());
@@ -98,7 +98,7 @@ async fn a_missing_answer_holds_the_flaps_and_counts_a_miss() {
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
     let sp = bus.publisher::<FlapSetpoint>(&topics::setpoint(&rig())).await.unwrap();
     // Long enough that a loaded CI machine still answers the first five in time.
-    let config = SimConfig { lockstep_timeout_ms: 300, ..lockstep(20) };
+    let config = WakeSimConfig { lockstep_timeout_ms: 300, ..lockstep(20) };
     let (stats, _sd, handle) = start(&bus, config);
     let mut last_angle = 0.0;
     for i in 0..20 {
@@ -118,7 +118,7 @@ async fn a_missing_answer_holds_the_flaps_and_counts_a_miss() {
 async fn control_queryable_sets_speed_and_reset_and_refuses_garbage() {
     let bus = Bus::memory();
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
-    let (_stats, shutdown, handle) = start(&bus, SimConfig::default());
+    let (_stats, shutdown, handle) = start(&bus, WakeSimConfig::default());
     let _ = tokio::time::timeout(WAIT, frames.recv()).await.unwrap();
     let key = topics::sim_control(&rig());
     let req = SimControlRequest { u_inf_mps: Some(20.0), seed: Some(9), reset: true, ..Default::default() };
@@ -151,7 +151,7 @@ async fn piv_trigger_yields_a_burst_at_the_trigger_rate() {
     let mut piv = bus.subscribe::<PivFrame>(&topics::piv_frame(&rig())).await.unwrap();
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
     let trig = bus.publisher::<PivTrigger>(&topics::piv_trigger(&rig())).await.unwrap();
-    let (_stats, shutdown, handle) = start(&bus, SimConfig::default());
+    let (_stats, shutdown, handle) = start(&bus, WakeSimConfig::default());
     let first = tokio::time::timeout(WAIT, frames.recv()).await.unwrap().unwrap().msg;
     trig.put(&PivTrigger { t_ns: now_ns(), seq: first.seq, burst: 3, frames: 5, rate_hz: 20.0 }).await.unwrap();
     let mut got = Vec::new();

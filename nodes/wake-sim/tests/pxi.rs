@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use react_messages::pxi::{self, layout, OutputMap};
 use react_runtime::{Bus, Shutdown, StatsRecorder};
-use react_wake_sim::node::{run, SimConfig};
+use react_wake_sim::node::{run, WakeSimConfig};
 use react_wake_sim::pxi::PxiEmulation;
 
 fn free_udp() -> UdpSocket {
@@ -19,7 +19,7 @@ async fn emulated_pxi_speaks_the_lab_protocol() {
     host.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let pxi_port = free_udp().local_addr().unwrap().port();
     let pxi_addr = format!("127.0.0.1:{pxi_port}");
-    let config = SimConfig {
+    let config = WakeSimConfig {
         rig: "px0".into(),
         max_ticks: 150,
         pxi: Some(PxiEmulation {
@@ -27,7 +27,7 @@ async fn emulated_pxi_speaks_the_lab_protocol() {
             listen_addr: pxi_addr.clone(),
             ..Default::default()
         }),
-        ..SimConfig::default()
+        ..WakeSimConfig::default()
     };
     let stats = std::sync::Arc::new(StatsRecorder::new("wake-sim"));
     let bus = Bus::memory().for_node(stats.clone());
@@ -72,7 +72,7 @@ async fn power_when_the_host_goes_silent(watchdog_ms: u64) -> (f64, f64) {
     let host = free_udp();
     host.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
     let pxi_addr = format!("127.0.0.1:{}", free_udp().local_addr().unwrap().port());
-    let config = SimConfig {
+    let config = WakeSimConfig {
         rig: "px1".into(),
         max_ticks: 130,
         pxi: Some(PxiEmulation {
@@ -81,7 +81,7 @@ async fn power_when_the_host_goes_silent(watchdog_ms: u64) -> (f64, f64) {
             watchdog_ms,
             ..Default::default()
         }),
-        ..SimConfig::default()
+        ..WakeSimConfig::default()
     };
     let handle = tokio::spawn(run(config, Bus::memory(), Shutdown::new()));
     let map = OutputMap::default();
