@@ -11,7 +11,7 @@
 use nalgebra::{DMatrix, DVector};
 use serde::Serialize;
 
-use crate::AnalysisError;
+use crate::{correlation, AnalysisError};
 
 /// One episode, reduced.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
@@ -137,14 +137,6 @@ fn fit(episodes: &[EpisodeLevel], with_dither: bool) -> Result<HoldFit, Analysis
         slope_se: var.max(0.0).sqrt(),
         b_dither: with_dither.then(|| (beta[4], cov[(4, 4)].sqrt())),
     })
-}
-
-fn correlation(a: &[f64], b: &[f64]) -> f64 {
-    let n = a.len() as f64;
-    let (ma, mb) = (a.iter().sum::<f64>() / n, b.iter().sum::<f64>() / n);
-    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let (va, vb): (f64, f64) = (a.iter().map(|x| (x - ma).powi(2)).sum(), b.iter().map(|y| (y - mb).powi(2)).sum());
-    cov / (va * vb).sqrt()
 }
 
 #[cfg(test)]

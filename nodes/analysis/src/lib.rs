@@ -28,6 +28,6 @@ pub mod table;
 
 pub use error::AnalysisError;
 pub use signal::{
-    density, finite_mean, hold_gaps, mean, moving_mean, moving_mean_window, sample_std, std_dev, switches,
+    correlation, density, finite_mean, hold_gaps, mean, moving_mean, moving_mean_window, sample_std, std_dev, switches,
 };
 pub use spectra::{band_means, peak_frequency, welch_psd};

@@ -271,7 +271,12 @@ fn probe(state: &std::path::Path, points: usize, batches: usize) -> anyhow::Resu
     }
     let best = p.best().map(|b| b.u_s);
     println!("{}", serde_json::json!({ "critics_best_u_s": best, "policy_u_s": p.policy_u_s, "states": p.states }));
-    println!("{}", serde_json::json!({ "replay_hold_curve": trainer.replay_hold_curve()? }));
+    // A short replay (under 16 episodes) has no curve; the critics' probe above still stands.
+    let curve = match trainer.replay_hold_curve() {
+        Ok(c) => serde_json::json!({ "replay_hold_curve": c }),
+        Err(e) => serde_json::json!({ "replay_hold_curve": null, "why": format!("{e:#}") }),
+    };
+    println!("{curve}");
     Ok(())
 }
 

@@ -91,7 +91,7 @@ pub struct Update {
     pub nodes: Vec<NodeRow>,
     pub estop: Option<EstopView>,
     /// Setpoints the envelope changed since start, by reason (`ok` not counted).
-    pub envelope: BTreeMap<String, u64>,
+    pub envelope: BTreeMap<&'static str, u64>,
     /// Payloads on watched keys that did not decode, since start.
     pub decode_errors: u64,
 }
@@ -108,7 +108,7 @@ pub struct View {
     last_seq: u64,
     nodes: BTreeMap<String, (NodeRow, Option<u64>)>,
     estop: Option<EstopView>,
-    envelope: BTreeMap<String, u64>,
+    envelope: BTreeMap<&'static str, u64>,
     decode_errors: u64,
 }
 
@@ -173,8 +173,7 @@ impl View {
         self.batch.setpoint.push(s.action);
         self.batch.setpoint_reason.push(s.reason);
         if s.reason != SetpointReason::Ok {
-            let name = serde_json::to_value(s.reason).ok().and_then(|v| v.as_str().map(str::to_string));
-            *self.envelope.entry(name.unwrap_or_else(|| format!("{:?}", s.reason))).or_default() += 1;
+            *self.envelope.entry(s.reason.as_str()).or_default() += 1;
         }
     }
 

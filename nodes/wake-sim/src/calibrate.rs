@@ -3,7 +3,9 @@
 //! checks. v1 keeps SIMULATOR.md's list; v2 drops the targets that hold by construction
 //! and adds those of its mechanisms (README, "The wake simulator").
 
-use react_analysis::{band_means, density, mean, moving_mean, peak_frequency, std_dev, switches, welch_psd};
+use react_analysis::{
+    band_means, correlation, density, mean, moving_mean, peak_frequency, std_dev, switches, welch_psd,
+};
 use serde::Serialize;
 
 use crate::bench_controllers::{estimate_y, regression_weights_of, Candidate, Plant};
@@ -537,14 +539,6 @@ fn taps_beat_cop(c: &Ctx) -> Vec<Check> {
             r2_a > 0.3,
         ),
     ]
-}
-
-fn correlation(a: &[f64], b: &[f64]) -> f64 {
-    let (ma, mb) = (mean(a), mean(b));
-    let cov: f64 = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).sum();
-    let va: f64 = a.iter().map(|x| (x - ma).powi(2)).sum();
-    let vb: f64 = b.iter().map(|y| (y - mb).powi(2)).sum();
-    cov / (va * vb).sqrt()
 }
 
 /// Holding the wake symmetric by slow feedback of the true asymmetry partly suppresses
