@@ -82,6 +82,11 @@ enum Cmd {
         /// of the deterministic policy evaluated) [default: off, SAC's soft value, the lab's].
         #[arg(long)]
         mean_target: bool,
+        /// The actor's Q term at its mean action for the mean (a deterministic policy
+        /// gradient), at the sample for the spread, so its own noise does not pull it
+        /// towards the bounds [default: off, SAC's sampled action, the lab's].
+        #[arg(long)]
+        mean_actor: bool,
         /// Replay budget, MiB [default: 2048]; the oldest episodes are evicted beyond it
         /// (an in-process episode of 4097 ticks is ≈ 1.1 MiB).
         #[arg(long)]
@@ -196,6 +201,7 @@ fn main() -> ExitCode {
             alpha,
             mean_penalty,
             mean_target,
+            mean_actor,
             replay_mib,
             no_obs_norm,
             exploration,
@@ -204,7 +210,7 @@ fn main() -> ExitCode {
             .and_then(|t| t.with_replay_budget(replay_mib))
             .and_then(|t| t.with_temperature(target_entropy, alpha))
             .and_then(|t| t.with_mean_penalty(mean_penalty))
-            .and_then(|t| t.with_mean_target(mean_target))
+            .and_then(|t| t.with_mean_action(mean_target, mean_actor))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))
             .and_then(|t| t.with_ensemble(critics, aggregation))
             .and_then(|trainer| {

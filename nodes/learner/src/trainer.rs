@@ -122,14 +122,16 @@ impl TrainerConfig {
         Ok(self)
     }
 
-    /// The preset's SAC settings with the critics' target on the actor's mean action
-    /// ([`react_rl::SacConfig::mean_target`]).
-    pub fn with_mean_target(mut self, on: bool) -> anyhow::Result<Self> {
-        if !on {
+    /// The preset's SAC settings with the critics' target and/or the actor's Q term on
+    /// the actor's mean action ([`react_rl::SacConfig::mean_target`],
+    /// [`react_rl::SacConfig::mean_actor`]); `false` leaves the preset's.
+    pub fn with_mean_action(mut self, target: bool, actor: bool) -> anyhow::Result<Self> {
+        if !target && !actor {
             return Ok(self);
         }
         let mut s = self.sac_config()?;
-        s.mean_target = true;
+        s.mean_target |= target;
+        s.mean_actor |= actor;
         self.sac = Some(s);
         self.validate()?;
         Ok(self)
@@ -417,8 +419,9 @@ impl Trainer {
         let norm = if s.normalise_observations { "taps normalised" } else { "raw Cp" };
         let penalty = if s.mean_penalty > 0.0 { format!(", mean penalty {}", s.mean_penalty) } else { String::new() };
         let target = if s.mean_target { ", critics' target on the mean action" } else { "" };
+        let actor = if s.mean_actor { ", actor's Q term at the mean action" } else { "" };
         format!(
-            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}{target}",
+            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}{target}{actor}",
             self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch
         )
     }

@@ -268,6 +268,24 @@ fn the_mean_target_takes_the_actors_mean_and_leaves_the_entropy_out() {
 }
 
 #[test]
+fn the_mean_actor_values_the_mean_action_whatever_the_spread() {
+    let _serial = serial();
+    let buf = replay(2, 30, 7);
+    // α = 0 and the mean target: the critics' update does not see the spread, so the
+    // actor loss is −min Q at tanh μ with the mean actor, at the sample without it.
+    let actor_loss = |mean_actor: bool, log_std: f64| {
+        let cfg = SacConfig { mean_actor, mean_target: true, fixed_alpha: Some(0.0), ..config() };
+        let mut sac = small_sac(cfg, CriticKind::Mlp);
+        pin_policy(&sac.actor, 0.3, log_std);
+        sac.update_from(&buf, 1).unwrap().remove(0).actor_loss
+    };
+    let sampled = [actor_loss(false, -3.0), actor_loss(false, 0.5)];
+    let at_mean = [actor_loss(true, -3.0), actor_loss(true, 0.5)];
+    assert!((sampled[1] - sampled[0]).abs() > 1e-3, "sampled: {sampled:?}");
+    assert!((at_mean[1] - at_mean[0]).abs() < 1e-9, "at the mean: {at_mean:?}");
+}
+
+#[test]
 fn the_probe_finds_the_symmetric_command_the_reward_prefers() {
     let _serial = serial();
     // Uniform commands; the reward prefers both flaps at 0.5:

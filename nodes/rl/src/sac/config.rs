@@ -82,6 +82,14 @@ pub struct SacConfig {
     /// deflection near saturation with the exploration it no longer pays for.
     #[serde(default)]
     pub mean_target: bool,
+    /// The actor's Q term at its mean action: the mean follows `∇_a min_i Q_i(s, tanh μ)`
+    /// (a deterministic policy gradient), the spread follows SAC's `E[Q(s, tanh(μ + σε))]`
+    /// with the mean held fixed; the entropy term is SAC's (the lab's, `false`: both from
+    /// the sampled action). Q is concave in the action around a held command (the servo's
+    /// θ̇² cost of a jump), so a sampled action pays about `c · Var(a)`, and the squash
+    /// shrinks `Var(a)` near the bounds: SAC's actor is pulled outward by its own noise.
+    #[serde(default)]
+    pub mean_actor: bool,
     /// Merge every episode added into the actor's running observation statistics (taps
     /// only: `obs::NORMALISED_CHANNELS`). Not the lab's (it fed raw Cp: a ±0.025
     /// asymmetry signal beside a mean of −0.1 and a context value ≈ 2); `false` is.
@@ -117,6 +125,7 @@ impl SacConfig {
             bc_weight: 0.0,
             mean_penalty: 0.0,
             mean_target: false,
+            mean_actor: false,
             normalise_observations: true,
             max_grad_norm: None,
             seed: 0,

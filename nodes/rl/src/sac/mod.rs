@@ -15,7 +15,8 @@
 //!    masked MSE to `y`; one Adam step per critic;
 //! 4. actor: the updated critics' sequence contexts (no gradient; they do not depend on
 //!    the current action) and their heads at `ã_t`: loss `E[α log π − min_i Q_i] +
-//!    w_bc·E[(ã − a_data)²] + w_μ·E[Σ μ²]`;
+//!    w_bc·E[(ã − a_data)²] + w_μ·E[Σ μ²]` (with [`SacConfig::mean_actor`], the Q term's
+//!    gradient reaches the mean at `tanh μ` and the spread at the sample: [`q_at_mean`]);
 //! 5. temperature (when not fixed): loss `−log α · E[log π + H̄]`, `H̄` the lab's target
 //!    in our units by default ([`config::lab_target_entropy`]);
 //! 6. Polyak step of the targets.
@@ -40,7 +41,7 @@ use serde::Serialize;
 use tch::nn::{self, Init};
 use tch::{Device, Kind, Tensor};
 
-use crate::actor::{squashed_sample, Actor, ActorConfig};
+use crate::actor::{squashed_from_noise, Actor, ActorConfig};
 use crate::checkpoint::CheckpointError;
 use crate::config::ConfigError;
 use crate::critic::CriticConfig;
@@ -256,7 +257,8 @@ impl Sac {
 
         // 1. The policy over all S + 1 positions.
         let (mean, log_std, _) = self.actor.forward(&batch.obs, &batch.prev_action, &self.actor.zero_state(b));
-        let pi = squashed_sample(&mean, &log_std);
+        let eps = mean.randn_like();
+        let pi = squashed_from_noise(&mean, &log_std, &eps);
 
         // 2. The target.
         let (y, target_critics) = {
@@ -301,10 +303,17 @@ impl Sac {
         };
         let a_pi = pi.action.narrow(1, 0, s);
         let logp = pi.log_prob.narrow(1, 0, s);
-        let q_pi: Vec<Tensor> =
-            self.ensemble.critics.iter().zip(&contexts).map(|(c, ctx)| c.head(&obs_t, &a_pi, ctx)).collect();
-        let min_q = Tensor::stack(&q_pi, 0).amin(0, false);
-        let mut actor_loss = masked_mean(&(&logp * alpha - min_q), &mask);
+        let min_q = |a: &Tensor| {
+            let q: Vec<Tensor> =
+                self.ensemble.critics.iter().zip(&contexts).map(|(c, ctx)| c.head(&obs_t, a, ctx)).collect();
+            Tensor::stack(&q, 0).amin(0, false)
+        };
+        let q_term = if self.config.mean_actor {
+            q_at_mean(min_q, &mean.narrow(1, 0, s), &log_std.narrow(1, 0, s), &eps.narrow(1, 0, s))
+        } else {
+            min_q(&a_pi)
+        };
+        let mut actor_loss = masked_mean(&(&logp * alpha - q_term), &mask);
         let bc_loss = (self.config.bc_weight > 0.0).then(|| {
             let bc = masked_mean(&(&a_pi - &batch.action).square(), &mask);
             actor_loss = &actor_loss + &bc * self.config.bc_weight;
@@ -353,6 +362,17 @@ impl Sac {
     }
 }
 
+/// The actor's Q term (what its loss subtracts) with [`SacConfig::mean_actor`], from
+/// `min_q` (the critics' minimum at an action) and the policy's pre-tanh `mean`,
+/// `log_std` and noise `eps`: `min_q(tanh μ)` for the mean, plus `min_q(tanh(μ̄ + σε))`
+/// with `μ̄` detached for the spread, which enters the gradient only (its value is
+/// subtracted again), so the value is the mean action's. SAC's term is `min_q(tanh(μ +
+/// σε))`.
+pub fn q_at_mean(min_q: impl Fn(&Tensor) -> Tensor, mean: &Tensor, log_std: &Tensor, eps: &Tensor) -> Tensor {
+    let spread = min_q(&squashed_from_noise(&mean.detach(), log_std, eps).action);
+    min_q(&mean.tanh()) + &spread - spread.detach()
+}
+
 /// `[B, S]` rewards to zero mean, unit variance over the loss positions.
 fn standardised_over_batch(reward: &Tensor, mask: &Tensor) -> Tensor {
     let mean = masked_mean(reward, mask);
@@ -375,6 +395,48 @@ fn standardised_per_time_index(reward: &Tensor, mask: &Tensor) -> Tensor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The squash's pull: with Q(a) = −Σ(a − 0.9)² and the mean already at the optimum,
+    /// SAC's sampled term still has a gradient on μ (the noise shrinks towards the
+    /// bound); the mean's term has none, and the spread's gradient is SAC's.
+    #[test]
+    fn the_mean_actor_term_takes_the_mean_at_tanh_mu_and_the_spread_from_the_sample() {
+        tch::manual_seed(3);
+        let q = |a: &Tensor| -(a - 0.9).square().sum_dim_intlist(-1, true, Kind::Float);
+        let grads = |at_mean: bool, centre: f64| {
+            let mean = Tensor::full([4096, 2], centre.atanh(), (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            let log_std = Tensor::full([4096, 2], -0.5, (Kind::Float, Device::Cpu)).set_requires_grad(true);
+            tch::manual_seed(4);
+            let eps = mean.randn_like();
+            let term = if at_mean {
+                q_at_mean(q, &mean, &log_std, &eps)
+            } else {
+                q(&squashed_from_noise(&mean, &log_std, &eps).action)
+            };
+            let value = term.mean(Kind::Double);
+            value.backward();
+            let g = |t: &Tensor| {
+                let g = t.grad();
+                if g.defined() {
+                    g.sum(Kind::Double).double_value(&[])
+                } else {
+                    0.0
+                }
+            };
+            (value.double_value(&[]), g(&mean), g(&log_std))
+        };
+        let (_, sac_mu, sac_sigma) = grads(false, 0.9);
+        let (value, mean_mu, mean_sigma) = grads(true, 0.9);
+        assert!(sac_mu.abs() > 1e-2, "SAC's sampled term pulls the mean: {sac_mu}");
+        assert!(mean_mu.abs() < 1e-6 && value.abs() < 1e-12, "at the optimum: {mean_mu}, {value}");
+        assert!(sac_sigma < -1e-2, "noise costs Q: {sac_sigma}");
+        assert!((mean_sigma - sac_sigma).abs() < 1e-6 * sac_sigma.abs(), "{mean_sigma} against {sac_sigma}");
+        // Away from the optimum the mean follows dQ/da · (1 − tanh²μ): 2 · 0.4 · 0.75 per
+        // element, 4096 × 2 elements averaged over 4096 rows.
+        let (value, mean_mu, _) = grads(true, 0.5);
+        assert!((mean_mu - 2.0 * 0.6).abs() < 1e-4, "{mean_mu}");
+        assert!((value + 2.0 * 0.16).abs() < 1e-5, "{value}");
+    }
 
     #[test]
     fn per_time_index_standardisation_is_the_labs_over_episodes() {
