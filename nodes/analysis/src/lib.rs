@@ -20,7 +20,6 @@ pub mod flow;
 pub mod holdcurve;
 pub mod metrics;
 pub mod phase;
-pub mod plot;
 pub mod pod;
 pub mod signal;
 pub mod spectra;
@@ -30,4 +29,4 @@ pub use error::AnalysisError;
 pub use signal::{
     correlation, density, finite_mean, hold_gaps, mean, moving_mean, moving_mean_window, sample_std, std_dev, switches,
 };
-pub use spectra::{band_means, peak_frequency, welch_psd};
+pub use spectra::{band_means, peak_frequency, psd, Spectrum};

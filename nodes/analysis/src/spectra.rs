@@ -69,17 +69,6 @@ impl Spectrum {
     }
 }
 
-/// One-sided power spectral density by Welch's method (Hann window, 50 % overlap,
-/// mean removed per segment). Returns `(frequencies Hz, psd units²/Hz)`, or `None` when
-/// the record is shorter than one segment, `nperseg < 8` or `fs ≤ 0`.
-pub fn welch_psd(x: &[f64], fs: f64, nperseg: usize) -> Option<(Vec<f64>, Vec<f64>)> {
-    if nperseg < 8 || x.len() < nperseg || fs.is_nan() || fs <= 0.0 {
-        return None;
-    }
-    let s = welch_records(&[x], fs, nperseg);
-    (s.segments > 0).then_some((s.freq_hz, s.psd))
-}
-
 /// Welch PSD of one signal sampled at `fs` Hz, with `nperseg` samples per segment.
 /// Errors: empty or non-finite samples, `fs ≤ 0`, `nperseg < 8`, record shorter than a
 /// segment.
@@ -259,10 +248,10 @@ pub(crate) mod tests {
     fn welch_finds_a_sine_and_preserves_power() {
         let fs = 100.0;
         let x: Vec<f64> = (0..20_000).map(|i| (2.0 * PI * 7.0 * i as f64 / fs).sin()).collect();
-        let (f, p) = welch_psd(&x, fs, 1024).expect("long enough");
-        let peak = peak_frequency(&f, &p, 1.0, 40.0).expect("peak");
+        let s = psd(&x, fs, 1024).expect("long enough");
+        let peak = peak_frequency(&s.freq_hz, &s.psd, 1.0, 40.0).expect("peak");
         assert!((peak - 7.0).abs() < 0.1, "{peak}");
-        assert!(welch_psd(&x[..10], fs, 1024).is_none());
+        assert!(psd(&x[..10], fs, 1024).is_err());
     }
 
     #[test]

@@ -323,7 +323,7 @@ fn plot(curve: &[CurvePoint], out: &std::path::Path) -> anyhow::Result<()> {
         return Ok(());
     }
     use react_analysis::figures::{learning_curve_png, LearningCurve};
-    use react_analysis::plot::Series;
+    use react_analysis::figures::Series;
     let c = LearningCurve {
         title: "In-process training: return and drag change per episode".into(),
         x_label: "episode".into(),

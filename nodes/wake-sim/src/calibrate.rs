@@ -4,7 +4,7 @@
 //! and adds those of its mechanisms (README, "The wake simulator").
 
 use react_analysis::{
-    band_means, correlation, density, mean, moving_mean, peak_frequency, std_dev, switches, welch_psd,
+    band_means, correlation, density, mean, moving_mean, peak_frequency, psd, std_dev, switches,
 };
 use serde::Serialize;
 
@@ -191,9 +191,9 @@ pub fn switching_rate(r: &RunRecord) -> (f64, Vec<usize>) {
 fn cop_psd_st(r: &RunRecord) -> Option<(Vec<f64>, Vec<f64>)> {
     // The same St resolution at every speed: segment length ∝ 1/U.
     let nperseg = ((4096.0 * 15.0 / r.u) as usize).max(256);
-    let (f, p) = welch_psd(&r.cop_z, FS, nperseg)?;
-    let st: Vec<f64> = f.iter().map(|f| f * W / r.u).collect();
-    let p_st: Vec<f64> = p.iter().map(|p| p * r.u / W).collect();
+    let s = psd(&r.cop_z, FS, nperseg).ok()?;
+    let st: Vec<f64> = s.freq_hz.iter().map(|f| f * W / r.u).collect();
+    let p_st: Vec<f64> = s.psd.iter().map(|p| p * r.u / W).collect();
     Some((st, p_st))
 }
 
@@ -291,8 +291,9 @@ fn shedding_peak(c: &Ctx) -> Vec<Check> {
     c.runs
         .iter()
         .map(|r| {
-            let st_peak = welch_psd(&r.antisym_cp, FS, 2048)
-                .and_then(|(f, p)| peak_frequency(&f, &p, 0.05 * r.u / W, (0.2 * r.u / W).min(FS / 2.0)))
+            let st_peak = psd(&r.antisym_cp, FS, 2048)
+                .ok()
+                .and_then(|s| peak_frequency(&s.freq_hz, &s.psd, 0.05 * r.u / W, (0.2 * r.u / W).min(FS / 2.0)))
                 .map(|f| f * W / r.u)
                 .unwrap_or(f64::NAN);
             check(

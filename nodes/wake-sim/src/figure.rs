@@ -1,8 +1,8 @@
 //! `react-wake-sim plot`: the README's picture of the model: CoP_z time series at two
 //! speeds, their PSD against St (collapse) and their PDF (bimodality).
 
-use react_analysis::plot::{panels_png, Panel, Series};
-use react_analysis::{density, moving_mean, welch_psd};
+use react_analysis::figures::{panels_png, Panel, Series};
+use react_analysis::{density, moving_mean, psd};
 
 use crate::model::{FlowSetting, WakeModel};
 use crate::params::{ModelVersion, WakeParams};
@@ -13,7 +13,7 @@ pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u
     let params = WakeModel::new(model.clone(), Default::default(), FlowSetting::default(), seed)?;
     let w = 0.216;
     let mut panels = Vec::new();
-    let mut psd = Vec::new();
+    let mut spectra = Vec::new();
     let mut pdf = Vec::new();
     for &u in speeds {
         let r = run(
@@ -41,10 +41,10 @@ pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u
             log_y: false,
         });
         let nperseg = ((4096.0 * 15.0 / u) as usize).max(256);
-        if let Some((f, p)) = welch_psd(&r.cop_z, 100.0, nperseg) {
-            psd.push(Series {
+        if let Ok(s) = psd(&r.cop_z, 100.0, nperseg) {
+            spectra.push(Series {
                 label: format!("{u} m/s"),
-                points: f.iter().zip(&p).skip(1).map(|(f, p)| (f * w / u, p * u / w)).collect(),
+                points: s.freq_hz.iter().zip(&s.psd).skip(1).map(|(f, p)| (f * w / u, p * u / w)).collect(),
             });
         }
         let d = density(&r.cop_z, -0.12, 0.12, 60);
@@ -57,7 +57,7 @@ pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u
         title: "PSD of CoP_z against St = fW/U".into(),
         x_label: "St".into(),
         y_label: "PSD (per unit St)".into(),
-        series: psd,
+        series: spectra,
         log_x: true,
         log_y: true,
     });
@@ -69,7 +69,7 @@ pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u
         log_x: false,
         log_y: false,
     });
-    panels_png(out, 1400, 900, 2, &panels)?;
+    panels_png(std::path::Path::new(out), (1400, 900), 2, &panels)?;
     Ok(())
 }
 

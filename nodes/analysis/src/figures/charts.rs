@@ -6,8 +6,8 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use super::draw::{caption, colour, finite_range, grid_cells, pad, panel, render, Curve, Frame, Msg};
-use crate::plot::Series;
+use super::draw::{caption, colour, finite_range, grid_cells, pad, panel, render, Curve, Frame, Log, Msg};
+use super::Series;
 use crate::signal::density;
 use crate::AnalysisError;
 
@@ -94,7 +94,7 @@ pub fn premultiplied_psd_png(
             title: title.into(),
             x_label: "St = f·W/U".into(),
             y_label: y_label.into(),
-            log_x: true,
+            log: Log { x: true, y: false },
             ..Default::default()
         };
         panel(root, &frame, &curves)
@@ -141,7 +141,7 @@ pub fn error_bars_png(path: impl AsRef<Path>, panels: &[ErrorPanel], cols: usize
                 ..Curve::line(&s.label, s.points.iter().map(|p| (p.0, p.1)).collect(), colour(i), 2)
             })
             .collect();
-        if super::draw::data_bounds(&curves, false).is_none() {
+        if super::draw::data_bounds(&curves, Log::LINEAR).is_none() {
             return Err(AnalysisError::not_finite(format!("error-bar panel {:?}", p.title)));
         }
         all.push(curves);
@@ -260,7 +260,7 @@ pub struct LearningCurve {
 pub fn learning_curve_png(path: impl AsRef<Path>, curve: &LearningCurve) -> Result<(), AnalysisError> {
     let bounds = |s: &Series, what: &str| {
         let c = [Curve::line("", s.points.clone(), colour(0), 1)];
-        super::draw::data_bounds(&c, false)
+        super::draw::data_bounds(&c, Log::LINEAR)
             .ok_or_else(|| AnalysisError::not_finite(format!("{what} series {:?}", s.label)))
     };
     let (bx, by) = bounds(&curve.primary, "learning-curve primary")?;
@@ -291,7 +291,7 @@ pub fn learning_curve_png(path: impl AsRef<Path>, curve: &LearningCurve) -> Resu
             .msg()?;
         let c0 = colour(0);
         chart
-            .draw_series(LineSeries::new(super::draw::thin(&curve.primary.points, thin_to, false), c0.stroke_width(2)))
+            .draw_series(LineSeries::new(super::draw::thin(&curve.primary.points, thin_to, Log::LINEAR), c0.stroke_width(2)))
             .msg()?
             .label(curve.primary.label.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c0.stroke_width(2)));
@@ -305,7 +305,7 @@ pub fn learning_curve_png(path: impl AsRef<Path>, curve: &LearningCurve) -> Resu
                 .msg()?;
             chart
                 .draw_secondary_series(LineSeries::new(
-                    super::draw::thin(&s.points, thin_to, false),
+                    super::draw::thin(&s.points, thin_to, Log::LINEAR),
                     c1.stroke_width(2),
                 ))
                 .msg()?
@@ -320,6 +320,50 @@ pub fn learning_curve_png(path: impl AsRef<Path>, curve: &LearningCurve) -> Resu
             .label_font(("sans-serif", 13))
             .draw()
             .msg()
+    })
+}
+
+/// One panel of [`panels_png`]: title, axis labels, one line per series, log axes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Panel {
+    /// Caption above the panel.
+    pub title: String,
+    /// x-axis description (with units).
+    pub x_label: String,
+    /// y-axis description (with units).
+    pub y_label: String,
+    /// The curves, one line each in the palette's order.
+    pub series: Vec<Series>,
+    /// Logarithmic x axis (points with x ≤ 0 are dropped).
+    pub log_x: bool,
+    /// Logarithmic y axis (points with y ≤ 0 are dropped).
+    pub log_y: bool,
+}
+
+/// Draws `panels` in a grid of `cols` columns into a `size` PNG at `path` (the
+/// simulator's figures). Errors: no panels, or a panel with nothing drawable (named).
+pub fn panels_png(path: &Path, size: (u32, u32), cols: usize, panels: &[Panel]) -> Result<(), AnalysisError> {
+    if panels.is_empty() {
+        return Err(AnalysisError::empty("panels"));
+    }
+    render(path, size, |root| {
+        for (p, cell) in panels.iter().zip(grid_cells(root, panels.len(), cols)) {
+            let curves: Vec<Curve> = p
+                .series
+                .iter()
+                .enumerate()
+                .map(|(i, s)| Curve::line(&s.label, s.points.clone(), colour(i), 1))
+                .collect();
+            let frame = Frame {
+                title: p.title.clone(),
+                x_label: p.x_label.clone(),
+                y_label: p.y_label.clone(),
+                log: Log { x: p.log_x, y: p.log_y },
+                ..Default::default()
+            };
+            panel(&cell, &frame, &curves).map_err(|e| format!("panel {:?}: {e}", p.title))?;
+        }
+        Ok(())
     })
 }
 
@@ -348,6 +392,35 @@ mod tests {
         let nan = [Samples { label: "nan".into(), values: vec![f64::NAN; 10] }];
         assert!(matches!(pdf_png(&path, "t", "x", &nan, 80, None), Err(AnalysisError::NotFinite { .. })));
         assert!(pdf_png(&path, "t", "x", &samples, 80, Some((1.0, 0.0))).is_err());
+    }
+
+    #[test]
+    fn panels_figure_with_log_axes() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("panels.png");
+        let line = |label: &str, f: fn(f64) -> f64| Series {
+            label: label.into(),
+            points: (0..2000).map(|i| (i as f64 * 0.01, f(i as f64 * 0.01))).collect(),
+        };
+        let panel = |title: &str, series: Vec<Series>, log: bool| Panel {
+            title: title.into(),
+            x_label: "x".into(),
+            y_label: "y".into(),
+            series,
+            log_x: log,
+            log_y: log,
+        };
+        let panels = [
+            panel("sine", vec![line("a", f64::sin), line("b", f64::cos)], false),
+            // x = 0 and y ≤ 0 are dropped on the log axes.
+            panel("power law", vec![line("x⁻²", |x| x.powi(-2)), line("x − 1", |x| x - 1.0)], true),
+        ];
+        panels_png(&path, (900, 400), 2, &panels).expect("drawn");
+        assert_png(&path);
+        assert!(panels_png(&path, (900, 400), 2, &[]).is_err());
+        let blank = [panels[0].clone(), panel("blank", vec![line("negative", |x| -1.0 - x)], true)];
+        let e = panels_png(&path, (900, 400), 2, &blank).expect_err("nothing drawable in the second");
+        assert!(e.to_string().contains("\"blank\""), "{e}");
     }
 
     #[test]

@@ -12,6 +12,29 @@ use crate::AnalysisError;
 
 pub(crate) type Area<'a> = DrawingArea<BitMapBackend<'a>, Shift>;
 
+const FONT: &[u8] = include_bytes!("../../assets/DejaVuSans.ttf");
+
+fn register_font() {
+    // Registering twice is harmless; the first registration stays.
+    let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+}
+
+/// Which axes are logarithmic (points with a coordinate ≤ 0 on one are dropped).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub(crate) struct Log {
+    pub x: bool,
+    pub y: bool,
+}
+
+impl Log {
+    pub const LINEAR: Self = Self { x: false, y: false };
+
+    /// Finite, and positive on a logarithmic axis.
+    fn drawable(self, (x, y): (f64, f64)) -> bool {
+        x.is_finite() && y.is_finite() && (!self.x || x > 0.0) && (!self.y || y > 0.0)
+    }
+}
+
 /// Converts any drawing error into a message.
 pub(crate) trait Msg<T> {
     fn msg(self) -> Result<T, String>;
@@ -29,7 +52,7 @@ pub(crate) fn render(
     size: (u32, u32),
     f: impl FnOnce(&Area<'_>) -> Result<(), String>,
 ) -> Result<(), AnalysisError> {
-    crate::plot::register_font();
+    register_font();
     let err = |message: String| AnalysisError::Plot { path: path.display().to_string(), message };
     let root = BitMapBackend::new(path, size).into_drawing_area();
     root.fill(&WHITE).msg().map_err(err)?;
@@ -137,11 +160,10 @@ pub(crate) fn pad(lo: f64, hi: f64, log: bool) -> (f64, f64) {
     }
 }
 
-/// Keeps the finite points (and x > 0 on a log axis), thinned to at most about
-/// `max_points`: per bucket of consecutive points, the minimum and maximum y in order.
-pub(crate) fn thin(points: &[(f64, f64)], max_points: usize, log_x: bool) -> Vec<(f64, f64)> {
-    let pts: Vec<(f64, f64)> =
-        points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite() && (!log_x || *x > 0.0)).collect();
+/// Keeps the drawable points ([`Log`]), thinned to at most about `max_points`: per
+/// bucket of consecutive points, the minimum and maximum y in order.
+pub(crate) fn thin(points: &[(f64, f64)], max_points: usize, log: Log) -> Vec<(f64, f64)> {
+    let pts: Vec<(f64, f64)> = points.iter().copied().filter(|p| log.drawable(*p)).collect();
     let buckets = (max_points / 2).max(1);
     if pts.len() <= max_points {
         return pts;
@@ -192,7 +214,7 @@ pub(crate) struct Frame {
     pub title: String,
     pub x_label: String,
     pub y_label: String,
-    pub log_x: bool,
+    pub log: Log,
     /// Fixed ranges; `None`: from the data.
     pub x_range: Option<(f64, f64)>,
     pub y_range: Option<(f64, f64)>,
@@ -201,21 +223,23 @@ pub(crate) struct Frame {
     pub title_size: u32,
 }
 
-/// Bounds of the finite data of `curves` (including error bars), padded.
-pub(crate) fn data_bounds(curves: &[Curve], log_x: bool) -> Option<((f64, f64), (f64, f64))> {
-    let xs = finite_range(curves.iter().flat_map(|c| c.points.iter().map(|p| p.0)).filter(|x| !log_x || *x > 0.0))?;
+/// Bounds of the drawable data of `curves` (including error bars), padded.
+pub(crate) fn data_bounds(curves: &[Curve], log: Log) -> Option<((f64, f64), (f64, f64))> {
+    let points = || curves.iter().flat_map(|c| c.points.iter().copied()).filter(move |p| log.drawable(*p));
+    let xs = finite_range(points().map(|p| p.0))?;
     let ys = finite_range(curves.iter().flat_map(|c| {
-        c.points.iter().enumerate().flat_map(move |(i, p)| {
+        c.points.iter().enumerate().filter(move |(_, p)| log.drawable(**p)).flat_map(move |(i, p)| {
             let e = c.y_err.as_ref().and_then(|e| e.get(i)).copied().filter(|e| e.is_finite()).unwrap_or(0.0);
             [p.1 - e, p.1 + e]
         })
     }))?;
-    Some((pad(xs.0, xs.1, log_x), pad(ys.0, ys.1, false)))
+    let ys = if log.y { (ys.0.max(finite_range(points().map(|p| p.1))?.0), ys.1) } else { ys };
+    Some((pad(xs.0, xs.1, log.x), pad(ys.0, ys.1, log.y)))
 }
 
 /// Draws one panel of curves into `area`. The caller has checked there is finite data.
 pub(crate) fn panel(area: &Area<'_>, frame: &Frame, curves: &[Curve]) -> Result<(), String> {
-    let (bx, by) = data_bounds(curves, frame.log_x).ok_or("no finite data to draw")?;
+    let (bx, by) = data_bounds(curves, frame.log).ok_or("no finite data to draw")?;
     let (x0, x1) = frame.x_range.unwrap_or(bx);
     let (y0, y1) = frame.y_range.unwrap_or(by);
     let mut builder = ChartBuilder::on(area);
@@ -265,7 +289,7 @@ pub(crate) fn panel(area: &Area<'_>, frame: &Frame, curves: &[Curve]) -> Result<
                         chart.draw_series(segs.into_iter().map(|s| PathElement::new(s, col.stroke_width(1)))).msg()?;
                     }
                 }
-                let pts = thin(&c.points, thin_to, frame.log_x);
+                let pts = thin(&c.points, thin_to, frame.log);
                 if c.line {
                     let s = chart.draw_series(LineSeries::new(pts.iter().copied(), style)).msg()?;
                     if !c.label.is_empty() {
@@ -293,10 +317,11 @@ pub(crate) fn panel(area: &Area<'_>, frame: &Frame, curves: &[Curve]) -> Result<
             }
         }};
     }
-    if frame.log_x {
-        body!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1))
-    } else {
-        body!(builder.build_cartesian_2d(x0..x1, y0..y1))
+    match (frame.log.x, frame.log.y) {
+        (true, true) => body!(builder.build_cartesian_2d((x0..x1).log_scale(), (y0..y1).log_scale())),
+        (true, false) => body!(builder.build_cartesian_2d((x0..x1).log_scale(), y0..y1)),
+        (false, true) => body!(builder.build_cartesian_2d(x0..x1, (y0..y1).log_scale())),
+        (false, false) => body!(builder.build_cartesian_2d(x0..x1, y0..y1)),
     }
     Ok(())
 }
@@ -322,9 +347,15 @@ mod tests {
     fn thinning_keeps_the_envelope_and_colour_scales_centre_on_zero() {
         let pts: Vec<(f64, f64)> =
             (0..10_000).map(|i| (i as f64, if i == 5_003 { 9.0 } else { (i % 7) as f64 })).collect();
-        let t = thin(&pts, 400, false);
+        let t = thin(&pts, 400, Log::LINEAR);
         assert!(t.len() <= 400 && t.iter().any(|p| p.1 == 9.0) && t.windows(2).all(|w| w[1].0 > w[0].0));
-        assert_eq!(thin(&[(0.0, f64::NAN), (1.0, 1.0)], 10, false), vec![(1.0, 1.0)]);
+        assert_eq!(thin(&[(0.0, f64::NAN), (1.0, 1.0)], 10, Log::LINEAR), vec![(1.0, 1.0)]);
+        assert_eq!(thin(&[(1.0, -1.0), (2.0, 1.0)], 10, Log { x: false, y: true }), vec![(2.0, 1.0)]);
+        // A log y axis bounds the positive data only, error bars below zero included.
+        let mut c = Curve::line("", vec![(1.0, 1e-3), (2.0, 10.0), (3.0, -5.0)], colour(0), 1);
+        c.y_err = Some(vec![0.5, 0.0, 0.0]);
+        let (_, (y0, y1)) = data_bounds(&[c], Log { x: true, y: true }).expect("drawable");
+        assert_eq!((y0, y1), (1e-3, 10.0));
         let s = ColourScale::for_values(&[-1.0, 3.0], false).expect("finite");
         assert!(s.diverging && s.lo == -3.0 && s.hi == 3.0);
         assert_eq!(s.colour(0.0), RGBColor(247, 247, 247));

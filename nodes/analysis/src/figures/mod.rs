@@ -1,4 +1,5 @@
-//! The report's PNG figures (plotters bitmap backend, embedded DejaVu Sans): synchronised
+//! Every PNG figure of the project, one plotting layer (plotters bitmap backend, embedded
+//! DejaVu Sans): the simulator's line panels ([`panels_png`]) and the report's synchronised
 //! time series with control-on shading, PDFs, premultiplied spectra against St, per-tap
 //! and PIV field maps with a colour bar, error-bar sweeps, closed- versus open-loop
 //! panels with a verdict, POD energy bars and the learning curve.
@@ -13,13 +14,21 @@ mod draw;
 mod maps;
 mod timeseries;
 
-pub use crate::plot::Series;
 pub use charts::{
-    error_bars_png, learning_curve_png, mode_energy_bars_png, pdf_png, premultiplied_psd_png, BarSet, ErrorPanel,
-    ErrorSeries, LearningCurve, Samples,
+    error_bars_png, learning_curve_png, mode_energy_bars_png, panels_png, pdf_png, premultiplied_psd_png, BarSet,
+    ErrorPanel, ErrorSeries, LearningCurve, Panel, Samples,
 };
 pub use maps::{field_maps_png, tap_maps_png, FieldMap, TapLayout, TapMap};
 pub use timeseries::{closed_vs_open_png, synced_timeseries_png, SyncedSeries, TracePanel};
+
+/// One named curve.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Series {
+    /// Legend text (empty: no legend entry).
+    pub label: String,
+    /// `(x, y)` points in drawing order, units of the axes.
+    pub points: Vec<(f64, f64)>,
+}
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]

@@ -7,8 +7,8 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use super::draw::{caption, colour, data_bounds, light, panel, render, Curve, Frame, Msg};
-use crate::plot::Series;
+use super::draw::{caption, colour, data_bounds, light, panel, render, Curve, Frame, Log, Msg};
+use super::Series;
 use crate::signal::{hold_gaps, moving_mean, moving_mean_window};
 use crate::AnalysisError;
 
@@ -153,9 +153,9 @@ pub fn closed_vs_open_png(
     let mut rows = Vec::new();
     for (c, o) in closed_loop.iter().zip(open_loop) {
         let (cc, oc) = (curves_of(c), curves_of(o));
-        let bc = data_bounds(&cc, false)
+        let bc = data_bounds(&cc, Log::LINEAR)
             .ok_or_else(|| AnalysisError::not_finite(format!("closed-loop panel {:?}", c.title)))?;
-        let bo = data_bounds(&oc, false)
+        let bo = data_bounds(&oc, Log::LINEAR)
             .ok_or_else(|| AnalysisError::not_finite(format!("open-loop panel {:?}", o.title)))?;
         let y = (bc.1 .0.min(bo.1 .0), bc.1 .1.max(bo.1 .1));
         rows.push(((c, cc), (o, oc), y));
