@@ -141,6 +141,10 @@ pub fn piv_frame(rig: &RigName) -> String {
 pub fn sim_control(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/sim/control")
 }
+/// `react/*/sim/control`: every rig's simulator control queryable.
+pub fn sim_control_all() -> String {
+    format!("{ROOT}/*/sim/control")
+}
 /// `react/<rig>/tunnel/flow`: FlowConditions from the tunnel's speed controller.
 pub fn tunnel_flow(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/tunnel/flow")
@@ -560,6 +564,7 @@ mod tests {
         assert_eq!(piv_trigger(&r), "react/sim0/piv/trigger");
         assert_eq!(piv_frame(&r), "react/sim0/piv/frame");
         assert_eq!(sim_control(&r), "react/sim0/sim/control");
+        assert!(key_matches(&sim_control_all(), &sim_control(&r)));
         assert_eq!(learner_policy(), "react/learner/policy");
         assert_eq!(learner_checkpoint(12), "react/learner/checkpoint/12");
         let n = NodeName::new("wake-sim").expect("valid");

@@ -11,7 +11,11 @@ use anyhow::Context;
 use react_messages::topics::{self, MessageKind};
 use react_messages::{decode, now_ns, PolicyRelease, SimControlReply, SimControlRequest};
 use react_recording::{RunWriter, WriterOptions};
-use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, Shutdown, StatsRecorder, SubscribeOptions};
+use react_runtime::{
+    Bus, FieldError, NodeConfig, RateLimited, RawSample, RawSubscriber, Shutdown, StatsRecorder, SubscribeOptions,
+};
+use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
 use serde::{Deserialize, Serialize};
 use tracing::{error, info, warn};
 
@@ -112,175 +116,34 @@ pub fn default_run_name() -> String {
 /// Runs the logger until shutdown, then finalises the recording.
 pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     // Subscribe first: everything published from now on is recorded.
-    let mut subs = Vec::new();
-    for k in &config.keys {
-        subs.push(
-            bus.subscribe_raw(k, SubscribeOptions { capacity: 65_536 })
-                .await
-                .with_context(|| format!("subscribing {k}"))?,
-        );
-    }
+    let subs = subscribe(&bus, &config.keys).await?;
     let run_name = if config.run.is_empty() { default_run_name() } else { config.run.clone() };
     let mut writer = RunWriter::create(&config.dir, &run_name, config.writer.clone())?;
     let path = writer.current_path().map(|p| p.display().to_string()).unwrap_or_default();
     info!(path, keys = ?config.keys, "recording");
-
-    let mut run_meta = config.metadata.clone();
-    run_meta.insert("run".into(), run_name.clone());
-    run_meta.insert("started_ns".into(), now_ns().to_string());
-    run_meta.insert("software".into(), concat!("react-rs ", env!("CARGO_PKG_VERSION")).into());
-    run_meta.insert("keys".into(), config.keys.join(","));
-    if !config.exclude.is_empty() {
-        run_meta.insert("exclude".into(), config.exclude.join(","));
-    }
-    if let Ok(h) = nix::unistd::gethostname() {
-        run_meta.insert("host".into(), h.to_string_lossy().into_owned());
-    }
-    writer.run_metadata("run", run_meta)?;
-    let manifest = config.manifest.clone().or_else(|| std::env::var_os("REACT_MANIFEST").map(PathBuf::from));
-    if let Some(p) = manifest {
-        match std::fs::read_to_string(&p) {
-            Ok(text) => {
-                let mut m = BTreeMap::new();
-                m.insert("path".into(), p.display().to_string());
-                m.insert("toml".into(), text);
-                writer.run_metadata("deploy_manifest", m)?;
-            }
-            Err(e) => warn!(path = %p.display(), "cannot read the deploy manifest for the run metadata: {e}"),
-        }
-    }
+    writer.run_metadata("run", run_metadata(&config, &run_name))?;
+    record_manifest(&mut writer, &config)?;
     writer.flush()?;
 
     let (tx, rx) = std_mpsc::sync_channel::<Item>(config.queue);
-    let pending = Arc::new(AtomicUsize::new(0));
-    let stats = bus.stats().clone();
-    let flush = Duration::from_millis(config.flush_ms);
+    let mut rec = Recorder::new(&config, tx, bus.stats().clone());
     let writer_thread = {
-        let (pending, stats) = (pending.clone(), stats.clone());
+        let (flush, pending, stats) = (Duration::from_millis(config.flush_ms), rec.pending.clone(), rec.stats.clone());
         std::thread::Builder::new()
             .name("mcap-writer".into())
             .spawn(move || write_loop(writer, rx, flush, pending, stats))?
     };
-
-    // The simulators' state at start: seed, speed, flaps (an empty request changes nothing).
-    let sims = bus
-        .query_typed::<SimControlRequest, SimControlReply>(
-            "react/*/sim/control",
-            &SimControlRequest::default(),
-            Duration::from_secs(1),
-        )
-        .await
-        .unwrap_or_default();
-    for reply in sims.into_iter().flatten() {
-        let mut m = BTreeMap::new();
-        m.insert("seed".into(), reply.seed.to_string());
-        m.insert("u_inf_mps".into(), reply.u_inf_mps.to_string());
-        m.insert("no_flaps".into(), reply.no_flaps.to_string());
-        m.insert("seq".into(), reply.seq.to_string());
-        let _ = tx.try_send(Item::Metadata { name: "simulator".into(), map: m });
+    for (name, map) in simulator_metadata(&bus).await {
+        rec.metadata(name, map);
     }
-
-    let (merged_tx, mut merged) = tokio::sync::mpsc::channel(65_536);
-    let mut forwarders = Vec::new();
-    for mut s in subs {
-        let (t, sd) = (merged_tx.clone(), shutdown.clone());
-        forwarders.push(tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = sd.wait() => {
-                        // A clean stop records what already arrived.
-                        while let Some(m) = s.try_recv() {
-                            if t.send(m).await.is_err() { break }
-                        }
-                        break;
-                    }
-                    m = s.recv() => match m {
-                        Some(m) => if t.send(m).await.is_err() { break },
-                        None => break,
-                    }
-                }
-            }
-        }));
-    }
-    drop(merged_tx);
-
-    let full_log = RateLimited::per_second();
-    let behind_log = RateLimited::new(Duration::from_secs(5));
-    let mut dropped = 0u64;
-    let mut excluded = 0u64;
-    let mut stop_by: Option<tokio::time::Instant> = None;
-    loop {
-        let sample = match stop_by {
-            None => tokio::select! {
-                _ = shutdown.wait() => {
-                    // Drain what the subscribers hold (bounded), then close.
-                    stop_by = Some(tokio::time::Instant::now() + DRAIN);
-                    continue;
-                }
-                s = merged.recv() => match s { Some(s) => s, None => break },
-            },
-            Some(by) => match tokio::time::timeout_at(by, merged.recv()).await {
-                Ok(Some(s)) => s,
-                Ok(None) => break,
-                Err(_) => {
-                    let left = merged.len() as u64;
-                    dropped += left;
-                    error!(lost = left, "stopping: {left} received messages NOT recorded (drain took over {DRAIN:?})");
-                    break;
-                }
-            },
-        };
-        stats.received();
-        if config.exclude.iter().any(|e| topics::key_matches(e, &sample.key)) {
-            excluded += 1;
-            continue;
-        }
-        if MessageKind::of_key(&sample.key) == Some(MessageKind::PolicyRelease) {
-            if let Ok(r) = decode::<PolicyRelease>(&sample.payload) {
-                let mut m = BTreeMap::new();
-                m.insert("version".into(), r.version.to_string());
-                m.insert("sha256".into(), r.sha256.clone());
-                m.insert("bytes".into(), r.bytes.to_string());
-                m.insert("episode".into(), r.episode.to_string());
-                m.insert("config".into(), r.config.clone());
-                m.insert("checkpoint_key".into(), r.checkpoint_key.clone());
-                let _ = tx.try_send(Item::Metadata { name: format!("policy:v{}", r.version), map: m });
-            }
-        }
-        let item = Item::Message { key: sample.key, payload: sample.payload, recv_ns: sample.recv_ns };
-        pending.fetch_add(1, Ordering::Relaxed);
-        match tx.try_send(item) {
-            Ok(()) => {
-                let backlog = pending.load(Ordering::Relaxed);
-                if backlog > config.queue / 2 {
-                    if let Some(suppressed) = behind_log.allow() {
-                        warn!(backlog, queue = config.queue, suppressed, "the writer is falling behind");
-                    }
-                }
-            }
-            Err(std_mpsc::TrySendError::Full(_)) => {
-                pending.fetch_sub(1, Ordering::Relaxed);
-                dropped += 1;
-                stats.dropped();
-                if let Some(suppressed) = full_log.allow() {
-                    error!(dropped, suppressed, "message NOT recorded: the writer's queue is full");
-                }
-            }
-            Err(std_mpsc::TrySendError::Disconnected(_)) => {
-                // The writer failed (its error comes from the join below): stop loudly.
-                pending.fetch_sub(1, Ordering::Relaxed);
-                dropped += 1;
-                stats.dropped();
-                break;
-            }
-        }
-    }
+    let (mut merged, forwarders) = forward(subs, &shutdown);
+    record_until_stopped(&mut rec, &mut merged, &shutdown).await;
     for f in forwarders {
         f.abort();
     }
+    let Recorder { tx, pending, dropped, excluded, .. } = rec;
     drop(tx);
-    let summary = tokio::task::spawn_blocking(move || writer_thread.join()).await;
-    match summary {
+    match tokio::task::spawn_blocking(move || writer_thread.join()).await {
         Ok(Ok(Ok((files, messages, bytes)))) => {
             info!(messages, bytes, dropped, excluded, files = ?files, "recording closed");
             Ok(())
@@ -293,6 +156,218 @@ pub async fn run(config: LoggerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::
         Ok(Err(_)) => Err(anyhow::anyhow!("the writer thread panicked")),
         Err(e) => Err(anyhow::anyhow!("joining the writer thread: {e}")),
     }
+}
+
+async fn subscribe(bus: &Bus, keys: &[String]) -> anyhow::Result<Vec<RawSubscriber>> {
+    let mut subs = Vec::with_capacity(keys.len());
+    for k in keys {
+        let s = bus.subscribe_raw(k, SubscribeOptions { capacity: 65_536 }).await;
+        subs.push(s.with_context(|| format!("subscribing {k}"))?);
+    }
+    Ok(subs)
+}
+
+/// The `run` metadata record: name, start, software, keys, exclusions, host.
+fn run_metadata(config: &LoggerConfig, run_name: &str) -> BTreeMap<String, String> {
+    let mut m = config.metadata.clone();
+    m.insert("run".into(), run_name.to_string());
+    m.insert("started_ns".into(), now_ns().to_string());
+    m.insert("software".into(), concat!("react-rs ", env!("CARGO_PKG_VERSION")).into());
+    m.insert("keys".into(), config.keys.join(","));
+    if !config.exclude.is_empty() {
+        m.insert("exclude".into(), config.exclude.join(","));
+    }
+    if let Ok(h) = nix::unistd::gethostname() {
+        m.insert("host".into(), h.to_string_lossy().into_owned());
+    }
+    m
+}
+
+/// The deploy manifest the graph was started from (config, else `REACT_MANIFEST`), as
+/// the `deploy_manifest` record; an unreadable one is a warning.
+fn record_manifest(writer: &mut RunWriter, config: &LoggerConfig) -> anyhow::Result<()> {
+    let manifest = config.manifest.clone().or_else(|| std::env::var_os("REACT_MANIFEST").map(PathBuf::from));
+    let Some(p) = manifest else { return Ok(()) };
+    match std::fs::read_to_string(&p) {
+        Ok(text) => {
+            let m = BTreeMap::from([("path".to_string(), p.display().to_string()), ("toml".to_string(), text)]);
+            writer.run_metadata("deploy_manifest", m)?;
+        }
+        Err(e) => warn!(path = %p.display(), "cannot read the deploy manifest for the run metadata: {e}"),
+    }
+    Ok(())
+}
+
+/// The simulators' state at start (seed, speed, flaps), one `simulator` record per
+/// simulator answering within a second (an empty request changes nothing).
+async fn simulator_metadata(bus: &Bus) -> Vec<(String, BTreeMap<String, String>)> {
+    let request = SimControlRequest::default();
+    let replies = bus
+        .query_typed::<SimControlRequest, SimControlReply>(&topics::sim_control_all(), &request, Duration::from_secs(1))
+        .await
+        .unwrap_or_default();
+    let record = |r: SimControlReply| {
+        let m = BTreeMap::from([
+            ("seed".to_string(), r.seed.to_string()),
+            ("u_inf_mps".to_string(), r.u_inf_mps.to_string()),
+            ("no_flaps".to_string(), r.no_flaps.to_string()),
+            ("seq".to_string(), r.seq.to_string()),
+        ]);
+        ("simulator".to_string(), m)
+    };
+    replies.into_iter().flatten().map(record).collect()
+}
+
+/// One task per subscriber into one channel; at shutdown each passes on what its
+/// subscriber already holds, then ends.
+fn forward(subs: Vec<RawSubscriber>, shutdown: &Shutdown) -> (mpsc::Receiver<RawSample>, Vec<JoinHandle<()>>) {
+    let (merged_tx, merged) = mpsc::channel(65_536);
+    let forwarders = subs
+        .into_iter()
+        .map(|mut s| {
+            let (t, sd) = (merged_tx.clone(), shutdown.clone());
+            tokio::spawn(async move {
+                loop {
+                    tokio::select! {
+                        _ = sd.wait() => {
+                            // A clean stop records what already arrived.
+                            while let Some(m) = s.try_recv() {
+                                if t.send(m).await.is_err() { break }
+                            }
+                            break;
+                        }
+                        m = s.recv() => match m {
+                            Some(m) => if t.send(m).await.is_err() { break },
+                            None => break,
+                        }
+                    }
+                }
+            })
+        })
+        .collect();
+    (merged, forwarders)
+}
+
+/// Records until shutdown, then drains what the subscribers hold for at most
+/// [`DRAIN`], or until the writer has gone.
+async fn record_until_stopped(rec: &mut Recorder<'_>, merged: &mut mpsc::Receiver<RawSample>, shutdown: &Shutdown) {
+    let mut stop_by: Option<tokio::time::Instant> = None;
+    loop {
+        let sample = match stop_by {
+            None => tokio::select! {
+                _ = shutdown.wait() => {
+                    stop_by = Some(tokio::time::Instant::now() + DRAIN);
+                    continue;
+                }
+                s = merged.recv() => match s { Some(s) => s, None => break },
+            },
+            Some(by) => match tokio::time::timeout_at(by, merged.recv()).await {
+                Ok(Some(s)) => s,
+                Ok(None) => break,
+                Err(_) => {
+                    let left = merged.len() as u64;
+                    rec.dropped += left;
+                    error!(lost = left, "stopping: {left} received messages NOT recorded (drain took over {DRAIN:?})");
+                    break;
+                }
+            },
+        };
+        if !rec.record(sample) {
+            break;
+        }
+    }
+}
+
+/// The async side of the recording: the writer's queue and what did not reach it.
+struct Recorder<'c> {
+    config: &'c LoggerConfig,
+    tx: std_mpsc::SyncSender<Item>,
+    /// Messages queued and not yet written.
+    pending: Arc<AtomicUsize>,
+    stats: Arc<StatsRecorder>,
+    full_log: RateLimited,
+    behind_log: RateLimited,
+    dropped: u64,
+    excluded: u64,
+}
+
+impl<'c> Recorder<'c> {
+    fn new(config: &'c LoggerConfig, tx: std_mpsc::SyncSender<Item>, stats: Arc<StatsRecorder>) -> Self {
+        Self {
+            config,
+            tx,
+            pending: Arc::new(AtomicUsize::new(0)),
+            stats,
+            full_log: RateLimited::per_second(),
+            behind_log: RateLimited::new(Duration::from_secs(5)),
+            dropped: 0,
+            excluded: 0,
+        }
+    }
+
+    /// Queues a metadata record; one that does not fit is said.
+    fn metadata(&mut self, name: String, map: BTreeMap<String, String>) {
+        if self.tx.try_send(Item::Metadata { name: name.clone(), map }).is_err() {
+            warn!(name, "metadata record NOT recorded: the writer's queue is full or closed");
+        }
+    }
+
+    /// Queues one sample (and a release's metadata); `false` when the writer has gone.
+    fn record(&mut self, sample: RawSample) -> bool {
+        self.stats.received();
+        if self.config.exclude.iter().any(|e| topics::key_matches(e, &sample.key)) {
+            self.excluded += 1;
+            return true;
+        }
+        if MessageKind::of_key(&sample.key) == Some(MessageKind::PolicyRelease) {
+            if let Ok(r) = decode::<PolicyRelease>(&sample.payload) {
+                self.metadata(format!("policy:v{}", r.version), release_metadata(r));
+            }
+        }
+        let item = Item::Message { key: sample.key, payload: sample.payload, recv_ns: sample.recv_ns };
+        self.pending.fetch_add(1, Ordering::Relaxed);
+        match self.tx.try_send(item) {
+            Ok(()) => {
+                let backlog = self.pending.load(Ordering::Relaxed);
+                if backlog > self.config.queue / 2 {
+                    if let Some(suppressed) = self.behind_log.allow() {
+                        warn!(backlog, queue = self.config.queue, suppressed, "the writer is falling behind");
+                    }
+                }
+                true
+            }
+            Err(std_mpsc::TrySendError::Full(_)) => {
+                self.lost();
+                if let Some(suppressed) = self.full_log.allow() {
+                    error!(dropped = self.dropped, suppressed, "message NOT recorded: the writer's queue is full");
+                }
+                true
+            }
+            Err(std_mpsc::TrySendError::Disconnected(_)) => {
+                // The writer failed (its error comes from the join): stop loudly.
+                self.lost();
+                false
+            }
+        }
+    }
+
+    fn lost(&mut self) {
+        self.pending.fetch_sub(1, Ordering::Relaxed);
+        self.dropped += 1;
+        self.stats.dropped();
+    }
+}
+
+/// A policy release's `policy:v<N>` record.
+fn release_metadata(r: PolicyRelease) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("version".to_string(), r.version.to_string()),
+        ("sha256".to_string(), r.sha256),
+        ("bytes".to_string(), r.bytes.to_string()),
+        ("episode".to_string(), r.episode.to_string()),
+        ("config".to_string(), r.config),
+        ("checkpoint_key".to_string(), r.checkpoint_key),
+    ])
 }
 
 type Finished = (Vec<PathBuf>, u64, u64);

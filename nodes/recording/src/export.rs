@@ -1,13 +1,14 @@
 //! `react export`: a copy of a recording with JSON channels and JSON Schemas, the
 //! form Foxglove and other generic MCAP viewers decode.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
 use react_messages::topics::{decode_untyped_to_json, key_matches, MessageKind};
 
+use crate::channels::Channels;
 use crate::reader::{stream_run, Entry, RecordedMessage};
 use crate::{ReadError, WriteError, PROFILE};
 
@@ -44,8 +45,7 @@ pub fn export_json(input: &Path, output: &Path, topics: &[String]) -> Result<Exp
             .compression(Some(mcap::Compression::Zstd))
             .create(BufWriter::new(file))
             .map_err(|source| WriteError::Mcap { path: output.to_path_buf(), cause: source })?,
-        schemas: HashMap::new(),
-        channels: HashMap::new(),
+        channels: Channels::default(),
         report: ExportReport::default(),
     };
     let warnings = stream_run(input, |entry| match entry {
@@ -64,10 +64,7 @@ pub fn export_json(input: &Path, output: &Path, topics: &[String]) -> Result<Exp
 struct JsonWriter<'p> {
     path: &'p Path,
     w: mcap::Writer<BufWriter<File>>,
-    schemas: HashMap<&'static str, u16>,
-    /// (topic, typed) → channel id: a topic with undecodable payloads also gets a
-    /// schemaless channel.
-    channels: HashMap<(String, bool), u16>,
+    channels: Channels,
     report: ExportReport,
 }
 
@@ -90,7 +87,7 @@ impl JsonWriter<'_> {
                 (decode_untyped_to_json(&m.data).unwrap_or(serde_json::Value::Null), None)
             }
         };
-        let channel = self.channel(&m.topic, kind)?;
+        let channel = self.channels.channel(&mut self.w, &m.topic, kind, "json").map_err(|e| self.werr(e))?;
         let data = serde_json::to_vec(&value).unwrap_or_default();
         let header = mcap::records::MessageHeader {
             channel_id: channel,
@@ -103,25 +100,4 @@ impl JsonWriter<'_> {
         Ok(())
     }
 
-    /// The channel of `topic` (typed by `kind`, or schemaless), added on first use.
-    fn channel(&mut self, topic: &str, kind: Option<MessageKind>) -> Result<u16, ExportError> {
-        if let Some(c) = self.channels.get(&(topic.to_string(), kind.is_some())) {
-            return Ok(*c);
-        }
-        let schema_id = match kind {
-            None => 0,
-            Some(k) => match self.schemas.get(k.name()) {
-                Some(s) => *s,
-                None => {
-                    let data = serde_json::to_vec(&k.json_schema()).unwrap_or_default();
-                    let s = self.w.add_schema(k.name(), "jsonschema", &data).map_err(|e| self.werr(e))?;
-                    self.schemas.insert(k.name(), s);
-                    s
-                }
-            },
-        };
-        let c = self.w.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(|e| self.werr(e))?;
-        self.channels.insert((topic.to_string(), kind.is_some()), c);
-        Ok(c)
-    }
 }

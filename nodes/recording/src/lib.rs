@@ -17,6 +17,7 @@
 //! Depends on react-messages and mcap. No transport, no async runtime, no tch, so offline
 //! learning, replay and the report read recordings through it.
 
+mod channels;
 mod export;
 mod info;
 mod reader;

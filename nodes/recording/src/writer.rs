@@ -1,6 +1,6 @@
 //! Writing a run: segments, channels, metadata, flushing, rotation.
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
@@ -11,6 +11,7 @@ use std::time::Instant;
 use react_messages::topics::MessageKind;
 use serde::{Deserialize, Serialize};
 
+use crate::channels::Channels;
 use crate::{MSGPACK, PROFILE};
 
 /// Chunk compression.
@@ -101,8 +102,7 @@ impl Seek for Counting {
 struct Segment {
     path: PathBuf,
     writer: mcap::Writer<Counting>,
-    channels: HashMap<String, u16>,
-    schemas: HashMap<&'static str, u16>,
+    channels: Channels,
     opened: Instant,
     written: Arc<AtomicU64>,
     /// The same open file, for fsync (the mcap writer owns the buffered one).
@@ -194,8 +194,7 @@ impl RunWriter {
         self.segment = Some(Segment {
             path,
             writer,
-            channels: HashMap::new(),
-            schemas: HashMap::new(),
+            channels: Channels::default(),
             opened: Instant::now(),
             written,
             sync,
@@ -238,32 +237,11 @@ impl RunWriter {
         let Some(seg) = self.segment.as_mut() else {
             return Err(WriteError::NoSegment { folder: self.folder.clone() });
         };
-        let channel = match seg.channels.get(key) {
-            Some(c) => *c,
-            None => {
-                let kind = MessageKind::of_key(key);
-                let schema = match kind {
-                    Some(k) => match seg.schemas.get(k.name()) {
-                        Some(id) => *id,
-                        None => {
-                            let data = serde_json::to_vec(&k.json_schema()).unwrap_or_default();
-                            let id = seg.writer.add_schema(k.name(), "jsonschema", &data);
-                            let id = id.map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
-                            seg.schemas.insert(k.name(), id);
-                            id
-                        }
-                    },
-                    // An unknown key: recorded schemaless, still msgpack.
-                    None => 0,
-                };
-                let mut meta = BTreeMap::new();
-                meta.insert("type".to_string(), kind.map(|k| k.name()).unwrap_or("unknown").to_string());
-                let id = seg.writer.add_channel(schema, key, MSGPACK, &meta);
-                let id = id.map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
-                seg.channels.insert(key.to_string(), id);
-                id
-            }
-        };
+        // An unknown key is recorded schemaless, still msgpack.
+        let channel = seg
+            .channels
+            .channel(&mut seg.writer, key, MessageKind::of_key(key), MSGPACK)
+            .map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
         self.sequence = self.sequence.wrapping_add(1);
         let header =
             mcap::records::MessageHeader { channel_id: channel, sequence: self.sequence, log_time, publish_time };
