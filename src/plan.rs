@@ -87,226 +87,247 @@ fn group_label(controller: &str, params: &BTreeMap<String, f64>) -> String {
     format!("{controller} {}", p.join(" "))
 }
 
+/// What a protocol asks of one phase; [`Builder::push`] fills in the rest from the
+/// scenario (length, settling, determinism, PIV, group).
+struct Planned<'c> {
+    name: String,
+    kind: PhaseKind,
+    controller: &'c str,
+    params: BTreeMap<String, f64>,
+    u: f64,
+    reset_seed: Option<u64>,
+    repeat: u32,
+    of: Option<usize>,
+}
+
+impl Planned<'_> {
+    /// A phase of `kind` at `u` with neutral flaps, no reset, repeat 0, of nothing.
+    fn new(kind: PhaseKind, u: f64) -> Self {
+        Self {
+            name: String::new(),
+            kind,
+            controller: "neutral",
+            params: BTreeMap::new(),
+            u,
+            reset_seed: None,
+            repeat: 0,
+            of: None,
+        }
+    }
+}
+
 struct Builder<'a> {
     s: &'a Scenario,
+    tuned: BTreeMap<String, BTreeMap<String, f64>>,
     phases: Vec<Phase>,
 }
 
 impl Builder<'_> {
-    #[allow(clippy::too_many_arguments)]
-    fn push(
-        &mut self,
-        name: String,
-        kind: PhaseKind,
-        controller: &str,
-        params: BTreeMap<String, f64>,
-        u: f64,
-        reset_seed: Option<u64>,
-        repeat: u32,
-        of: Option<usize>,
-    ) -> usize {
+    /// A controller's parameters: the scenario's over the tuned file's.
+    fn params(&self, controller: &str) -> BTreeMap<String, f64> {
+        self.s.params_for(controller, &self.tuned)
+    }
+
+    fn push(&mut self, p: Planned<'_>) -> usize {
         let index = self.phases.len();
+        let kind = p.kind;
         let no_flaps = kind == PhaseKind::Reference && self.s.reference == Reference::NoFlaps;
-        let piv = self.s.piv.as_ref().is_some_and(|p| p.kinds.contains(&kind));
+        let piv = self.s.piv.as_ref().is_some_and(|v| v.kinds.contains(&kind));
         let group = match kind {
             PhaseKind::Reference if no_flaps => "no flaps".to_string(),
             PhaseKind::Reference => "uncontrolled".to_string(),
-            PhaseKind::Replay => format!("replay of {}", group_label(controller, &params)),
-            _ => group_label(controller, &params),
+            PhaseKind::Replay => format!("replay of {}", group_label(p.controller, &p.params)),
+            _ => group_label(p.controller, &p.params),
         };
         self.phases.push(Phase {
             index,
-            name,
+            name: p.name,
             kind,
             group,
-            controller: if kind == PhaseKind::Replay { "replay".into() } else { controller.into() },
-            params,
+            controller: if kind == PhaseKind::Replay { "replay".into() } else { p.controller.into() },
+            params: p.params,
             deterministic: self.s.deterministic,
             ticks: ticks(self.s.phase_seconds),
             settle_ticks: ticks(self.s.settle_seconds),
-            u_inf_mps: u,
-            reset_seed,
+            u_inf_mps: p.u,
+            reset_seed: p.reset_seed,
             no_flaps,
-            repeat,
+            repeat: p.repeat,
             episode: 0,
-            of,
+            of: p.of,
             record_commands: false,
             piv,
         });
         index
     }
+
+    /// An uncontrolled phase, then `controller`'s from the same seed, paired with it.
+    fn pair(
+        &mut self,
+        tag: &str,
+        controller: &str,
+        params: BTreeMap<String, f64>,
+        u: f64,
+        seed: u64,
+        repeat: u32,
+    ) -> usize {
+        let reference = self.push(Planned {
+            name: format!("{tag}/reference"),
+            reset_seed: Some(seed),
+            repeat,
+            ..Planned::new(PhaseKind::Reference, u)
+        });
+        self.push(Planned {
+            name: format!("{tag}/control"),
+            controller,
+            params,
+            reset_seed: Some(seed),
+            repeat,
+            of: Some(reference),
+            ..Planned::new(PhaseKind::Control, u)
+        })
+    }
 }
 
 /// Expands a validated scenario into phases.
 pub fn expand(s: &Scenario) -> Result<Vec<Phase>, ScenarioError> {
-    let tuned = s.tuned_params()?;
-    let mut b = Builder { s, phases: Vec::new() };
-    let none = BTreeMap::new;
+    let mut b = Builder { s, tuned: s.tuned_params()?, phases: Vec::new() };
     match s.protocol {
-        Protocol::Paired => {
-            for &u in &s.speeds {
-                for r in 0..s.repeats {
-                    for c in &s.controllers {
-                        let seed = s.seed + u64::from(r);
-                        let tag = format!("u{u}/r{}/{c}", r + 1);
-                        let reference = b.push(
-                            format!("{tag}/reference"),
-                            PhaseKind::Reference,
-                            "neutral",
-                            none(),
-                            u,
-                            Some(seed),
-                            r,
-                            None,
-                        );
-                        // The controlled phase starts from the same initial condition.
-                        b.push(
-                            format!("{tag}/control"),
-                            PhaseKind::Control,
-                            c,
-                            s.params_for(c, &tuned),
-                            u,
-                            Some(seed),
-                            r,
-                            Some(reference),
-                        );
-                    }
-                }
-            }
-        }
-        Protocol::Replay => {
-            let c = &s.controllers[0];
-            let (a, z) = (s.seeds[0], s.seeds[1]);
-            let u = s.speeds[0];
-            let params = s.params_for(c, &tuned);
-            for r in 0..s.repeats {
-                let tag = format!("r{}", r + 1);
-                let off = u64::from(r) * 1000;
-                let ref_a = b.push(
-                    format!("{tag}/closed/reference"),
-                    PhaseKind::Reference,
-                    "neutral",
-                    none(),
-                    u,
-                    Some(a + off),
-                    r,
-                    None,
-                );
-                let closed = b.push(
-                    format!("{tag}/closed/control"),
-                    PhaseKind::Control,
-                    c,
-                    params.clone(),
-                    u,
-                    Some(a + off),
-                    r,
-                    Some(ref_a),
-                );
-                b.phases[closed].record_commands = true;
-                let ref_z = b.push(
-                    format!("{tag}/replay/reference"),
-                    PhaseKind::Reference,
-                    "neutral",
-                    none(),
-                    u,
-                    Some(z + off),
-                    r,
-                    None,
-                );
-                let rp = b.push(
-                    format!("{tag}/replay/replay"),
-                    PhaseKind::Replay,
-                    c,
-                    params.clone(),
-                    u,
-                    Some(z + off),
-                    r,
-                    Some(closed),
-                );
-                // The report pairs a replay with the reference run from its own seed.
-                b.phases[rp].group = format!("replay of {}", b.phases[closed].group);
-                let _ = ref_z;
-            }
-        }
-        Protocol::Tune => {
-            let u = s.speeds[0];
-            for r in 0..s.repeats {
-                let seed = s.seed + u64::from(r);
-                let reference = b.push(
-                    format!("r{}/reference", r + 1),
-                    PhaseKind::Reference,
-                    "neutral",
-                    none(),
-                    u,
-                    Some(seed),
-                    r,
-                    None,
-                );
-                for (c, grid) in &s.grid {
-                    for point in grid_points(grid) {
-                        let mut params = s.params_for(c, &tuned);
-                        params.extend(point);
-                        let name = format!("r{}/{}", r + 1, group_label(c, &params).replace(' ', "/"));
-                        b.push(name, PhaseKind::Control, c, params, u, Some(seed), r, Some(reference));
-                    }
-                }
-            }
-        }
-        Protocol::Episodes => {
-            let episodes = s.episodes.unwrap_or(1);
-            let u = s.speeds[0];
-            for e in 0..u64::from(episodes) {
-                let reset = if e == 0 { Some(s.seed) } else { None };
-                let i =
-                    b.push(format!("e{}/baseline", e + 1), PhaseKind::Baseline, "neutral", none(), u, reset, 0, None);
-                b.phases[i].ticks = ticks(s.baseline_seconds);
-                b.phases[i].settle_ticks = 0;
-                let i = b.push(
-                    format!("e{}/interaction", e + 1),
-                    PhaseKind::Interaction,
-                    "policy",
-                    none(),
-                    u,
-                    None,
-                    0,
-                    None,
-                );
-                b.phases[i].ticks = s.interaction_ticks;
-                b.phases[i].settle_ticks = 0;
-                b.phases[i].deterministic = false;
-                let i = b.push(format!("e{}/update", e + 1), PhaseKind::Update, "neutral", none(), u, None, 0, None);
-                b.phases[i].ticks = 1;
-                b.phases[i].settle_ticks = 0;
-                for p in &mut b.phases[i - 2..=i] {
-                    p.episode = e + 1;
-                }
-            }
-        }
-        Protocol::Sequence => {
-            let mut by_name: BTreeMap<&str, usize> = BTreeMap::new();
-            for spec in &s.phases {
-                let controller = spec.controller.clone().unwrap_or_else(|| "neutral".into());
-                let of = spec.of.as_deref().and_then(|n| by_name.get(n).copied());
-                let params = s.params_for(&controller, &tuned);
-                let u = spec.u_inf_mps.unwrap_or(s.speeds[0]);
-                let i = b.push(spec.name.clone(), spec.kind, &controller, params, u, spec.seed, 0, of);
-                if let Some(sec) = spec.seconds {
-                    b.phases[i].ticks = ticks(sec);
-                    b.phases[i].settle_ticks = b.phases[i].settle_ticks.min(b.phases[i].ticks / 2);
-                }
-                b.phases[i].no_flaps = spec.no_flaps;
-                if spec.kind == PhaseKind::Replay {
-                    if let Some(o) = of {
-                        b.phases[o].record_commands = true;
-                        b.phases[i].group = format!("replay of {}", b.phases[o].group);
-                        b.phases[i].params = BTreeMap::new();
-                    }
-                }
-                by_name.insert(&spec.name, i);
+        Protocol::Paired => paired(&mut b),
+        Protocol::Replay => replay(&mut b),
+        Protocol::Tune => tune(&mut b),
+        Protocol::Episodes => episodes(&mut b),
+        Protocol::Sequence => sequence(&mut b),
+    }
+    Ok(b.phases)
+}
+
+/// Per speed, repeat and controller: uncontrolled, then controlled from the same seed.
+fn paired(b: &mut Builder<'_>) {
+    let s = b.s;
+    for &u in &s.speeds {
+        for r in 0..s.repeats {
+            for c in &s.controllers {
+                let params = b.params(c);
+                b.pair(&format!("u{u}/r{}/{c}", r + 1), c, params, u, s.seed + u64::from(r), r);
             }
         }
     }
-    Ok(b.phases)
+}
+
+/// Per repeat: the closed loop paired from the first seed, recording its commands, then
+/// those commands replayed open loop, paired from the second seed.
+fn replay(b: &mut Builder<'_>) {
+    let s = b.s;
+    let (c, u) = (&s.controllers[0], s.speeds[0]);
+    let (a, z) = (s.seeds[0], s.seeds[1]);
+    for r in 0..s.repeats {
+        let off = u64::from(r) * 1000;
+        let closed = b.pair(&format!("r{}/closed", r + 1), c, b.params(c), u, a + off, r);
+        b.phases[closed].record_commands = true;
+        let tag = format!("r{}/replay", r + 1);
+        b.push(Planned {
+            name: format!("{tag}/reference"),
+            reset_seed: Some(z + off),
+            repeat: r,
+            ..Planned::new(PhaseKind::Reference, u)
+        });
+        let rp = b.push(Planned {
+            name: format!("{tag}/replay"),
+            controller: c,
+            params: b.params(c),
+            reset_seed: Some(z + off),
+            repeat: r,
+            of: Some(closed),
+            ..Planned::new(PhaseKind::Replay, u)
+        });
+        // The report pairs a replay with the reference run from its own seed.
+        b.phases[rp].group = format!("replay of {}", b.phases[closed].group);
+    }
+}
+
+/// Per repeat: one uncontrolled phase, then every grid point of every controller
+/// against it from the same seed.
+fn tune(b: &mut Builder<'_>) {
+    let s = b.s;
+    let u = s.speeds[0];
+    for r in 0..s.repeats {
+        let seed = s.seed + u64::from(r);
+        let reference = b.push(Planned {
+            name: format!("r{}/reference", r + 1),
+            reset_seed: Some(seed),
+            repeat: r,
+            ..Planned::new(PhaseKind::Reference, u)
+        });
+        for (c, grid) in &s.grid {
+            for point in grid_points(grid) {
+                let mut params = b.params(c);
+                params.extend(point);
+                b.push(Planned {
+                    name: format!("r{}/{}", r + 1, group_label(c, &params).replace(' ', "/")),
+                    controller: c,
+                    params,
+                    reset_seed: Some(seed),
+                    repeat: r,
+                    of: Some(reference),
+                    ..Planned::new(PhaseKind::Control, u)
+                });
+            }
+        }
+    }
+}
+
+/// Per episode: baseline (neutral), interaction (the stochastic policy), update (until
+/// the learner is ready); the simulator is seeded once, at the first.
+fn episodes(b: &mut Builder<'_>) {
+    let s = b.s;
+    let u = s.speeds[0];
+    for e in 0..u64::from(s.episodes.unwrap_or(1)) {
+        let at = |kind, what: &str| Planned { name: format!("e{}/{what}", e + 1), ..Planned::new(kind, u) };
+        let baseline =
+            b.push(Planned { reset_seed: (e == 0).then_some(s.seed), ..at(PhaseKind::Baseline, "baseline") });
+        let interaction = b.push(Planned { controller: "policy", ..at(PhaseKind::Interaction, "interaction") });
+        let update = b.push(at(PhaseKind::Update, "update"));
+        for (i, t) in [(baseline, ticks(s.baseline_seconds)), (interaction, s.interaction_ticks), (update, 1)] {
+            b.phases[i].ticks = t;
+        }
+        b.phases[interaction].deterministic = false;
+        for p in &mut b.phases[baseline..=update] {
+            p.settle_ticks = 0;
+            p.episode = e + 1;
+        }
+    }
+}
+
+/// The scenario's own phases in order; `of` names an earlier phase.
+fn sequence(b: &mut Builder<'_>) {
+    let s = b.s;
+    let mut by_name: BTreeMap<&str, usize> = BTreeMap::new();
+    for spec in &s.phases {
+        let controller = spec.controller.as_deref().unwrap_or("neutral");
+        let of = spec.of.as_deref().and_then(|n| by_name.get(n).copied());
+        let i = b.push(Planned {
+            name: spec.name.clone(),
+            controller,
+            params: b.params(controller),
+            reset_seed: spec.seed,
+            of,
+            ..Planned::new(spec.kind, spec.u_inf_mps.unwrap_or(s.speeds[0]))
+        });
+        if let Some(sec) = spec.seconds {
+            b.phases[i].ticks = ticks(sec);
+            b.phases[i].settle_ticks = b.phases[i].settle_ticks.min(b.phases[i].ticks / 2);
+        }
+        b.phases[i].no_flaps = spec.no_flaps;
+        if spec.kind == PhaseKind::Replay {
+            if let Some(o) = of {
+                b.phases[o].record_commands = true;
+                b.phases[i].group = format!("replay of {}", b.phases[o].group);
+                b.phases[i].params = BTreeMap::new();
+            }
+        }
+        by_name.insert(&spec.name, i);
+    }
 }
 
 /// The product of a parameter grid, in a stable order.
@@ -383,6 +404,28 @@ mod tests {
         assert_eq!(p.len(), 1 + 2 + 6);
         assert!(p[1..].iter().all(|x| x.of == Some(0) && x.reset_seed == Some(1)));
         assert_eq!(p.iter().filter(|x| x.controller == "filtered").count(), 6);
+    }
+
+    #[test]
+    fn sequence_plans_its_own_phases_and_links_a_replay_to_what_it_replays() {
+        let s = scenario(
+            concat!(
+                "name = \"s\"\nprotocol = \"sequence\"\nphase_seconds = 10\nsettle_seconds = 4\n",
+                "[[phase]]\nname = \"ref\"\nkind = \"reference\"\nseed = 5\n",
+                "[[phase]]\nname = \"loop\"\nkind = \"control\"\ncontroller = \"proportional\"\nof = \"ref\"\nseconds = 6\n",
+                "[[phase]]\nname = \"open\"\nkind = \"replay\"\ncontroller = \"proportional\"\nof = \"loop\"\nu_inf_mps = 20\n",
+            ),
+            &[],
+        );
+        let p = expand(&s).unwrap();
+        assert_eq!(p.len(), 3);
+        assert_eq!((p[0].controller.as_str(), p[0].reset_seed, p[0].ticks), ("neutral", Some(5), 1000));
+        // Its own length; settling at most half of it.
+        assert_eq!((p[1].of, p[1].ticks, p[1].settle_ticks), (Some(0), 600, 300));
+        assert!(p[1].record_commands && !p[0].record_commands);
+        assert_eq!((p[2].of, p[2].controller.as_str(), p[2].u_inf_mps), (Some(1), "replay", 20.0));
+        assert_eq!(p[2].group, format!("replay of {}", p[1].group));
+        assert!(p[2].params.is_empty());
     }
 
     #[test]

@@ -3,10 +3,10 @@
 
 use std::fmt::Write as _;
 
+use react_analysis::figures::Series;
 use react_analysis::figures::{self, BarSet, FieldMap, Samples, SyncedSeries, TapLayout, TapMap};
 use react_analysis::flow::{self, Grid, VectorField};
 use react_analysis::phase::{tap_changes, TapStats};
-use react_analysis::figures::Series;
 use react_analysis::spectra::{psd_records, segment_length};
 
 use super::{Compared, Group, Report};

@@ -6,8 +6,8 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use anyhow::Context;
-use react_analysis::figures::{self, ErrorPanel, ErrorSeries, LearningCurve, TracePanel};
 use react_analysis::figures::Series;
+use react_analysis::figures::{self, ErrorPanel, ErrorSeries, LearningCurve, TracePanel};
 use react_analysis::{moving_mean, table::render_table, table::TableRow};
 use react_messages::reward::{PowerReward, RewardConfig, RewardInput};
 

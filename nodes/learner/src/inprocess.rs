@@ -322,8 +322,8 @@ fn plot(curve: &[CurvePoint], out: &std::path::Path) -> anyhow::Result<()> {
     if curve.is_empty() {
         return Ok(());
     }
-    use react_analysis::figures::{learning_curve_png, LearningCurve};
     use react_analysis::figures::Series;
+    use react_analysis::figures::{learning_curve_png, LearningCurve};
     let c = LearningCurve {
         title: "In-process training: return and drag change per episode".into(),
         x_label: "episode".into(),

@@ -14,9 +14,9 @@ use react_recording::{RunWriter, WriterOptions};
 use react_runtime::{
     Bus, FieldError, NodeConfig, RateLimited, RawSample, RawSubscriber, Shutdown, StatsRecorder, SubscribeOptions,
 };
+use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
 use tokio::task::JoinHandle;
-use serde::{Deserialize, Serialize};
 use tracing::{error, info, warn};
 
 /// The node's configuration (TOML). Every field has a default.

@@ -33,7 +33,9 @@ impl Channels {
         let schema = match kind {
             None => 0,
             // The writer returns the id of an identical schema already added.
-            Some(k) => w.add_schema(k.name(), "jsonschema", &serde_json::to_vec(&k.json_schema()).unwrap_or_default())?,
+            Some(k) => {
+                w.add_schema(k.name(), "jsonschema", &serde_json::to_vec(&k.json_schema()).unwrap_or_default())?
+            }
         };
         let meta = BTreeMap::from([("type".to_string(), kind.map_or("unknown", |k| k.name()).to_string())]);
         let c = w.add_channel(schema, topic, encoding, &meta)?;

@@ -99,5 +99,4 @@ impl JsonWriter<'_> {
         self.report.messages += 1;
         Ok(())
     }
-
 }

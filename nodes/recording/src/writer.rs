@@ -191,14 +191,8 @@ impl RunWriter {
             .chunk_size(Some(self.options.chunk_bytes.max(4096)))
             .create(Counting { file: BufWriter::new(file), written: written.clone() })
             .map_err(|source| WriteError::Mcap { path: path.clone(), cause: source })?;
-        self.segment = Some(Segment {
-            path,
-            writer,
-            channels: Channels::default(),
-            opened: Instant::now(),
-            written,
-            sync,
-        });
+        self.segment =
+            Some(Segment { path, writer, channels: Channels::default(), opened: Instant::now(), written, sync });
         for (name, map) in self.run_metadata.clone() {
             self.write_metadata_record(&name, &map)?;
         }

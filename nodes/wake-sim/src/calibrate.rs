@@ -3,9 +3,7 @@
 //! checks. v1 keeps SIMULATOR.md's list; v2 drops the targets that hold by construction
 //! and adds those of its mechanisms (README, "The wake simulator").
 
-use react_analysis::{
-    band_means, correlation, density, mean, moving_mean, peak_frequency, psd, std_dev, switches,
-};
+use react_analysis::{band_means, correlation, density, mean, moving_mean, peak_frequency, psd, std_dev, switches};
 use serde::Serialize;
 
 use crate::bench_controllers::{estimate_y, regression_weights_of, Candidate, Plant};

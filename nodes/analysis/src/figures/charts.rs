@@ -291,7 +291,10 @@ pub fn learning_curve_png(path: impl AsRef<Path>, curve: &LearningCurve) -> Resu
             .msg()?;
         let c0 = colour(0);
         chart
-            .draw_series(LineSeries::new(super::draw::thin(&curve.primary.points, thin_to, Log::LINEAR), c0.stroke_width(2)))
+            .draw_series(LineSeries::new(
+                super::draw::thin(&curve.primary.points, thin_to, Log::LINEAR),
+                c0.stroke_width(2),
+            ))
             .msg()?
             .label(curve.primary.label.as_str())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c0.stroke_width(2)));
