@@ -79,6 +79,21 @@ pub async fn check_rig(opts: CheckOptions<'_>) -> anyhow::Result<bool> {
     Ok(crate::checks::print(&format!("check-rig {rig}"), &rows, &context, opts.json))
 }
 
+/// What the check saw on the bus.
+struct Observed {
+    /// Frames with their receive time here, ns.
+    frames: Vec<(SensorFrame, u64)>,
+    cmds: BTreeMap<u64, FlapCommand>,
+    sps: BTreeMap<u64, FlapSetpoint>,
+    /// Live node names at the start.
+    alive: Vec<String>,
+    /// The actuator bridge's status before and after the window.
+    before: Option<ActuatorStatus>,
+    after: Option<ActuatorStatus>,
+    /// Length of the listening window, s.
+    elapsed_s: f64,
+}
+
 async fn run_checks(
     bus: &Bus,
     rig: &RigName,
@@ -86,19 +101,33 @@ async fn run_checks(
     seconds: f64,
     judging: Judging,
 ) -> anyhow::Result<Vec<Check>> {
+    let o = listen(bus, rig, Duration::from_secs_f64(seconds)).await?;
+    let mut rows = vec![rate_row(&o, lockstep)];
+    if o.frames.is_empty() {
+        rows.push(check("frames present", false, "none".into(), "a running clock source"));
+        return Ok(rows);
+    }
+    rows.push(sequence_row(&o.frames));
+    rows.extend(frame_rows(&o.frames));
+    rows.extend(loop_rows(&o.frames, &o.cmds, &o.sps, lockstep, judging));
+    rows.extend(alive_rows(&o.alive));
+    rows.extend(actuator_rows(o.before.as_ref(), o.after.as_ref(), o.frames.len()));
+    Ok(rows)
+}
+
+/// Listens to the rig's frames, commands and setpoints for `window`, with the actuator
+/// status queried on either side.
+async fn listen(bus: &Bus, rig: &RigName, window: Duration) -> anyhow::Result<Observed> {
     let mut frames_sub = bus.subscribe::<SensorFrame>(&topics::sensors(rig)).await?;
     let mut cmds_sub = bus.subscribe::<FlapCommand>(&topics::cmd(rig)).await?;
     let mut sp_sub = bus.subscribe::<FlapSetpoint>(&topics::setpoint(rig)).await?;
     let alive = bus.alive_nodes(Duration::from_secs(1)).await.context("listing live nodes")?;
-    let window = Duration::from_secs_f64(seconds);
     // Skip the first 200 ms: subscriptions settle, a tick in flight may be half seen.
     tokio::time::sleep(Duration::from_millis(200)).await;
     let before = status(bus, rig).await;
     while frames_sub.try_recv().is_some() || cmds_sub.try_recv().is_some() || sp_sub.try_recv().is_some() {}
     let start = Instant::now();
-    let mut frames: Vec<(SensorFrame, u64)> = Vec::new();
-    let mut cmds: BTreeMap<u64, FlapCommand> = BTreeMap::new();
-    let mut sps: BTreeMap<u64, FlapSetpoint> = BTreeMap::new();
+    let (mut frames, mut cmds, mut sps) = (Vec::new(), BTreeMap::new(), BTreeMap::new());
     while start.elapsed() < window {
         let left = window.saturating_sub(start.elapsed());
         tokio::select! {
@@ -108,7 +137,7 @@ async fn run_checks(
             _ = tokio::time::sleep(left) => break,
         }
     }
-    let elapsed = start.elapsed().as_secs_f64();
+    let elapsed_s = start.elapsed().as_secs_f64();
     let after = status(bus, rig).await;
     // Answers to the last frames may still be in flight.
     let settle = Instant::now();
@@ -119,42 +148,45 @@ async fn run_checks(
             _ = tokio::time::sleep(Duration::from_millis(50)) => {}
         }
     }
+    Ok(Observed { frames, cmds, sps, alive, before, after, elapsed_s })
+}
 
-    let mut rows = Vec::new();
-    let n = frames.len();
-    let rate = n as f64 / elapsed;
+/// 100 Hz ± 5 %; shown, not judged, in lockstep.
+fn rate_row(o: &Observed, lockstep: bool) -> Check {
+    let n = o.frames.len();
+    let rate = n as f64 / o.elapsed_s;
     if lockstep {
-        rows.push(Check {
+        return Check {
             name: "frame rate".into(),
             pass: None,
             measured: format!("{rate:.0} Hz"),
             expected: "lockstep: not real time".into(),
-        });
-    } else {
-        rows.push(check(
-            "frame rate",
-            (95.0..=105.0).contains(&rate),
-            format!("{rate:.1} Hz ({n} frames)"),
-            "100 Hz ± 5 %",
-        ));
+        };
     }
-    if n == 0 {
-        rows.push(check("frames present", false, "none".into(), "a running clock source"));
-        return Ok(rows);
-    }
+    check("frame rate", (95.0..=105.0).contains(&rate), format!("{rate:.1} Hz ({n} frames)"), "100 Hz ± 5 %")
+}
+
+/// Sequence numbers increasing, at most 1 % missing. `frames` is not empty.
+fn sequence_row(frames: &[(SensorFrame, u64)]) -> Check {
+    let n = frames.len();
     let seqs: Vec<u64> = frames.iter().map(|(f, _)| f.seq).collect();
     let increasing = seqs.windows(2).all(|w| w[1] > w[0]);
     let lost: u64 = seqs.windows(2).map(|w| w[1].saturating_sub(w[0]).saturating_sub(1)).sum();
-    rows.push(check(
+    check(
         "seq strictly increasing, none lost",
         increasing && lost as f64 <= 0.01 * n as f64,
-        format!("{lost} missing of {}", seqs[n - 1] - seqs[0] + 1),
+        format!("{lost} missing of {}", seqs[n - 1].saturating_sub(seqs[0]) + 1),
         "increasing, ≤ 1 % missing",
-    ));
+    )
+}
+
+/// Each frame's shape, units, Cp and Cd, and its clock against this host's. `frames`
+/// is not empty.
+fn frame_rows(frames: &[(SensorFrame, u64)]) -> Vec<Check> {
     let rig_geo = RigGeometry::default();
     let (mut bad_shape, mut bad_units, mut bad_cp, mut bad_cd) = (0, 0, 0, 0);
     let mut cds = Vec::new();
-    for (f, _) in &frames {
+    for (f, _) in frames {
         if !f.pressure_pa.iter().all(|p| p.is_finite()) || !f.drag_n.is_finite() {
             bad_shape += 1;
             continue;
@@ -171,83 +203,80 @@ async fn run_checks(
             _ => bad_cd += 1,
         }
     }
-    rows.push(check("64 finite taps and drag", bad_shape == 0, format!("{bad_shape} bad frames"), "every frame"));
     let f0 = &frames[0].0;
-    rows.push(check(
-        "flow conditions (U, ρ, ν)",
-        bad_units == 0,
-        format!("U {:.2} m/s, ρ {:.3}, ν {:.2e}; {bad_units} bad", f0.u_inf_mps, f0.rho_kgm3, f0.nu_m2s),
-        "U 1–60 m/s, ρ 0.9–1.4, ν 1–2.5e-5",
-    ));
-    rows.push(check(
-        "base pressures as Cp",
-        bad_cp == 0,
-        format!("{bad_cp} frames outside"),
-        "Cp in [-3, 1.5] (gauge Pa, q from U)",
-    ));
     let mean_cd = cds.iter().sum::<f32>() / cds.len().max(1) as f32;
-    rows.push(check(
-        "drag positive, plausible Cd",
-        bad_cd == 0,
-        format!("mean Cd {mean_cd:.3}; {bad_cd} frames outside"),
-        "Cd in [0.05, 2] (drag sign and units)",
-    ));
     let skew_ms =
         frames.iter().map(|(f, recv)| (*recv as f64 - f.t_ns as f64) / 1e6).fold(0.0f64, |a, b| a.max(b.abs()));
-    rows.push(check(
-        "frame clock vs this host",
-        skew_ms < 1000.0,
-        format!("max |recv − t_ns| {skew_ms:.1} ms"),
-        "< 1 s",
-    ));
+    vec![
+        check("64 finite taps and drag", bad_shape == 0, format!("{bad_shape} bad frames"), "every frame"),
+        check(
+            "flow conditions (U, ρ, ν)",
+            bad_units == 0,
+            format!("U {:.2} m/s, ρ {:.3}, ν {:.2e}; {bad_units} bad", f0.u_inf_mps, f0.rho_kgm3, f0.nu_m2s),
+            "U 1–60 m/s, ρ 0.9–1.4, ν 1–2.5e-5",
+        ),
+        check(
+            "base pressures as Cp",
+            bad_cp == 0,
+            format!("{bad_cp} frames outside"),
+            "Cp in [-3, 1.5] (gauge Pa, q from U)",
+        ),
+        check(
+            "drag positive, plausible Cd",
+            bad_cd == 0,
+            format!("mean Cd {mean_cd:.3}; {bad_cd} frames outside"),
+            "Cd in [0.05, 2] (drag sign and units)",
+        ),
+        check("frame clock vs this host", skew_ms < 1000.0, format!("max |recv − t_ns| {skew_ms:.1} ms"), "< 1 s"),
+    ]
+}
 
-    rows.extend(loop_rows(&frames, &cmds, &sps, lockstep, judging));
+/// The actuator bridge and the policy server among the live nodes.
+fn alive_rows(alive: &[String]) -> Vec<Check> {
+    [("actuator-bridge", "actuator bridge alive"), ("policy-server", "policy server alive")]
+        .into_iter()
+        .map(|(node, name)| {
+            let live = alive.iter().any(|a| a == node);
+            check(name, live, live.to_string(), "true")
+        })
+        .collect()
+}
 
-    for node in ["actuator-bridge", "policy-server"] {
-        let live = alive.iter().any(|a| a == node);
-        rows.push(check(
-            if node == "actuator-bridge" { "actuator bridge alive" } else { "policy server alive" },
-            live,
-            live.to_string(),
-            "true",
-        ));
-    }
-    match (before, after) {
-        (Some(b), Some(a)) => {
-            let writes = a.writes.saturating_sub(b.writes);
-            let errors = a.write_errors.saturating_sub(b.write_errors);
-            let ratio = writes as f64 / n as f64;
-            rows.push(check(
-                "commands reach the actuators",
-                ratio >= 0.95 && errors == 0,
-                format!(
-                    "{writes} writes for {n} frames, {errors} errors ({})",
-                    a.backend.split(" (").next().unwrap_or("")
-                ),
-                "one write per frame, no errors",
-            ));
-            let env: serde_json::Value = serde_json::from_str(&a.envelope_json).unwrap_or_default();
-            let within = |k: &str| {
-                env[k].as_array().is_some_and(|v| v.iter().all(|x| x.as_f64().is_some_and(|x| x.abs() <= 1.0)))
-            };
-            let ok = within("min")
-                && within("max")
-                && a.ticks_to_neutral <= 10
-                && env["max_step"].as_f64().is_some_and(|s| s > 0.0);
-            rows.push(check(
-                "safety envelope configured",
-                ok,
-                format!(
-                    "min {} max {} max_step {} neutral within {} ticks",
-                    env["min"], env["max"], env["max_step"], a.ticks_to_neutral
-                ),
-                "limits in [-1, 1], neutral within 10 ticks",
-            ));
-            rows.push(check("not e-stopped", !a.estopped, a.estopped.to_string(), "false"));
-        }
-        _ => rows.push(check("actuator bridge status", false, "no answer on actuator/status".into(), "an answer")),
-    }
-    Ok(rows)
+/// From the actuator status on either side of the window: one write per frame, the
+/// envelope's limits, not e-stopped.
+fn actuator_rows(before: Option<&ActuatorStatus>, after: Option<&ActuatorStatus>, frames: usize) -> Vec<Check> {
+    let (Some(b), Some(a)) = (before, after) else {
+        return vec![check("actuator bridge status", false, "no answer on actuator/status".into(), "an answer")];
+    };
+    let writes = a.writes.saturating_sub(b.writes);
+    let errors = a.write_errors.saturating_sub(b.write_errors);
+    let ratio = writes as f64 / frames.max(1) as f64;
+    let env: serde_json::Value = serde_json::from_str(&a.envelope_json).unwrap_or_default();
+    let within =
+        |k: &str| env[k].as_array().is_some_and(|v| v.iter().all(|x| x.as_f64().is_some_and(|x| x.abs() <= 1.0)));
+    let envelope_ok =
+        within("min") && within("max") && a.ticks_to_neutral <= 10 && env["max_step"].as_f64().is_some_and(|s| s > 0.0);
+    vec![
+        check(
+            "commands reach the actuators",
+            ratio >= 0.95 && errors == 0,
+            format!(
+                "{writes} writes for {frames} frames, {errors} errors ({})",
+                a.backend.split(" (").next().unwrap_or("")
+            ),
+            "one write per frame, no errors",
+        ),
+        check(
+            "safety envelope configured",
+            envelope_ok,
+            format!(
+                "min {} max {} max_step {} neutral within {} ticks",
+                env["min"], env["max"], env["max_step"], a.ticks_to_neutral
+            ),
+            "limits in [-1, 1], neutral within 10 ticks",
+        ),
+        check("not e-stopped", !a.estopped, a.estopped.to_string(), "false"),
+    ]
 }
 
 /// The loop's rows: a command and a setpoint for every frame, none stale, frame →
@@ -326,6 +355,89 @@ mod tests {
 
     fn verdict(rows: &[Check], judging: usize, name: &str) -> Option<bool> {
         rows.iter().filter(|r| r.name == name).nth(judging).map(|r| r.pass).expect("the row is there")
+    }
+
+    /// 100 frames of a plausible rig: Cd 0.3, Cp −0.2, received 2 ms after their stamp.
+    fn good_frames() -> Vec<(SensorFrame, u64)> {
+        let area = RigGeometry::default().frontal_area_m2();
+        (0..100u64)
+            .map(|k| {
+                let mut f = SensorFrame::zeroed(k, k * 10_000_000, 15.0, 1.225, 1.5e-5);
+                let q = f.dynamic_pressure_pa();
+                f.drag_n = 0.3 * q * area;
+                f.pressure_pa = [-0.2 * q; react_messages::N_TAPS];
+                let recv = f.t_ns + 2_000_000;
+                (f, recv)
+            })
+            .collect()
+    }
+
+    fn passes(rows: &[Check]) -> Vec<(String, Option<bool>)> {
+        rows.iter().map(|r| (r.name.clone(), r.pass)).collect()
+    }
+
+    fn failing(rows: &[Check]) -> Vec<&str> {
+        rows.iter().filter(|r| r.pass == Some(false)).map(|r| r.name.as_str()).collect()
+    }
+
+    #[test]
+    fn each_frame_check_fails_on_its_own_fault() {
+        let good = good_frames();
+        assert_eq!(failing(&frame_rows(&good)), Vec::<&str>::new(), "{:?}", passes(&frame_rows(&good)));
+        let with = |edit: fn(&mut SensorFrame, &mut u64)| {
+            let mut frames = good_frames();
+            let (f, recv) = &mut frames[50];
+            edit(f, recv);
+            failing(&frame_rows(&frames)).into_iter().map(str::to_string).collect::<Vec<_>>()
+        };
+        assert_eq!(with(|f, _| f.pressure_pa[7] = f32::NAN), ["64 finite taps and drag"]);
+        assert_eq!(
+            with(|f, _| f.rho_kgm3 = 12.25),
+            // q from ρ: ten times the density, a tenth of the Cd (and of the Cp, still in range).
+            ["flow conditions (U, ρ, ν)", "drag positive, plausible Cd"]
+        );
+        assert_eq!(with(|f, _| f.pressure_pa[0] = 500.0), ["base pressures as Cp"]);
+        assert_eq!(with(|f, _| f.drag_n = -f.drag_n), ["drag positive, plausible Cd"]);
+        assert_eq!(with(|_, recv| *recv += 2_000_000_000), ["frame clock vs this host"]);
+        // Sequence: 2 of 100 missing fails, a step back fails, and neither panics.
+        let mut frames = good_frames();
+        frames.remove(10);
+        frames.remove(20);
+        assert_eq!(sequence_row(&frames).pass, Some(false));
+        assert_eq!(sequence_row(&good).pass, Some(true));
+        let mut back = good_frames();
+        back.swap(0, 99);
+        assert_eq!(sequence_row(&back).pass, Some(false));
+    }
+
+    #[test]
+    fn the_actuator_rows_need_a_write_per_frame_an_envelope_and_no_estop() {
+        let status = |writes: u64, errors: u64, min: f64, estopped: bool| ActuatorStatus {
+            t_ns: 0,
+            backend: "pxi-udp 10.0.0.2:5001 (stand-in)".into(),
+            envelope_json: json!({ "min": [min, min], "max": [1.0, 1.0], "max_step": 0.2 }).to_string(),
+            ticks_to_neutral: 5,
+            estopped,
+            latch: None,
+            latch_unsaved: false,
+            resets_refused: 0,
+            frames_refused: 0,
+            writes,
+            write_errors: errors,
+            neutral_between_ticks: 0,
+        };
+        let before = status(1000, 0, -1.0, false);
+        let rows = |after: ActuatorStatus| actuator_rows(Some(&before), Some(&after), 100);
+        let good = rows(status(1100, 0, -1.0, false));
+        assert_eq!((good.len(), failing(&good)), (3, vec![]), "{:?}", passes(&good));
+        assert!(good[0].measured.contains("pxi-udp 10.0.0.2:5001") && !good[0].measured.contains("stand-in"));
+        assert_eq!(failing(&rows(status(1090, 0, -1.0, false))), ["commands reach the actuators"]);
+        assert_eq!(failing(&rows(status(1100, 1, -1.0, false))), ["commands reach the actuators"]);
+        assert_eq!(failing(&rows(status(1100, 0, -1.5, false))), ["safety envelope configured"]);
+        assert_eq!(failing(&rows(status(1100, 0, -1.0, true))), ["not e-stopped"]);
+        assert_eq!(failing(&actuator_rows(None, Some(&before), 100)), ["actuator bridge status"]);
+        let alive = alive_rows(&["policy-server".to_string()]);
+        assert_eq!(failing(&alive), ["actuator bridge alive"]);
     }
 
     #[test]
