@@ -7,6 +7,7 @@ mod support;
 use std::time::Duration;
 
 use react_foxglove::client::Client;
+use react_testkit::free_port;
 use support::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

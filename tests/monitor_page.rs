@@ -15,6 +15,7 @@ use base64::Engine;
 use futures_util::{SinkExt, StreamExt};
 use react_messages::RigName;
 use react_runtime::{Bus, BusArgs, Mode};
+use react_testkit::free_port;
 use serde_json::{json, Value};
 use support::*;
 use tokio_tungstenite::tungstenite::Message;

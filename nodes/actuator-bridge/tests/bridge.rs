@@ -3,12 +3,12 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::net::UdpSocket;
-use std::sync::Arc;
 use std::time::Duration;
 
 use react_actuator_bridge::{run, ActuatorBridgeConfig, BackendKind, EnvelopeConfig, PxiOutput};
 use react_messages::*;
-use react_runtime::{Bus, NodeConfig, Publisher, Shutdown, StatsRecorder, Subscriber};
+use react_runtime::{Bus, NodeConfig, Publisher, Subscriber};
+use react_testkit::{eventually, spawn_node, NodeTask};
 
 const WAIT: Duration = Duration::from_secs(10);
 
@@ -23,9 +23,7 @@ struct Harness {
     estop: Publisher<EStop>,
     resets: Publisher<EStopReset>,
     setpoints: Subscriber<FlapSetpoint>,
-    stats: Arc<StatsRecorder>,
-    shutdown: Shutdown,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+    node: NodeTask,
     /// Holds the latch file unless the test named its own.
     _dir: Option<tempfile::TempDir>,
 }
@@ -43,15 +41,14 @@ async fn start(mut config: ActuatorBridgeConfig) -> Harness {
     let cmds = bus.publisher::<FlapCommand>(&topics::cmd(&rig())).await.unwrap();
     let estop = bus.publisher::<EStop>(&topics::estop(&rig())).await.unwrap();
     let resets = bus.publisher::<EStopReset>(&topics::estop_reset(&rig())).await.unwrap();
-    let stats = Arc::new(StatsRecorder::new("actuator-bridge"));
-    let node_bus = bus.for_node(stats.clone());
-    let shutdown = Shutdown::new();
-    let s = shutdown.clone();
-    let handle = tokio::spawn(async move { run(config, node_bus, s).await });
-    let bus = bus.clone();
-    // Let the node subscribe before anything is published.
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    Harness { bus, frames, cmds, estop, resets, setpoints, stats, shutdown, handle, _dir: dir }
+    let node = spawn_node(&bus, "actuator-bridge", move |b, s| run(config, b, s));
+    // Ready once its status queryable, declared after its subscribers, answers.
+    let status = topics::actuator_status(&rig());
+    eventually(WAIT, "the bridge's status", || async {
+        bus.query(&status, None, Duration::from_millis(200)).await.ok().filter(|r| !r.is_empty())
+    })
+    .await;
+    Harness { bus, frames, cmds, estop, resets, setpoints, node, _dir: dir }
 }
 
 impl Harness {
@@ -92,8 +89,7 @@ impl Harness {
         tokio::time::timeout(WAIT, self.setpoints.recv()).await.expect("setpoint in time").unwrap().msg
     }
     async fn stop(self) {
-        self.shutdown.trigger();
-        tokio::time::timeout(WAIT, self.handle).await.unwrap().unwrap().unwrap();
+        self.node.stop(WAIT).await.unwrap();
     }
 }
 
@@ -157,12 +153,12 @@ async fn a_dead_controller_ends_at_neutral_within_the_watchdog_bound() {
     }
     let k = neutral_after.expect("reached neutral");
     assert!(k <= bound, "neutral after {k} ticks, bound {bound}");
-    assert_eq!(h.stats.counts().4, 20, "every unanswered tick is a deadline miss");
+    assert_eq!(h.node.stats.counts().4, 20, "every unanswered tick is a deadline miss");
     // A late answer for a closed tick is refused, not applied.
     h.cmd(12, [1.0, 1.0]).await;
     h.frame(31).await;
     assert_eq!(h.setpoint().await.action, [0.0, 0.0]);
-    assert!(h.stats.rejected_count() >= 1);
+    assert!(h.node.stats.rejected_count() >= 1);
     h.stop().await;
 }
 
@@ -232,8 +228,8 @@ async fn nan_commands_never_reach_a_setpoint() {
         assert_eq!(sp.reason, SetpointReason::Nan);
         assert_eq!(sp.action, [0.2, 0.3], "held");
     }
-    assert_eq!(h.stats.rejected_count(), 3);
-    assert_eq!(h.stats.counts().2, 0, "nothing undecodable was published");
+    assert_eq!(h.node.stats.rejected_count(), 3);
+    assert_eq!(h.node.stats.counts().2, 0, "nothing undecodable was published");
     h.stop().await;
 }
 

@@ -3,7 +3,6 @@
 //! message frames decoded as JSON. A 100 Hz frame stream must arrive whole.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use react_foxglove::client::Client;
@@ -11,11 +10,8 @@ use react_foxglove::{run, FoxgloveConfig};
 use react_messages::aero::cop_z;
 use react_messages::rig::RigGeometry;
 use react_messages::*;
-use react_runtime::{Bus, Shutdown, StatsRecorder};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
+use react_runtime::Bus;
+use react_testkit::{free_port, spawn_node, NodeTask};
 
 /// A frame whose left half reads lower pressure than the right, changing with `seq`.
 fn frame(seq: u64) -> SensorFrame {
@@ -29,20 +25,16 @@ fn frame(seq: u64) -> SensorFrame {
 
 struct Bridge {
     bus: Bus,
-    stats: Arc<StatsRecorder>,
-    shutdown: Shutdown,
-    node: tokio::task::JoinHandle<anyhow::Result<()>>,
+    node: NodeTask,
     client: Client,
 }
 
 async fn start() -> Bridge {
-    let (bus, stats, shutdown) = (Bus::memory(), Arc::new(StatsRecorder::new("foxglove")), Shutdown::new());
-    let port = free_port();
-    let (node_bus, s) = (bus.for_node(stats.clone()), shutdown.clone());
+    let (bus, port) = (Bus::memory(), free_port());
     let node =
-        tokio::spawn(async move { run(FoxgloveConfig { port, ..FoxgloveConfig::default() }, node_bus, s).await });
+        spawn_node(&bus, "foxglove", move |b, s| run(FoxgloveConfig { port, ..FoxgloveConfig::default() }, b, s));
     let client = Client::connect(&format!("ws://127.0.0.1:{port}"), Duration::from_secs(10)).await.unwrap();
-    Bridge { bus, stats, shutdown, node, client }
+    Bridge { bus, node, client }
 }
 
 impl Bridge {
@@ -59,8 +51,7 @@ impl Bridge {
     }
 
     async fn stop(self) {
-        self.shutdown.trigger();
-        tokio::time::timeout(Duration::from_secs(5), self.node).await.expect("stops").unwrap().unwrap();
+        self.node.stop(Duration::from_secs(5)).await.unwrap();
     }
 }
 
@@ -109,7 +100,7 @@ async fn a_payload_that_does_not_decode_is_counted_and_the_stream_goes_on() {
     let m = b.client.next_message(until).await.unwrap().expect("frames after the bad payload");
     assert_eq!(m.subscription, 7);
     feeder.abort();
-    let (_, _, decode_errors, _, _) = b.stats.counts();
+    let (_, _, decode_errors, _, _) = b.node.stats.counts();
     assert_eq!(decode_errors, 1, "the malformed payload is counted once");
     b.stop().await;
 }

@@ -8,33 +8,24 @@ use std::time::Duration;
 
 use react_messages::*;
 use react_monitor::{run, MonitorConfig};
-use react_runtime::{Bus, Shutdown};
+use react_runtime::Bus;
+use react_testkit::{eventually, free_port, spawn_node, NodeTask};
 use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
 
 struct Monitor {
     bus: Bus,
     port: u16,
-    shutdown: Shutdown,
-    node: tokio::task::JoinHandle<anyhow::Result<()>>,
+    node: NodeTask,
 }
 
 async fn start() -> Monitor {
-    let (bus, shutdown, port) = (Bus::memory(), Shutdown::new(), free_port());
+    let (bus, port) = (Bus::memory(), free_port());
     let config = MonitorConfig { port, batch_ms: 50, poll_ms: 500, ..MonitorConfig::default() };
-    let (b, s) = (bus.clone(), shutdown.clone());
-    let node = tokio::spawn(async move { run(config, b, s).await });
-    for _ in 0..100 {
-        if TcpStream::connect(("127.0.0.1", port)).await.is_ok() {
-            return Monitor { bus, port, shutdown, node };
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
-    panic!("the monitor never listened on {port}");
+    let node = spawn_node(&bus, "monitor", move |b, s| run(config, b, s));
+    let what = format!("the monitor to listen on {port}");
+    eventually(Duration::from_secs(5), &what, || async { TcpStream::connect(("127.0.0.1", port)).await.ok() }).await;
+    Monitor { bus, port, node }
 }
 
 /// One HTTP/1.1 request; returns the status and the body.
@@ -91,8 +82,7 @@ async fn updates_carry_every_frame_and_the_page_is_served() {
     assert_eq!(seqs, (1..=150).collect::<Vec<_>>(), "every frame, in order, once");
     let (status, state) = request(m.port, "GET", "/api/state", "text/plain", "").await;
     assert!(status == 200 && state.contains("\"rig\":\"sim0\""), "{status} {state}");
-    m.shutdown.trigger();
-    tokio::time::timeout(Duration::from_secs(5), m.node).await.expect("stops within 5 s").unwrap().unwrap();
+    m.node.stop(Duration::from_secs(5)).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -122,5 +112,5 @@ async fn the_estop_endpoint_publishes_a_stop_and_takes_only_json() {
     request(m.port, "POST", "/api/estop", "application/json", "{}").await;
     let stop = tokio::time::timeout(Duration::from_secs(2), stops.recv()).await.unwrap().unwrap().msg;
     assert_eq!(stop.source, "monitor page (no operator named)");
-    m.shutdown.trigger();
+    m.node.stop(Duration::from_secs(5)).await.unwrap();
 }

@@ -9,7 +9,8 @@ use react_messages::*;
 use react_piv_trigger::backend::{BackendKind, TcpConfig};
 use react_piv_trigger::node::PhaseAcquisition;
 use react_piv_trigger::{run, PivTriggerConfig};
-use react_runtime::{Bus, Shutdown, StatsRecorder};
+use react_runtime::Bus;
+use react_testkit::{spawn_node, NodeTask, WAIT};
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpListener;
 
@@ -41,20 +42,15 @@ async fn fake_generator(answer: bool) -> (String, Log) {
 
 struct Harness {
     bus: Bus,
-    stats: Arc<StatsRecorder>,
-    shutdown: Shutdown,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+    node: NodeTask,
 }
 
 async fn start(config: PivTriggerConfig) -> Harness {
     let bus = Bus::memory();
-    let stats = Arc::new(StatsRecorder::new("piv-trigger"));
-    let node_bus = bus.for_node(stats.clone());
-    let shutdown = Shutdown::new();
-    let s = shutdown.clone();
-    let handle = tokio::spawn(async move { run(config, node_bus, s).await });
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    Harness { bus, stats, shutdown, handle }
+    let node = spawn_node(&bus, "piv-trigger", move |b, s| run(config, b, s));
+    // Its trigger publisher is declared after its subscribers.
+    node.publishing(&[topics::piv_trigger(&rig())], WAIT).await;
+    Harness { bus, node }
 }
 
 fn rig() -> RigName {
@@ -109,8 +105,7 @@ async fn bursts_are_sent_to_the_instrument_at_their_ticks() {
         let lag = t.saturating_duration_since(frame_at);
         assert!(lag < Duration::from_millis(50), "trigger {lag:?} after its tick");
     }
-    h.shutdown.trigger();
-    tokio::time::timeout(Duration::from_secs(5), h.handle).await.unwrap().unwrap().unwrap();
+    h.node.stop(WAIT).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -132,9 +127,8 @@ async fn a_silent_or_absent_instrument_is_a_clear_error_and_no_burst_is_announce
         feed(&h.bus, 1..=5).await;
         tokio::time::sleep(Duration::from_millis(300)).await;
         assert!(trig.try_recv().is_none(), "no trigger announced for a burst the instrument did not take");
-        assert_eq!(h.stats.rejected_count(), 1);
-        h.shutdown.trigger();
-        tokio::time::timeout(Duration::from_secs(5), h.handle).await.unwrap().unwrap().unwrap();
+        assert_eq!(h.node.stats.rejected_count(), 1);
+        h.node.stop(WAIT).await.unwrap();
     }
 }
 
@@ -171,8 +165,7 @@ async fn a_scenario_phase_starts_an_acquisition_on_the_bus_backend() {
     feed(&h.bus, 4..=8).await;
     let t = tokio::time::timeout(Duration::from_secs(5), trig.recv()).await.unwrap().unwrap().msg;
     assert_eq!((t.seq, t.frames), (4, 5));
-    h.shutdown.trigger();
-    tokio::time::timeout(Duration::from_secs(5), h.handle).await.unwrap().unwrap().unwrap();
+    h.node.stop(WAIT).await.unwrap();
 }
 
 #[test]

@@ -2,14 +2,14 @@
 //! ticks, episode resets, policy releases swapped in (and bad ones refused). No network.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
-use std::sync::Arc;
 use std::time::Duration;
 
 use react_messages::*;
 use react_policy_server::{run, PolicyServerConfig};
 use react_rl::actor::{Actor, ActorConfig};
 use react_rl::{Checkpoint, Provenance};
-use react_runtime::{Bus, Publisher, Shutdown, StatsRecorder, Subscriber};
+use react_runtime::{Bus, Publisher, Subscriber};
+use react_testkit::{spawn_node, NodeTask};
 use tch::Device;
 
 const WAIT: Duration = Duration::from_secs(20);
@@ -24,9 +24,7 @@ struct Harness {
     modes: Publisher<ControlMode>,
     releases: Publisher<PolicyRelease>,
     cmds: Subscriber<FlapCommand>,
-    stats: Arc<StatsRecorder>,
-    shutdown: Shutdown,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+    node: NodeTask,
     seq: u64,
 }
 
@@ -36,13 +34,10 @@ async fn start(config: PolicyServerConfig) -> Harness {
     let frames = bus.publisher::<SensorFrame>(&topics::sensors(&rig())).await.unwrap();
     let modes = bus.publisher::<ControlMode>(&topics::mode(&rig())).await.unwrap();
     let releases = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await.unwrap();
-    let stats = Arc::new(StatsRecorder::new("policy-server"));
-    let node_bus = bus.for_node(stats.clone());
-    let shutdown = Shutdown::new();
-    let s = shutdown.clone();
-    let handle = tokio::spawn(async move { run(config, node_bus, s).await });
-    tokio::time::sleep(Duration::from_millis(100)).await;
-    Harness { bus, frames, modes, releases, cmds, stats, shutdown, handle, seq: 0 }
+    let node = spawn_node(&bus, "policy-server", move |b, s| run(config, b, s));
+    // Its command publisher is declared after all its subscribers.
+    node.publishing(&[topics::cmd(&rig())], WAIT).await;
+    Harness { bus, frames, modes, releases, cmds, node, seq: 0 }
 }
 
 fn frame(seq: u64) -> SensorFrame {
@@ -73,8 +68,7 @@ impl Harness {
         self.modes.put(&m).await.unwrap();
     }
     async fn stop(self) {
-        self.shutdown.trigger();
-        tokio::time::timeout(WAIT, self.handle).await.unwrap().unwrap().unwrap();
+        self.node.stop(WAIT).await.unwrap();
     }
 }
 
@@ -100,7 +94,7 @@ async fn every_frame_is_answered_and_modes_switch_between_ticks() {
     h.mode("filtered", &[("corner_hz", 3.0)]).await;
     tokio::time::sleep(Duration::from_millis(50)).await;
     assert_eq!(h.tick().await.controller, "filtered");
-    assert_eq!(h.stats.counts().4, 0, "no frame skipped");
+    assert_eq!(h.node.stats.counts().4, 0, "no frame skipped");
     h.stop().await;
 }
 
@@ -170,13 +164,13 @@ async fn releases_swap_in_between_ticks_and_bad_ones_keep_the_old_policy() {
     // An older (valid, served) release must not roll the policy back.
     let _s1 = serve(&h.bus, v1.clone(), false);
     tokio::time::sleep(Duration::from_millis(50)).await;
-    let rejected = h.stats.rejected_count();
+    let rejected = h.node.stats.rejected_count();
     h.releases.put(&release(&v1)).await.unwrap();
     for _ in 0..40 {
         assert_eq!(h.tick().await.policy_version, 2, "versions only move forward");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    assert_eq!(h.stats.rejected_count(), rejected + 1, "the old release is refused and counted");
+    assert_eq!(h.node.stats.rejected_count(), rejected + 1, "the old release is refused and counted");
 
     // Version 3 with NaN weights, version 4 whose bytes do not match the announced hash.
     tch::manual_seed(3);
@@ -196,7 +190,7 @@ async fn releases_swap_in_between_ticks_and_bad_ones_keep_the_old_policy() {
         assert_eq!(h.tick().await.policy_version, 2, "the old policy keeps running");
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
-    assert_eq!(h.stats.counts().4, 0, "no frame skipped during the swaps");
+    assert_eq!(h.node.stats.counts().4, 0, "no frame skipped during the swaps");
     h.stop().await;
 }
 

@@ -16,13 +16,9 @@ fn rig() -> RigName {
     RigName::new("sim0").unwrap()
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 /// A listening peer and a connecting peer on a fresh loopback port, multicast off.
 async fn zenoh_pair() -> (Bus, Bus) {
-    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let ep = react_runtime::free_loopback_endpoint().unwrap();
     let a =
         Bus::open(&BusArgs { listen: vec![ep.clone()], connect: vec![], mode: Some(Mode::Peer), ..Default::default() })
             .await

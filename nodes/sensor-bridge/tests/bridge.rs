@@ -4,43 +4,39 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use std::net::UdpSocket;
-use std::sync::Arc;
 use std::time::Duration;
 
 use react_messages::pxi::{encode_observation, OBS_BYTES, OBS_DOUBLES};
 use react_messages::*;
-use react_runtime::{Bus, Shutdown, StatsRecorder, Subscriber};
+use react_runtime::{Bus, Subscriber};
 use react_sensor_bridge::{run, FlowConfig, FlowSource, SensorBridgeConfig};
+use react_testkit::{free_udp_addr, spawn_node, NodeTask};
 
 const WAIT: Duration = Duration::from_secs(10);
-
-fn free_udp() -> String {
-    UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().to_string()
-}
 
 struct Harness {
     bus: Bus,
     port: String,
     pxi: UdpSocket,
     frames: Subscriber<SensorFrame>,
-    stats: Arc<StatsRecorder>,
-    shutdown: Shutdown,
-    handle: tokio::task::JoinHandle<anyhow::Result<()>>,
+    node: NodeTask,
 }
 
 async fn start(mut config: SensorBridgeConfig) -> Harness {
-    let port = free_udp();
+    let port = free_udp_addr();
     config.bind_addr = port.clone();
+    let rig = RigName::new("t0").unwrap();
     let bus = Bus::memory();
-    let frames = bus.subscribe::<SensorFrame>(&topics::sensors(&RigName::new("t0").unwrap())).await.unwrap();
-    let stats = Arc::new(StatsRecorder::new("sensor-bridge"));
-    let node_bus = bus.for_node(stats.clone());
-    let shutdown = Shutdown::new();
-    let s = shutdown.clone();
-    let handle = tokio::spawn(async move { run(config, node_bus, s).await });
-    tokio::time::sleep(Duration::from_millis(150)).await;
+    let frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
+    let flow_topic = config.flow.source == FlowSource::Topic;
+    let node = spawn_node(&bus, "sensor-bridge", move |b, s| run(config, b, s));
+    // The port is bound before the frame publisher is declared, the flow subscriber after.
+    node.publishing(&[topics::sensors(&rig)], WAIT).await;
+    if flow_topic {
+        node.subscribed(&[topics::tunnel_flow(&rig)], WAIT).await;
+    }
     let pxi = UdpSocket::bind("127.0.0.1:0").unwrap();
-    Harness { bus, port, pxi, frames, stats, shutdown, handle }
+    Harness { bus, port, pxi, frames, node }
 }
 
 fn config() -> SensorBridgeConfig {
@@ -68,8 +64,7 @@ impl Harness {
         tokio::time::timeout(WAIT, self.frames.recv()).await.expect("frame in time").unwrap().msg
     }
     async fn stop(self) {
-        self.shutdown.trigger();
-        tokio::time::timeout(WAIT, self.handle).await.unwrap().unwrap().unwrap();
+        self.node.stop(WAIT).await.unwrap();
     }
 }
 
@@ -116,7 +111,7 @@ async fn malformed_datagrams_are_counted_never_forwarded_and_the_stream_goes_on(
     let f = h.frame().await;
     assert_eq!(f.seq, 1, "only the good datagram became a frame");
     assert!(h.frames.try_recv().is_none());
-    let (_, _, decode_errors, _, _) = h.stats.counts();
+    let (_, _, decode_errors, _, _) = h.node.stats.counts();
     assert_eq!(decode_errors, bad.len() as u64, "every bad datagram counted");
     h.stop().await;
 }
@@ -131,7 +126,7 @@ async fn senders_outside_the_allow_list_are_refused() {
     let f = h.frame().await;
     assert_eq!(f.seq, 1);
     assert!(h.frames.try_recv().is_none());
-    assert_eq!(h.stats.rejected_count(), 1);
+    assert_eq!(h.node.stats.rejected_count(), 1);
     h.stop().await;
 }
 
@@ -142,11 +137,11 @@ async fn gaps_in_the_stream_are_counted_in_ticks() {
         h.send(&datagram(0.0));
         h.frame().await;
     }
-    assert_eq!(h.stats.counts().4, 0, "no gap within a period");
+    assert_eq!(h.node.stats.counts().4, 0, "no gap within a period");
     tokio::time::sleep(Duration::from_millis(60)).await;
     h.send(&datagram(0.0));
     h.frame().await;
-    let missed = h.stats.counts().4;
+    let missed = h.node.stats.counts().4;
     // 60 ms of silence is ≈5 missing ticks; a loaded machine only sleeps longer.
     assert!((5..=15).contains(&missed), "≈5 ticks of 10 ms missing, counted {missed}");
     h.stop().await;
