@@ -173,11 +173,14 @@ impl Factory {
     }
 }
 
+/// A loaded policy, or why a release was refused.
+type Ready = Result<LoadedPolicy, String>;
+
 /// Runs the server until shutdown.
 pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone())?;
     tch::set_num_threads(config.threads as i32);
-    let mut policy: Option<PolicyController> = match &config.checkpoint {
+    let policy: Option<PolicyController> = match &config.checkpoint {
         Some(path) => {
             let p = policy::load_file(path, config.precision, config.seed).map_err(anyhow::Error::msg)?;
             info!(version = p.version, sha256 = %p.sha256, path = %path.display(), "policy loaded");
@@ -193,7 +196,7 @@ pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> an
         params: Default::default(),
         source: String::new(),
     };
-    let mut active = factory.build(&initial).map_err(anyhow::Error::msg)?;
+    let active = factory.build(&initial).map_err(anyhow::Error::msg)?;
 
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
     let mut modes = bus.subscribe::<ControlMode>(&topics::mode(&rig)).await?;
@@ -201,130 +204,191 @@ pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> an
     let mut releases = bus.subscribe::<PolicyRelease>(&topics::learner_policy()).await?;
     // The tick path never awaits the network: commands leave through a bounded queue.
     let commands = bus.publisher::<FlapCommand>(&topics::cmd(&rig)).await?.into_outbox(10);
-    let (ready_tx, mut ready_rx) = mpsc::channel::<Result<LoadedPolicy, String>>(4);
+    let (ready_tx, mut ready_rx) = mpsc::channel::<Ready>(4);
     let (replay_tx, mut replay_rx) = mpsc::channel::<LoadedReplay>(2);
-    // Modes received so far, and the recording being read for the latest (a repeated
-    // mode for it is not read twice; any other mode supersedes it).
-    let mut modes_seen = 0u64;
-    let mut loading: Option<(PathBuf, u64)> = None;
-    let stats = bus.stats().clone();
-    let log = RateLimited::per_second();
-    let skip_log = RateLimited::per_second();
     info!(rig = %rig, controller = %config.controller, threads = config.threads, precision = ?config.precision, "policy server ready");
-
+    let mut server = Server {
+        config: &config,
+        stats: bus.stats().clone(),
+        bus,
+        policy,
+        factory,
+        active,
+        commands,
+        ready_tx,
+        replay_tx,
+        modes_seen: 0,
+        loading: None,
+        log: RateLimited::per_second(),
+        skip_log: RateLimited::per_second(),
+    };
     loop {
         tokio::select! {
             biased;
             _ = shutdown.wait() => break,
             // Control messages first: each is applied between two ticks.
-            Some(ready) = ready_rx.recv() => match ready {
-                Ok(p) if policy.as_ref().is_some_and(|running| running.version() >= p.version) => {
-                    let running = policy.as_ref().map_or(0, |r| r.version());
-                    error!(version = p.version, running, "policy release refused: versions only move forward");
-                }
-                Ok(p) => {
-                    info!(version = p.version, sha256 = %p.sha256, from = %p.origin, "policy version swapped in");
-                    match &mut policy {
-                        Some(pc) => { pc.swap(p); }
-                        None => policy = Some(PolicyController::new(p, config.deterministic, config.exploration)),
-                    }
-                    factory.policy_loaded = true;
-                }
-                Err(e) => error!("policy release refused, the running policy is kept: {e}"),
-            },
-            Some((mode_no, path, loaded)) = replay_rx.recv() => {
-                if loading.as_ref().map(|(_, n)| *n) != Some(mode_no) {
-                    info!(path = %path.display(), "replay superseded by a later mode while it was read");
-                    continue;
-                }
-                loading = None;
-                match loaded {
-                    Ok(actions) => {
-                        info!(path = %path.display(), commands = actions.len(), "replay loaded; controller switched");
-                        active = Active::Baseline(Box::new(Replay::new(actions, config.baselines.replay.repeat)));
-                    }
-                    Err(e) => error!(path = %path.display(), "replay refused, keeping the current controller: {e}"),
-                }
-            }
-            Some(m) = modes.recv() => {
-                let m = m.msg;
-                if m.controller == "replay" {
-                    // Reading a recording takes milliseconds to seconds: never on the tick path.
-                    match replay_path(&config.baselines.replay, &m.source) {
-                        Ok(path) if loading.as_ref().is_some_and(|(p, _)| *p == path) => {}
-                        Ok(path) => {
-                            modes_seen += 1;
-                            loading = Some((path.clone(), modes_seen));
-                            let (tx, mode_no) = (replay_tx.clone(), modes_seen);
-                            tokio::task::spawn_blocking(move || {
-                                let loaded = controllers::load_replay(&path).map_err(|e| e.to_string());
-                                let _ = tx.blocking_send((mode_no, path, loaded));
-                            });
-                        }
-                        Err(e) => error!("mode refused, keeping the current controller: {e}"),
-                    }
-                    continue;
-                }
-                modes_seen += 1;
-                loading = None;
-                match factory.build(&m) {
-                    Ok(a) => {
-                        if let (Active::Policy, Some(pc)) = (&a, &mut policy) {
-                            pc.set_deterministic(m.deterministic);
-                            pc.reset();
-                        }
-                        info!(controller = %m.controller, params = ?m.params, deterministic = m.deterministic, "controller switched");
-                        active = a;
-                    }
-                    Err(e) => error!(requested = %m.controller, "mode refused, keeping the current controller: {e}"),
-                }
-            }
-            Some(e) = episodes.recv() => {
-                if e.msg.event == PhaseEvent::Start {
-                    if let Active::Baseline(c) = &mut active { c.reset(); }
-                    if let Some(pc) = &mut policy { pc.reset(); }
-                }
-            }
-            Some(r) = releases.recv() => {
-                let r = r.msg;
-                // Learners re-announce their latest version (so a server that joined late
-                // gets it): one already running is not fetched again.
-                if policy.as_ref().is_some_and(|p| p.version() == r.version && p.sha256() == r.sha256) {
-                    continue;
-                }
-                if let Some(running) = policy.as_ref().map(|p| p.version()).filter(|&v| v >= r.version) {
-                    stats.rejected();
-                    error!(version = r.version, running, "policy release refused: versions only move forward");
-                    continue;
-                }
-                info!(version = r.version, key = %r.checkpoint_key, "policy release announced; fetching");
-                let (bus, tx) = (bus.clone(), ready_tx.clone());
-                let (timeout, precision, seed) = (Duration::from_millis(config.fetch_timeout_ms), config.precision, config.seed);
-                tokio::spawn(async move {
-                    let _ = tx.send(policy::fetch_release(&bus, &r, timeout, precision, seed).await).await;
-                });
-            }
+            Some(ready) = ready_rx.recv() => server.swap_in(ready),
+            Some(loaded) = replay_rx.recv() => server.replay_loaded(loaded),
+            Some(m) = modes.recv() => server.mode(m.msg),
+            Some(e) = episodes.recv() => server.episode(&e.msg),
+            Some(r) = releases.recv() => server.release(r.msg),
             Some(f) = frames.recv() => {
-                let mut frame = f.msg;
                 // Answering an old frame is useless (its tick has closed): take the newest.
-                let mut skipped = 0u64;
+                let (mut frame, mut skipped) = (f.msg, 0u64);
                 while let Some(newer) = frames.try_recv() {
                     frame = newer.msg;
                     skipped += 1;
-                    stats.deadline_miss();
                 }
-                if skipped > 0 {
-                    if let Some(suppressed) = skip_log.allow() {
-                        warn!(skipped, seq = frame.seq, suppressed, "behind the sensor stream: older frames skipped");
-                    }
-                }
-                answer(&frame, &mut active, &mut policy, &commands, &stats, &log);
+                server.frame(&frame, skipped);
             }
             else => break,
         }
     }
     info!("policy server stopped");
     Ok(())
+}
+
+/// The server's state between ticks.
+struct Server<'c> {
+    config: &'c PolicyServerConfig,
+    bus: Bus,
+    policy: Option<PolicyController>,
+    factory: Factory,
+    active: Active,
+    commands: react_runtime::Outbox<FlapCommand>,
+    ready_tx: mpsc::Sender<Ready>,
+    replay_tx: mpsc::Sender<LoadedReplay>,
+    /// Modes received so far, and the recording being read for the latest (a repeated
+    /// mode for it is not read twice; any other mode supersedes it).
+    modes_seen: u64,
+    loading: Option<(PathBuf, u64)>,
+    stats: std::sync::Arc<StatsRecorder>,
+    log: RateLimited,
+    skip_log: RateLimited,
+}
+
+impl Server<'_> {
+    /// A fetched release: swapped in between two ticks, if newer than the running one.
+    fn swap_in(&mut self, ready: Ready) {
+        match ready {
+            Ok(p) if self.policy.as_ref().is_some_and(|running| running.version() >= p.version) => {
+                let running = self.policy.as_ref().map_or(0, |r| r.version());
+                error!(version = p.version, running, "policy release refused: versions only move forward");
+            }
+            Ok(p) => {
+                info!(version = p.version, sha256 = %p.sha256, from = %p.origin, "policy version swapped in");
+                match &mut self.policy {
+                    Some(pc) => {
+                        // The old version is dropped here, between two ticks.
+                        pc.swap(p);
+                    }
+                    None => {
+                        self.policy = Some(PolicyController::new(p, self.config.deterministic, self.config.exploration))
+                    }
+                }
+                self.factory.policy_loaded = true;
+            }
+            Err(e) => error!("policy release refused, the running policy is kept: {e}"),
+        }
+    }
+
+    /// A recording read for a `replay` mode: the controller, unless a later mode came.
+    fn replay_loaded(&mut self, (mode_no, path, loaded): LoadedReplay) {
+        if self.loading.as_ref().map(|(_, n)| *n) != Some(mode_no) {
+            info!(path = %path.display(), "replay superseded by a later mode while it was read");
+            return;
+        }
+        self.loading = None;
+        match loaded {
+            Ok(actions) => {
+                info!(path = %path.display(), commands = actions.len(), "replay loaded; controller switched");
+                self.active = Active::Baseline(Box::new(Replay::new(actions, self.config.baselines.replay.repeat)));
+            }
+            Err(e) => error!(path = %path.display(), "replay refused, keeping the current controller: {e}"),
+        }
+    }
+
+    fn mode(&mut self, m: ControlMode) {
+        if m.controller == "replay" {
+            return self.read_replay(&m);
+        }
+        self.modes_seen += 1;
+        self.loading = None;
+        match self.factory.build(&m) {
+            Ok(a) => {
+                if let (Active::Policy, Some(pc)) = (&a, &mut self.policy) {
+                    pc.set_deterministic(m.deterministic);
+                    pc.reset();
+                }
+                info!(controller = %m.controller, params = ?m.params, deterministic = m.deterministic, "controller switched");
+                self.active = a;
+            }
+            Err(e) => error!(requested = %m.controller, "mode refused, keeping the current controller: {e}"),
+        }
+    }
+
+    /// Reading a recording takes milliseconds to seconds: never on the tick path.
+    fn read_replay(&mut self, m: &ControlMode) {
+        match replay_path(&self.config.baselines.replay, &m.source) {
+            Ok(path) if self.loading.as_ref().is_some_and(|(p, _)| *p == path) => {}
+            Ok(path) => {
+                self.modes_seen += 1;
+                self.loading = Some((path.clone(), self.modes_seen));
+                let (tx, mode_no) = (self.replay_tx.clone(), self.modes_seen);
+                tokio::task::spawn_blocking(move || {
+                    let loaded = controllers::load_replay(&path).map_err(|e| e.to_string());
+                    let _ = tx.blocking_send((mode_no, path, loaded));
+                });
+            }
+            Err(e) => error!("mode refused, keeping the current controller: {e}"),
+        }
+    }
+
+    /// An episode's start resets the controllers' state.
+    fn episode(&mut self, e: &EpisodeEvent) {
+        if e.event == PhaseEvent::Start {
+            if let Active::Baseline(c) = &mut self.active {
+                c.reset();
+            }
+            if let Some(pc) = &mut self.policy {
+                pc.reset();
+            }
+        }
+    }
+
+    /// A release announced: fetched off the tick path unless it is running or older.
+    fn release(&mut self, r: PolicyRelease) {
+        // Learners re-announce their latest version (so a server that joined late gets
+        // it): one already running is not fetched again.
+        if self.policy.as_ref().is_some_and(|p| p.version() == r.version && p.sha256() == r.sha256) {
+            return;
+        }
+        if let Some(running) = self.policy.as_ref().map(|p| p.version()).filter(|&v| v >= r.version) {
+            self.stats.rejected();
+            error!(version = r.version, running, "policy release refused: versions only move forward");
+            return;
+        }
+        info!(version = r.version, key = %r.checkpoint_key, "policy release announced; fetching");
+        let (bus, tx) = (self.bus.clone(), self.ready_tx.clone());
+        let c = self.config;
+        let (timeout, precision, seed) = (Duration::from_millis(c.fetch_timeout_ms), c.precision, c.seed);
+        tokio::spawn(async move {
+            let _ = tx.send(policy::fetch_release(&bus, &r, timeout, precision, seed).await).await;
+        });
+    }
+
+    /// The newest frame, after `skipped` older ones (each a deadline miss).
+    fn frame(&mut self, frame: &SensorFrame, skipped: u64) {
+        for _ in 0..skipped {
+            self.stats.deadline_miss();
+        }
+        if skipped > 0 {
+            if let Some(suppressed) = self.skip_log.allow() {
+                warn!(skipped, seq = frame.seq, suppressed, "behind the sensor stream: older frames skipped");
+            }
+        }
+        answer(frame, &mut self.active, &mut self.policy, &self.commands, &self.stats, &self.log);
+    }
 }
 
 fn answer(
