@@ -14,7 +14,7 @@ use react_messages::{
     RigName, SensorFrame,
 };
 use react_rl::checkpoint::Provenance;
-use react_runtime::{Bus, FieldError, NodeConfig, Publisher, Shutdown};
+use react_runtime::{Bus, FieldError, IncomingQuery, NodeConfig, Publisher, Shutdown};
 use serde::Deserialize;
 use tracing::{error, info, warn};
 
@@ -137,11 +137,80 @@ async fn release(
     Ok(r)
 }
 
+/// Runs the learner until shutdown, then finishes the update in progress and saves.
 pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig = RigName::new(config.rig.clone()).map_err(|e| anyhow::anyhow!("rig: {e}"))?;
-    let state_dir = config.checkpoint_dir.join("learner");
+    let trainer = load_trainer(&config).await?;
+    info!(device = %trainer.device_name(), config = %trainer.describe(), "learner ready");
+    let assembly = AssemblyConfig {
+        reward: config.trainer.reward,
+        max_gap_fraction: config.max_gap_fraction,
+        area_m2: config.geometry.frontal_area_m2(),
+        include_evaluation: false,
+    };
+    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
+    let mut cmds = bus.subscribe::<FlapCommand>(&topics::cmd(&rig)).await?;
+    let mut events = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    let mut queries = bus.queryable(&topics::learner_checkpoint_all()).await?;
+    let publisher = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await?;
+    let mut releases = Releases { keep: config.keep_versions, served: VecDeque::new() };
+    let version = trainer.policy_version();
+    // Version `version` is the policy the next interaction runs. It is announced again
+    // every second, so a policy server that joins later still gets it (servers skip a
+    // version they already run).
+    let latest = release(&publisher, &trainer, version, 0, &config, &mut releases).await?;
+    let mut announce = tokio::time::interval(std::time::Duration::from_secs(1));
+    announce.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    let mut l = Learner {
+        config: &config,
+        assembler: Assembler::new(react_rl::obs::ObservationSpec::default(), assembly),
+        publisher,
+        ready,
+        releases,
+        latest,
+        version,
+        latest_seq: 0,
+        last_saved: trainer.updates_done(),
+        idle: Some(trainer),
+        pending_update: None,
+        waiting: Vec::new(),
+    };
+    // The trainer is away (on a blocking thread) while it trains; the loop keeps draining
+    // the bus meanwhile, and episodes recorded then wait in `waiting`.
+    let mut training: Option<tokio::task::JoinHandle<TrainOutcome>> = None;
+    loop {
+        tokio::select! {
+            biased;
+            _ = shutdown.wait() => break,
+            done = async { training.as_mut().expect("guarded").await }, if training.is_some() => {
+                training = None;
+                l.trained(done?).await?;
+            }
+            _ = announce.tick() => l.reannounce().await,
+            Some(q) = queries.recv() => l.serve(q).await,
+            Some(e) = events.recv() => l.event(&e.msg),
+            Some(c) = cmds.recv() => l.assembler.on_command(&c.msg),
+            Some(f) = frames.recv() => {
+                l.latest_seq = l.latest_seq.max(f.msg.seq);
+                l.assembler.on_frame(&f.msg);
+            }
+            else => break,
+        }
+        l.collect();
+        if training.is_none() {
+            training = l.start_update();
+        }
+    }
+    l.finish(training).await
+}
+
+/// The saved learner when `resume` finds one, else a fresh one whose versions continue
+/// after those already released in `checkpoint_dir`.
+async fn load_trainer(config: &LearnerConfig) -> anyhow::Result<Trainer> {
     let cfg = config.clone();
-    let trainer = tokio::task::spawn_blocking(move || -> anyhow::Result<Trainer> {
+    tokio::task::spawn_blocking(move || -> anyhow::Result<Trainer> {
+        let state_dir = cfg.checkpoint_dir.join("learner");
         let found = if cfg.resume { Trainer::locate(&state_dir)? } else { None };
         if let Some(dir) = found {
             let t = Trainer::load(&dir)?;
@@ -156,132 +225,146 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
         }
         Ok(t)
     })
-    .await??;
-    info!(device = %trainer.device_name(), config = %trainer.describe(), "learner ready");
-    let assembly = AssemblyConfig {
-        reward: config.trainer.reward,
-        max_gap_fraction: config.max_gap_fraction,
-        area_m2: config.geometry.frontal_area_m2(),
-        include_evaluation: false,
-    };
-    let mut assembler = Assembler::new(react_rl::obs::ObservationSpec::default(), assembly);
-    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
-    let mut cmds = bus.subscribe::<FlapCommand>(&topics::cmd(&rig)).await?;
-    let mut events = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
-    let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
-    let mut queries = bus.queryable(&topics::learner_checkpoint_all()).await?;
-    let mut releases = Releases { keep: config.keep_versions, served: VecDeque::new() };
-    let publisher = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await?;
-    let mut version = trainer.policy_version();
-    // Version `version` is the policy the next interaction runs. It is announced again
-    // every second, so a policy server that joins later still gets it (servers skip a
-    // version they already run).
-    let mut latest = release(&publisher, &trainer, version, 0, &config, &mut releases).await?;
-    let mut announce = tokio::time::interval(std::time::Duration::from_secs(1));
-    announce.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    let mut latest_seq = 0u64;
-    let mut last_saved = trainer.updates_done();
-    // The trainer is away (on a blocking thread) while it trains; the loop keeps draining
-    // the bus meanwhile, and episodes recorded then wait in `waiting`.
-    let mut idle: Option<Trainer> = Some(trainer);
-    let mut training: Option<tokio::task::JoinHandle<TrainOutcome>> = None;
-    let mut pending_update: Option<u64> = None;
-    let mut waiting: Vec<RecordedEpisode> = Vec::new();
-    loop {
-        tokio::select! {
-            biased;
-            _ = shutdown.wait() => break,
-            done = async { training.as_mut().expect("guarded").await }, if training.is_some() => {
-                training = None;
-                let (mut t, summary, episode, t0) = done?;
-                match summary {
-                    Ok(s) => info!(episode, updates = s.updates, critic_loss = format!("{:.4}", s.critic_loss), actor_loss = format!("{:.4}", s.actor_loss), alpha = format!("{:.4}", s.alpha), disagreement = format!("{:.4}", s.disagreement), seconds = format!("{:.2}", t0.elapsed().as_secs_f64()), "update done"),
-                    Err(e) => warn!(episode, "no update: {e:#}"),
-                }
-                if t.updates_done() >= last_saved + config.checkpoint_every {
-                    save(&t, &config)?;
-                    last_saved = t.updates_done();
-                }
-                version += 1;
-                t.set_policy_version(version);
-                latest = release(&publisher, &t, version, episode, &config, &mut releases).await?;
-                for ep in waiting.drain(..) {
-                    add(&mut t, &ep);
-                }
-                idle = Some(t);
-                let msg = EpisodeEvent { t_ns: now_ns(), seq: latest_seq, episode, phase: EpisodePhase::Update, event: PhaseEvent::Ready, phase_ticks: 0, label: format!("v{version}") };
-                ready.put(&msg).await?;
-            }
-            _ = announce.tick() => {
-                if let Err(e) = publisher.put(&PolicyRelease { t_ns: now_ns(), ..latest.clone() }).await {
-                    warn!("re-announcing version {}: {e}", latest.version);
-                }
-            }
-            Some(q) = queries.recv() => {
-                let v = q.key().rsplit('/').next().and_then(|v| v.parse::<u64>().ok());
-                match v.and_then(|v| releases.bytes_of(v)) {
-                    Some(b) => { let b = b.to_vec(); if let Err(e) = q.reply(b).await { warn!("checkpoint reply: {e}"); } }
-                    None => warn!(key = %q.key(), "checkpoint query for a version not served"),
-                }
-            }
-            Some(e) = events.recv() => {
-                let e = e.msg;
-                assembler.on_event(&e);
-                if e.phase == EpisodePhase::Update && e.event == PhaseEvent::Start {
-                    pending_update = Some(e.episode);
-                }
-            }
-            Some(c) = cmds.recv() => assembler.on_command(&c.msg),
-            Some(f) = frames.recv() => {
-                latest_seq = latest_seq.max(f.msg.seq);
-                assembler.on_frame(&f.msg);
-            }
-            else => break,
+    .await?
+}
+
+/// The learner's state between bus messages.
+struct Learner<'c> {
+    config: &'c LearnerConfig,
+    assembler: Assembler,
+    publisher: Publisher<PolicyRelease>,
+    ready: Publisher<EpisodeEvent>,
+    releases: Releases,
+    /// The newest release, re-announced every second.
+    latest: PolicyRelease,
+    version: u64,
+    latest_seq: u64,
+    /// Updates done at the last save.
+    last_saved: u64,
+    /// The trainer, when it is not training.
+    idle: Option<Trainer>,
+    /// The episode whose update phase started and has not been trained on yet.
+    pending_update: Option<u64>,
+    /// Episodes recorded while the trainer was away.
+    waiting: Vec<RecordedEpisode>,
+}
+
+impl Learner<'_> {
+    /// An update done: save when due, release the next version, add the episodes that
+    /// waited, report Ready.
+    async fn trained(&mut self, (mut t, summary, episode, t0): TrainOutcome) -> anyhow::Result<()> {
+        match summary {
+            Ok(s) => info!(
+                episode,
+                updates = s.updates,
+                critic_loss = format!("{:.4}", s.critic_loss),
+                actor_loss = format!("{:.4}", s.actor_loss),
+                alpha = format!("{:.4}", s.alpha),
+                disagreement = format!("{:.4}", s.disagreement),
+                seconds = format!("{:.2}", t0.elapsed().as_secs_f64()),
+                "update done"
+            ),
+            Err(e) => warn!(episode, "no update: {e:#}"),
         }
-        // An update starting before the settle ticks passed takes what arrived (a missing
-        // last frame or command counts as a gap).
-        let force = pending_update.is_some();
-        if let Some(r) = assembler.take_ready(latest_seq, force) {
-            match r {
-                Ok(ep) => {
-                    info!(
-                        episode = ep.episode,
-                        ticks = ep.len(),
-                        gaps = ep.gaps,
-                        ret = format!("{:.3}", ep.episode_return()),
-                        drag_change_pct = format!("{:+.2}", ep.drag_change_pct),
-                        "episode recorded"
-                    );
-                    match &mut idle {
-                        Some(t) => add(t, &ep),
-                        None => waiting.push(ep),
-                    }
-                }
-                Err(e) => warn!("episode dropped: {e}"),
-            }
+        if t.updates_done() >= self.last_saved + self.config.checkpoint_every {
+            save(&t, self.config)?;
+            self.last_saved = t.updates_done();
         }
-        if let (Some(episode), true) = (pending_update, training.is_none()) {
-            if let Some(mut t) = idle.take() {
-                pending_update = None;
-                let updates = config.updates_per_episode;
-                training = Some(tokio::task::spawn_blocking(move || {
-                    let t0 = Instant::now();
-                    let s = t.train(updates);
-                    (t, s, episode, t0)
-                }));
-            }
+        self.version += 1;
+        t.set_policy_version(self.version);
+        self.latest = release(&self.publisher, &t, self.version, episode, self.config, &mut self.releases).await?;
+        for ep in self.waiting.drain(..) {
+            add(&mut t, &ep);
+        }
+        self.idle = Some(t);
+        let msg = EpisodeEvent {
+            t_ns: now_ns(),
+            seq: self.latest_seq,
+            episode,
+            phase: EpisodePhase::Update,
+            event: PhaseEvent::Ready,
+            phase_ticks: 0,
+            label: format!("v{}", self.version),
+        };
+        self.ready.put(&msg).await?;
+        Ok(())
+    }
+
+    async fn reannounce(&self) {
+        if let Err(e) = self.publisher.put(&PolicyRelease { t_ns: now_ns(), ..self.latest.clone() }).await {
+            warn!("re-announcing version {}: {e}", self.latest.version);
         }
     }
-    if let Some(h) = training.take() {
-        // Finish the update in progress: its state is worth saving.
-        let (t, _, _, _) = h.await?;
-        idle = Some(t);
+
+    /// A checkpoint query: the bytes of a version still served.
+    async fn serve(&self, q: IncomingQuery) {
+        let v = q.key().rsplit('/').next().and_then(|v| v.parse::<u64>().ok());
+        match v.and_then(|v| self.releases.bytes_of(v)) {
+            Some(b) => {
+                if let Err(e) = q.reply(b.to_vec()).await {
+                    warn!("checkpoint reply: {e}");
+                }
+            }
+            None => warn!(key = %q.key(), "checkpoint query for a version not served"),
+        }
     }
-    if let Some(t) = &idle {
-        save(t, &config)?;
-        info!(updates = t.updates_done(), version, "learner stopped");
+
+    fn event(&mut self, e: &EpisodeEvent) {
+        self.assembler.on_event(e);
+        if e.phase == EpisodePhase::Update && e.event == PhaseEvent::Start {
+            self.pending_update = Some(e.episode);
+        }
     }
-    Ok(())
+
+    /// A finished episode into the replay (or the queue while training). An update
+    /// starting before the settle ticks passed takes what arrived (a missing last frame
+    /// or command counts as a gap).
+    fn collect(&mut self) {
+        let Some(r) = self.assembler.take_ready(self.latest_seq, self.pending_update.is_some()) else { return };
+        match r {
+            Ok(ep) => {
+                info!(
+                    episode = ep.episode,
+                    ticks = ep.len(),
+                    gaps = ep.gaps,
+                    ret = format!("{:.3}", ep.episode_return()),
+                    drag_change_pct = format!("{:+.2}", ep.drag_change_pct),
+                    "episode recorded"
+                );
+                match &mut self.idle {
+                    Some(t) => add(t, &ep),
+                    None => self.waiting.push(ep),
+                }
+            }
+            Err(e) => warn!("episode dropped: {e}"),
+        }
+    }
+
+    /// The pending update on a blocking thread, when there is one and the trainer is idle.
+    fn start_update(&mut self) -> Option<tokio::task::JoinHandle<TrainOutcome>> {
+        let episode = self.pending_update?;
+        let mut t = self.idle.take()?;
+        self.pending_update = None;
+        let updates = self.config.updates_per_episode;
+        Some(tokio::task::spawn_blocking(move || {
+            let t0 = Instant::now();
+            let s = t.train(updates);
+            (t, s, episode, t0)
+        }))
+    }
+
+    /// Finishes the update in progress (its state is worth saving) and saves.
+    async fn finish(mut self, training: Option<tokio::task::JoinHandle<TrainOutcome>>) -> anyhow::Result<()> {
+        if let Some(h) = training {
+            let (t, _, _, _) = h.await?;
+            self.idle = Some(t);
+        }
+        if let Some(t) = &self.idle {
+            save(t, self.config)?;
+            info!(updates = t.updates_done(), version = self.version, "learner stopped");
+        }
+        Ok(())
+    }
 }
 
 type TrainOutcome = (Trainer, anyhow::Result<crate::trainer::TrainSummary>, u64, Instant);
