@@ -5,10 +5,10 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use react_messages::RigName;
-use react_runtime::{estop, BusArgs, Mode, Shutdown};
+use react_runtime::BusArgs;
 
-use crate::{access, bench_bus, bench_tunnel, check_rig, checks, conductor, faults, inspect, play, report, supervisor};
+use crate::commands::{bench_cmd, estop_cmd, export_cmd, on_tool_bus, record_cmd, schema_cmd, seconds, signalled};
+use crate::{access, check_rig, checks, conductor, faults, inspect, play, report, supervisor};
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
 #[derive(Debug, Parser)]
@@ -318,9 +318,9 @@ pub enum Cmd {
 pub struct EstopTarget {
     /// The rig.
     #[arg(long, default_value = "sim0")]
-    rig: String,
+    pub rig: String,
     #[command(flatten)]
-    bus: BusArgs,
+    pub bus: BusArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -424,27 +424,9 @@ pub enum BenchCmd {
     },
 }
 
-fn seconds(s: f64, what: &str) -> anyhow::Result<Duration> {
-    Duration::try_from_secs_f64(s)
-        .map_err(|_| anyhow::anyhow!("{what} must be a non-negative number of seconds, got {s}"))
-}
-
-async fn run_estop(bus: &react_runtime::Bus, rig: &RigName, action: EstopCmd) -> anyhow::Result<ExitCode> {
-    match action {
-        EstopCmd::Engage { source, reason, .. } => {
-            println!("{}", estop::describe(rig, &estop::engage(bus, rig, &source, &reason).await?, false));
-        }
-        EstopCmd::Status { json, .. } => println!("{}", estop::describe(rig, &estop::status(bus, rig).await?, json)),
-        EstopCmd::Reset { operator, latch, reason, .. } => {
-            estop::reset(bus, rig, &operator, latch, &reason).await?;
-            println!("rig {rig}: latch {latch} released by {operator}");
-        }
-    }
-    Ok(ExitCode::SUCCESS)
-}
-
 /// Runs a parsed command.
 pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let ok = |()| ExitCode::SUCCESS;
     match cli.command {
         Cmd::Up { manifest, host, endpoint, check } => {
             supervisor::up(supervisor::UpOptions { manifest, host, endpoint, check }).await
@@ -458,62 +440,32 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             crate::reproduce::run(o).await
         }
         Cmd::Report { run } => {
-            let path = report::write_report(&run)?;
-            println!("wrote {}", path.display());
+            println!("wrote {}", report::write_report(&run)?.display());
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Tap { keyexpr, json, field, count, timeout, bus } => {
             let timeout = timeout.map(|t| seconds(t, "--timeout")).transpose()?;
-            let shutdown = Shutdown::new();
-            shutdown.listen_for_signals()?;
-            let b = inspect::open_tool_bus(&bus).await?;
-            let complete =
-                inspect::tap(&b, inspect::TapOptions { keyexpr, json, field, count, timeout }, shutdown).await;
-            b.close(Duration::from_secs(2)).await.ok();
-            Ok(if complete? { ExitCode::SUCCESS } else { ExitCode::from(3) })
+            let shutdown = signalled()?;
+            let opts = inspect::TapOptions { keyexpr, json, field, count, timeout };
+            let complete = on_tool_bus(&bus, |b| async move { inspect::tap(&b, opts, shutdown).await }).await?;
+            Ok(if complete { ExitCode::SUCCESS } else { ExitCode::from(3) })
         }
         Cmd::Topics { keyexpr, seconds: s, json, bus } => {
-            let b = inspect::open_tool_bus(&bus).await?;
-            inspect::topics_report(&b, &keyexpr, seconds(s, "--seconds")?, json).await?;
-            b.close(Duration::from_secs(2)).await.ok();
-            Ok(ExitCode::SUCCESS)
+            let window = seconds(s, "--seconds")?;
+            on_tool_bus(&bus, |b| async move { inspect::topics_report(&b, &keyexpr, window, json).await }).await.map(ok)
         }
         Cmd::Nodes { seconds: s, json, bus } => {
-            let b = inspect::open_tool_bus(&bus).await?;
-            inspect::nodes_report(&b, seconds(s, "--seconds")?, json).await?;
-            b.close(Duration::from_secs(2)).await.ok();
-            Ok(ExitCode::SUCCESS)
+            let window = seconds(s, "--seconds")?;
+            on_tool_bus(&bus, |b| async move { inspect::nodes_report(&b, window, json).await }).await.map(ok)
         }
         Cmd::Pub { key, message, type_name, count, rate, bus } => {
-            let shutdown = Shutdown::new();
-            shutdown.listen_for_signals()?;
-            let b = inspect::open_tool_bus(&bus).await?;
-            let r = inspect::publish(
-                &b,
-                inspect::PubOptions { key, type_name, json: message, count, rate_hz: rate },
-                shutdown,
-            )
-            .await;
-            b.close(Duration::from_secs(2)).await.ok();
-            r.map(|_| ExitCode::SUCCESS)
+            let shutdown = signalled()?;
+            let opts = inspect::PubOptions { key, type_name, json: message, count, rate_hz: rate };
+            on_tool_bus(&bus, |b| async move { inspect::publish(&b, opts, shutdown).await })
+                .await
+                .map(|_| ExitCode::SUCCESS)
         }
-        Cmd::Estop { action } => {
-            let target = match &action {
-                EstopCmd::Engage { target, .. } | EstopCmd::Status { target, .. } | EstopCmd::Reset { target, .. } => {
-                    target
-                }
-            };
-            let rig = RigName::new(target.rig.clone())?;
-            let mut bus = target.bus.clone();
-            if let EstopCmd::Reset { operator, .. } = &action {
-                // On an authenticated bus the operator resets as themself.
-                bus.user = bus.user.or_else(|| bus.access.as_ref().map(|_| operator.clone()));
-            }
-            let b = inspect::open_tool_bus(&bus).await?;
-            let r = run_estop(&b, &rig, action).await;
-            b.close(Duration::from_secs(2)).await.ok();
-            r
-        }
+        Cmd::Estop { action } => estop_cmd(action).await,
         Cmd::Access { action } => {
             match action {
                 AccessCmd::Init { manifest } => access::init(&manifest)?,
@@ -522,8 +474,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Info { recording, json } => {
-            let c = react_recording::read_run(&recording)?;
-            let info = react_recording::RunInfo::of(&c);
+            let info = react_recording::RunInfo::of(&react_recording::read_run(&recording)?);
             if json {
                 println!("{}", info.to_json());
             } else {
@@ -532,33 +483,7 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Cmd::Record { keys, exclude, dir, run, duration, bus } => {
-            use react_runtime::NodeConfig;
-            let run = run.unwrap_or_else(react_logger::node::default_run_name);
-            let mut config =
-                react_logger::LoggerConfig { exclude, dir: dir.clone(), run: run.clone(), ..Default::default() };
-            if !keys.is_empty() {
-                config.keys = keys;
-            }
-            config.metadata.insert("recorded_by".into(), "react record".into());
-            config.validate().map_err(|e| anyhow::anyhow!("--{e}"))?;
-            let limit = duration.map(|d| seconds(d, "--duration")).transpose()?;
-            let shutdown = Shutdown::new();
-            shutdown.listen_for_signals()?;
-            let b = inspect::open_tool_bus(&bus).await?;
-            if let Some(d) = limit {
-                let s = shutdown.clone();
-                tokio::spawn(async move {
-                    tokio::time::sleep(d).await;
-                    s.trigger();
-                });
-            }
-            let folder = dir.join(&run);
-            eprintln!("recording {} to {} (Ctrl-C to stop)", config.keys.join(", "), folder.display());
-            let r = react_logger::run(config, b.clone(), shutdown).await;
-            b.close(Duration::from_secs(2)).await.ok();
-            r?;
-            println!("{}", folder.display());
-            Ok(ExitCode::SUCCESS)
+            record_cmd(keys, exclude, dir, run, duration, bus).await
         }
         Cmd::Play {
             recording,
@@ -581,44 +506,12 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 play::Pace::Recorded { rate }
             };
             let opts = play::PlayOptions { pace, repeat, json, selection };
-            let shutdown = Shutdown::new();
-            shutdown.listen_for_signals()?;
+            let shutdown = signalled()?;
             let schedule = play::prepare(&recording, &opts)?;
-            let b = inspect::open_tool_bus(&bus).await?;
-            let r = play::run(&b, &schedule, &opts, &shutdown).await;
-            b.close(Duration::from_secs(2)).await.ok();
-            r.map(|()| ExitCode::SUCCESS)
+            on_tool_bus(&bus, |b| async move { play::run(&b, &schedule, &opts, &shutdown).await }).await.map(ok)
         }
-        Cmd::Schema { type_name } => {
-            use react_messages::topics::MessageKind;
-            let Some(name) = type_name else {
-                MessageKind::ALL.iter().for_each(|k| println!("{}", k.name()));
-                return Ok(ExitCode::SUCCESS);
-            };
-            let kind = MessageKind::from_name(&name).ok_or_else(|| {
-                let known: Vec<&str> = MessageKind::ALL.iter().map(|k| k.name()).collect();
-                anyhow::anyhow!("unknown message type {name:?}; the types are {}", known.join(", "))
-            })?;
-            println!("{}", serde_json::to_string_pretty(&kind.json_schema())?);
-            Ok(ExitCode::SUCCESS)
-        }
-        Cmd::Export { recording, output, topics } => {
-            let stem = recording.to_string_lossy().trim_end_matches('/').trim_end_matches(".mcap").to_string();
-            let out = output.unwrap_or_else(|| PathBuf::from(format!("{stem}.json.mcap")));
-            let r = react_recording::export_json(&recording, &out, &topics)?;
-            for w in &r.warnings {
-                eprintln!("warning: {w}");
-            }
-            let peak = peak_memory_bytes().map_or_else(String::new, |b| format!("; peak memory {} MB", b >> 20));
-            println!(
-                "wrote {} ({} messages, {} without a known type, {} on other keys left out{peak})",
-                out.display(),
-                r.messages,
-                r.untyped,
-                r.filtered_out
-            );
-            Ok(ExitCode::SUCCESS)
-        }
+        Cmd::Schema { type_name } => schema_cmd(type_name),
+        Cmd::Export { recording, output, topics } => export_cmd(&recording, output, &topics),
         Cmd::Faults { soak_seconds, seed, no_timing, json, markdown, trace } => {
             let judging = if no_timing { checks::Judging::NoTiming } else { checks::Judging::RigPc };
             let opts = faults::FaultsOptions { soak_seconds, seed, judging, json, markdown, trace };
@@ -630,50 +523,6 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             let opts = check_rig::CheckOptions { manifest: &manifest, rig, endpoint, seconds: s, json, judging };
             Ok(if check_rig::check_rig(opts).await? { ExitCode::SUCCESS } else { ExitCode::from(1) })
         }
-        Cmd::Bench { which } => match which {
-            BenchCmd::Bus { count, rate, throughput_count, default_only } => {
-                use bench_bus::Topology;
-                use react_runtime::Proof;
-                let mut runs = vec![(false, Topology::Peer)];
-                if !default_only {
-                    runs.push((true, Topology::Peer));
-                }
-                for t in [None, Some(Proof::Password), Some(Proof::Certificate)] {
-                    runs.push((false, Topology::Routed(t)));
-                }
-                let mut reference = None;
-                for (low_latency, topology) in runs {
-                    let opts =
-                        bench_bus::BenchBusOptions { low_latency, count, rate_hz: rate, throughput_count, topology };
-                    let hop = bench_bus::bench_bus(opts, reference.filter(|_| !low_latency)).await?;
-                    reference = reference.or(Some(hop));
-                }
-                Ok(ExitCode::SUCCESS)
-            }
-            BenchCmd::Tunnel { ticks, rate, controller } => {
-                bench_tunnel::bench_tunnel(bench_tunnel::BenchTunnelOptions { ticks, rate_hz: rate, controller })
-                    .await?;
-                Ok(ExitCode::SUCCESS)
-            }
-            BenchCmd::TcpSink { port, bytes, count } => {
-                bench_bus::tcp_sink(port, bytes, count)?;
-                Ok(ExitCode::SUCCESS)
-            }
-            BenchCmd::BusSink { rig, connect, low_latency, client, bus_access, bus_user } => {
-                let mode = if client { Mode::Client } else { Mode::Peer };
-                let args =
-                    BusArgs { low_latency, access: bus_access, user: bus_user, ..BusArgs::connect_to(connect, mode) };
-                bench_bus::bench_sink(&rig, &args).await?;
-                Ok(ExitCode::SUCCESS)
-            }
-        },
+        Cmd::Bench { which } => bench_cmd(which).await.map(ok),
     }
-}
-
-/// This process's peak resident memory (Linux `VmHWM`), where the system says.
-fn peak_memory_bytes() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: u64 = line.trim_start_matches("VmHWM:").trim().trim_end_matches("kB").trim().parse().ok()?;
-    Some(kb * 1024)
 }

@@ -10,6 +10,7 @@ mod bench_tunnel;
 mod check_rig;
 mod checks;
 mod cli;
+mod commands;
 mod conductor;
 mod derive;
 mod faults;
