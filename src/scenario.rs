@@ -288,9 +288,56 @@ impl Scenario {
     }
 
     fn validate(&self) -> Result<(), ScenarioError> {
-        if self.name.trim().is_empty() {
-            return Err(self.err("name", "must not be empty"));
+        self.validate_common()?;
+        self.only("grid", !self.grid.is_empty() && self.protocol != Protocol::Tune, "tune")?;
+        self.only("seeds", !self.seeds.is_empty() && self.protocol != Protocol::Replay, "replay")?;
+        self.only("episodes", self.episodes.is_some() && self.protocol != Protocol::Episodes, "episodes")?;
+        self.only("phase", !self.phases.is_empty() && self.protocol != Protocol::Sequence, "sequence")?;
+        match self.protocol {
+            Protocol::Paired => self.needs(
+                "controllers",
+                !self.controllers.is_empty(),
+                "name the controller(s) to benchmark, e.g. controller = \"proportional\"",
+            )?,
+            Protocol::Replay => self.validate_replay()?,
+            Protocol::Tune => self.validate_tune()?,
+            Protocol::Episodes => self.validate_episodes()?,
+            Protocol::Sequence => {
+                self.needs("phase", !self.phases.is_empty(), "list the phases as [[phase]] tables")?;
+                for i in 0..self.phases.len() {
+                    self.validate_phase(i)?;
+                }
+            }
         }
+        if let Some(piv) = &self.piv {
+            self.needs("piv.frames", piv.frames >= 1, "at least 1")?;
+            self.needs("piv.rate_hz", piv.rate_hz.is_finite() && piv.rate_hz > 0.0, "must be > 0")?;
+            self.needs("piv.kinds", !piv.kinds.is_empty(), "name the phase kinds that get bursts")?;
+        }
+        Ok(())
+    }
+
+    /// `what` is wrong with `field` unless `ok`.
+    fn needs(&self, field: &str, ok: bool, what: &str) -> Result<(), ScenarioError> {
+        if ok {
+            Ok(())
+        } else {
+            Err(self.err(field, what))
+        }
+    }
+
+    /// A `present` field that only `protocol` uses is an error.
+    fn only(&self, field: &str, present: bool, protocol: &str) -> Result<(), ScenarioError> {
+        if present {
+            Err(self.err(field, format!("only used by protocol = \"{protocol}\"")))
+        } else {
+            Ok(())
+        }
+    }
+
+    /// The fields every protocol uses: name, phase lengths, repeats, speeds, controllers.
+    fn validate_common(&self) -> Result<(), ScenarioError> {
+        self.needs("name", !self.name.trim().is_empty(), "must not be empty")?;
         seconds_ok(self.phase_seconds, 0.01).map_err(|p| self.err("phase_seconds", p))?;
         if !(self.settle_seconds.is_finite() && self.settle_seconds >= 0.0 && self.settle_seconds < self.phase_seconds)
         {
@@ -301,9 +348,7 @@ impl Scenario {
         if self.repeats == 0 || self.repeats > 1000 {
             return Err(self.err("repeats", format!("expected 1 to 1000, got {}", self.repeats)));
         }
-        if self.speeds.is_empty() {
-            return Err(self.err("speeds", "list at least one speed, m/s"));
-        }
+        self.needs("speeds", !self.speeds.is_empty(), "list at least one speed, m/s")?;
         for (i, u) in self.speeds.iter().enumerate() {
             if !(u.is_finite() && (1.0..=60.0).contains(u)) {
                 return Err(self.err(format!("speeds[{i}]"), format!("expected 1 to 60 m/s, got {u}")));
@@ -318,112 +363,81 @@ impl Scenario {
                 return Err(self.err(format!("params.{name}.{k}"), format!("must be finite, got {v}")));
             }
         }
-        let needs = |field: &str, ok: bool, what: &str| if ok { Ok(()) } else { Err(self.err(field, what)) };
-        let only = |field: &str, present: bool, protocol: &str| {
-            if present {
-                Err(self.err(field, format!("only used by protocol = \"{protocol}\"")))
-            } else {
-                Ok(())
-            }
-        };
-        only("grid", !self.grid.is_empty() && self.protocol != Protocol::Tune, "tune")?;
-        only("seeds", !self.seeds.is_empty() && self.protocol != Protocol::Replay, "replay")?;
-        only("episodes", self.episodes.is_some() && self.protocol != Protocol::Episodes, "episodes")?;
-        only("phase", !self.phases.is_empty() && self.protocol != Protocol::Sequence, "sequence")?;
-        match self.protocol {
-            Protocol::Paired => needs(
-                "controllers",
-                !self.controllers.is_empty(),
-                "name the controller(s) to benchmark, e.g. controller = \"proportional\"",
-            )?,
-            Protocol::Replay => {
-                needs("controller", self.controllers.len() == 1, "name exactly one controller to validate")?;
-                needs("seeds", self.seeds.len() == 2, "give [closed-loop seed, replay seed]")?;
-                needs(
-                    "seeds",
-                    self.seeds.first() != self.seeds.get(1),
-                    "the replay must start from another initial condition",
-                )?;
-                needs(
-                    "controller",
-                    self.controllers[0] != "replay",
-                    "the closed-loop controller cannot itself be replay",
-                )?;
-            }
-            Protocol::Tune => {
-                needs(
-                    "grid",
-                    !self.grid.is_empty(),
-                    "give candidate values, e.g. [grid.proportional] gain = [5, 10, 20]",
-                )?;
-                for (c, g) in &self.grid {
-                    check_controller(c).map_err(|p| self.err(format!("grid.{c}"), p))?;
-                    needs(&format!("grid.{c}"), !g.is_empty(), "list at least one parameter")?;
-                    for (k, vals) in g {
-                        needs(&format!("grid.{c}.{k}"), !vals.is_empty(), "list at least one value")?;
-                        if let Some(v) = vals.iter().find(|v| !v.is_finite()) {
-                            return Err(self.err(format!("grid.{c}.{k}"), format!("must be finite, got {v}")));
-                        }
-                    }
-                }
-                let points: usize = self.grid.values().map(|g| g.values().map(Vec::len).product::<usize>()).sum();
-                needs("grid", points <= 500, "more than 500 candidates: narrow the grid")?;
-            }
-            Protocol::Episodes => {
-                needs(
-                    "episodes",
-                    self.episodes.is_some_and(|e| (1..=100_000).contains(&e)),
-                    "give 1 to 100000 episodes",
-                )?;
-                seconds_ok(self.baseline_seconds, 0.01).map_err(|p| self.err("baseline_seconds", p))?;
-                needs("interaction_ticks", (1..=1_000_000).contains(&self.interaction_ticks), "expected 1 to 1000000")?;
-                seconds_ok(self.update_timeout_s, 0.1).map_err(|p| self.err("update_timeout_s", p))?;
-            }
-            Protocol::Sequence => {
-                needs("phase", !self.phases.is_empty(), "list the phases as [[phase]] tables")?;
-                for (i, p) in self.phases.iter().enumerate() {
-                    let f = |x: &str| format!("phase[{i}].{x}");
-                    needs(&f("name"), !p.name.trim().is_empty(), "must not be empty")?;
-                    if self.phases[..i].iter().any(|q| q.name == p.name) {
-                        return Err(self.err(f("name"), format!("duplicate phase name {:?}", p.name)));
-                    }
-                    if let Some(c) = &p.controller {
-                        check_controller(c).map_err(|e| self.err(f("controller"), e))?;
-                    }
-                    if let Some(s) = p.seconds {
-                        seconds_ok(s, 0.01).map_err(|e| self.err(f("seconds"), e))?;
-                    }
-                    if let Some(u) = p.u_inf_mps {
-                        needs(&f("u_inf_mps"), u.is_finite() && (1.0..=60.0).contains(&u), "expected 1 to 60 m/s")?;
-                    }
-                    let earlier = |n: &str| self.phases[..i].iter().find(|q| q.name == n);
-                    match (p.kind, &p.of) {
-                        (PhaseKind::Control, Some(of)) => match earlier(of) {
-                            Some(q) if q.kind == PhaseKind::Reference => {}
-                            _ => return Err(self.err(f("of"), format!("{of:?} is not an earlier reference phase"))),
-                        },
-                        (PhaseKind::Replay, Some(of)) => match earlier(of) {
-                            Some(q) if q.kind == PhaseKind::Control => {}
-                            _ => return Err(self.err(f("of"), format!("{of:?} is not an earlier control phase"))),
-                        },
-                        (PhaseKind::Replay, None) => return Err(self.err(f("of"), "name the control phase to replay")),
-                        (PhaseKind::Control, None) if p.controller.is_none() => {
-                            return Err(self.err(f("controller"), "a control phase needs a controller"))
-                        }
-                        (_, Some(_)) if !matches!(p.kind, PhaseKind::Control | PhaseKind::Replay) => {
-                            return Err(self.err(f("of"), "only control and replay phases refer to another phase"))
-                        }
-                        _ => {}
-                    }
-                }
-            }
-        }
-        if let Some(piv) = &self.piv {
-            needs("piv.frames", piv.frames >= 1, "at least 1")?;
-            needs("piv.rate_hz", piv.rate_hz.is_finite() && piv.rate_hz > 0.0, "must be > 0")?;
-            needs("piv.kinds", !piv.kinds.is_empty(), "name the phase kinds that get bursts")?;
-        }
         Ok(())
+    }
+
+    fn validate_replay(&self) -> Result<(), ScenarioError> {
+        self.needs("controller", self.controllers.len() == 1, "name exactly one controller to validate")?;
+        self.needs("seeds", self.seeds.len() == 2, "give [closed-loop seed, replay seed]")?;
+        self.needs(
+            "seeds",
+            self.seeds.first() != self.seeds.get(1),
+            "the replay must start from another initial condition",
+        )?;
+        self.needs("controller", self.controllers[0] != "replay", "the closed-loop controller cannot itself be replay")
+    }
+
+    fn validate_tune(&self) -> Result<(), ScenarioError> {
+        self.needs(
+            "grid",
+            !self.grid.is_empty(),
+            "give candidate values, e.g. [grid.proportional] gain = [5, 10, 20]",
+        )?;
+        for (c, g) in &self.grid {
+            check_controller(c).map_err(|p| self.err(format!("grid.{c}"), p))?;
+            self.needs(&format!("grid.{c}"), !g.is_empty(), "list at least one parameter")?;
+            for (k, vals) in g {
+                self.needs(&format!("grid.{c}.{k}"), !vals.is_empty(), "list at least one value")?;
+                if let Some(v) = vals.iter().find(|v| !v.is_finite()) {
+                    return Err(self.err(format!("grid.{c}.{k}"), format!("must be finite, got {v}")));
+                }
+            }
+        }
+        let points: usize = self.grid.values().map(|g| g.values().map(Vec::len).product::<usize>()).sum();
+        self.needs("grid", points <= 500, "more than 500 candidates: narrow the grid")
+    }
+
+    fn validate_episodes(&self) -> Result<(), ScenarioError> {
+        self.needs("episodes", self.episodes.is_some_and(|e| (1..=100_000).contains(&e)), "give 1 to 100000 episodes")?;
+        seconds_ok(self.baseline_seconds, 0.01).map_err(|p| self.err("baseline_seconds", p))?;
+        self.needs("interaction_ticks", (1..=1_000_000).contains(&self.interaction_ticks), "expected 1 to 1000000")?;
+        seconds_ok(self.update_timeout_s, 0.1).map_err(|p| self.err("update_timeout_s", p))
+    }
+
+    /// `[[phase]]` number `i` of a sequence: its fields, and what `of` may name.
+    fn validate_phase(&self, i: usize) -> Result<(), ScenarioError> {
+        let p = &self.phases[i];
+        let f = |x: &str| format!("phase[{i}].{x}");
+        self.needs(&f("name"), !p.name.trim().is_empty(), "must not be empty")?;
+        if self.phases[..i].iter().any(|q| q.name == p.name) {
+            return Err(self.err(f("name"), format!("duplicate phase name {:?}", p.name)));
+        }
+        if let Some(c) = &p.controller {
+            check_controller(c).map_err(|e| self.err(f("controller"), e))?;
+        }
+        if let Some(s) = p.seconds {
+            seconds_ok(s, 0.01).map_err(|e| self.err(f("seconds"), e))?;
+        }
+        if let Some(u) = p.u_inf_mps {
+            self.needs(&f("u_inf_mps"), u.is_finite() && (1.0..=60.0).contains(&u), "expected 1 to 60 m/s")?;
+        }
+        let earlier = |n: &str| self.phases[..i].iter().find(|q| q.name == n);
+        match (p.kind, &p.of) {
+            (PhaseKind::Control, Some(of)) => match earlier(of) {
+                Some(q) if q.kind == PhaseKind::Reference => Ok(()),
+                _ => Err(self.err(f("of"), format!("{of:?} is not an earlier reference phase"))),
+            },
+            (PhaseKind::Replay, Some(of)) => match earlier(of) {
+                Some(q) if q.kind == PhaseKind::Control => Ok(()),
+                _ => Err(self.err(f("of"), format!("{of:?} is not an earlier control phase"))),
+            },
+            (PhaseKind::Replay, None) => Err(self.err(f("of"), "name the control phase to replay")),
+            (PhaseKind::Control, None) if p.controller.is_none() => {
+                Err(self.err(f("controller"), "a control phase needs a controller"))
+            }
+            (_, Some(_)) => Err(self.err(f("of"), "only control and replay phases refer to another phase")),
+            _ => Ok(()),
+        }
     }
 
     /// Parameters of `controller`: the scenario's `params`, then the tuned file's.
