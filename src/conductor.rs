@@ -413,53 +413,11 @@ impl Driver<'_> {
 
     async fn phase(&mut self, s: &Scenario, p: &Phase, done: &[PhaseOutcome]) -> anyhow::Result<PhaseOutcome> {
         let t0 = Instant::now();
-        let mut floor = self.last_seq.unwrap_or(0);
-        if self.derived.simulator.is_some() {
-            let req = SimControlRequest {
-                u_inf_mps: Some(p.u_inf_mps as f32),
-                seed: p.reset_seed,
-                no_flaps: Some(p.no_flaps),
-                reset: p.reset_seed.is_some(),
-            };
-            let r = self.sim_control(&req).await.with_context(|| format!("phase {}", p.name))?;
-            // Frames up to the reply's seq were produced before the change.
-            floor = floor.max(r.seq);
-        } else {
-            self.wait_for_speed(p.u_inf_mps).await?;
-        }
-        let mut mode = ControlMode {
-            t_ns: now_ns(),
-            controller: p.controller.clone(),
-            deterministic: p.deterministic,
-            params: p.params.clone(),
-            source: String::new(),
-        };
-        if p.kind == PhaseKind::Replay {
-            let src = p.of.and_then(|o| done.get(o)).and_then(|o| o.commands_file.clone());
-            mode.source = src.with_context(|| format!("phase {}: the phase to replay recorded no commands", p.name))?;
-            mode.params.clear();
-        }
+        let floor = self.set_flow(p).await?;
+        let mode = mode_for(p, done)?;
         self.switch(&mode).await?;
-        let mut frame = self.next_frame().await?;
-        while frame.seq <= floor {
-            frame = self.next_frame().await?;
-        }
-        if p.kind == PhaseKind::Interaction {
-            // Training data must come from the policy: the interaction starts once it
-            // answers (its first version may still be on its way to the policy server).
-            frame = self.wait_for_controller(&mode, s.update_timeout_s).await?;
-        }
-        let start_seq = frame.seq;
-        let event = |event: PhaseEvent, seq: u64| EpisodeEvent {
-            t_ns: now_ns(),
-            seq,
-            episode: p.episode,
-            phase: episode_phase(p.kind),
-            event,
-            phase_ticks: p.ticks,
-            label: p.name.clone(),
-        };
-        self.links.episode.put(&event(PhaseEvent::Start, start_seq)).await?;
+        let start_seq = self.first_tick(p, s, &mode, floor).await?;
+        self.links.episode.put(&phase_event(p, PhaseEvent::Start, start_seq)).await?;
         if let (true, Some(piv)) = (p.piv, &s.piv) {
             let cmd = PivCommand {
                 t_ns: now_ns(),
@@ -471,45 +429,91 @@ impl Driver<'_> {
             self.links.piv.put(&cmd).await?;
         }
         self.progress.start_phase(p);
+        let (watch, end) = self.follow(p, s, &mode, start_seq).await?;
+        self.links.episode.put(&phase_event(p, PhaseEvent::End, end)).await?;
+        if watch.switched.is_none() {
+            warn!(phase = %p.name, controller = %p.controller, "the requested controller never answered in this phase (refused mode? see graph.log)");
+        }
+        let measured_from_seq = (start_seq + p.settle_ticks).max(watch.switched.unwrap_or(start_seq));
+        let commands_file = if p.record_commands { Some(self.write_commands(p, &watch.commands)?) } else { None };
+        let wall_s = t0.elapsed().as_secs_f64();
+        info!(phase = %p.name, start_seq, end_seq = end, wall_s = format!("{wall_s:.2}"), "phase done");
+        Ok(PhaseOutcome {
+            phase: p.clone(),
+            start_seq,
+            end_seq: end,
+            switched_seq: watch.switched,
+            measured_from_seq,
+            wall_s,
+            commands_file,
+            policy_version: watch.policy_version,
+        })
+    }
+
+    /// The phase's flow: the simulator's speed, seed and flaps (returns the last tick
+    /// before the change), or the tunnel's speed reached.
+    async fn set_flow(&mut self, p: &Phase) -> anyhow::Result<u64> {
+        let floor = self.last_seq.unwrap_or(0);
+        if self.derived.simulator.is_none() {
+            self.wait_for_speed(p.u_inf_mps).await?;
+            return Ok(floor);
+        }
+        let req = SimControlRequest {
+            u_inf_mps: Some(p.u_inf_mps as f32),
+            seed: p.reset_seed,
+            no_flaps: Some(p.no_flaps),
+            reset: p.reset_seed.is_some(),
+        };
+        let r = self.sim_control(&req).await.with_context(|| format!("phase {}", p.name))?;
+        // Frames up to the reply's seq were produced before the change.
+        Ok(floor.max(r.seq))
+    }
+
+    /// The phase's first tick: the first frame after `floor`; for an interaction, the
+    /// first the policy answers.
+    async fn first_tick(&mut self, p: &Phase, s: &Scenario, mode: &ControlMode, floor: u64) -> anyhow::Result<u64> {
+        let mut frame = self.next_frame().await?;
+        while frame.seq <= floor {
+            frame = self.next_frame().await?;
+        }
+        if p.kind == PhaseKind::Interaction {
+            // Training data must come from the policy: the interaction starts once it
+            // answers (its first version may still be on its way to the policy server).
+            frame = self.wait_for_controller(mode, s.update_timeout_s).await?;
+        }
+        Ok(frame.seq)
+    }
+
+    /// Ticks through the phase (and, for an update, until the learner is ready),
+    /// watching the commands and episode events; returns what it saw and the end tick.
+    async fn follow(
+        &mut self,
+        p: &Phase,
+        s: &Scenario,
+        mode: &ControlMode,
+        start_seq: u64,
+    ) -> anyhow::Result<(Watch, u64)> {
         let end_seq = start_seq + p.ticks;
-        let mut switched: Option<u64> = None;
+        let mut w =
+            Watch { switched: None, commands: BTreeMap::new(), policy_version: 0, ready: p.kind != PhaseKind::Update };
         let mut retried = false;
-        let mut commands: BTreeMap<u64, [f32; 2]> = BTreeMap::new();
-        let mut policy_version = 0u64;
-        let mut ready = p.kind != PhaseKind::Update;
         let ready_deadline = Instant::now() + Duration::from_secs_f64(s.update_timeout_s);
         let mut seq = start_seq;
         loop {
             while let Some(c) = self.links.cmds.try_recv() {
-                let c = c.msg;
-                if c.seq < start_seq {
-                    continue;
-                }
-                if switched.is_none() && answered_by(&c.controller, &p.controller) {
-                    switched = Some(c.seq);
-                }
-                if c.controller.starts_with("react:") {
-                    policy_version = policy_version.max(c.policy_version);
-                }
-                if p.record_commands && switched.is_some() {
-                    commands.entry(c.seq).or_insert(c.action);
-                }
+                w.command(&c.msg, p, start_seq);
             }
             while let Some(e) = self.links.episodes.try_recv() {
-                let e = e.msg;
-                if e.event == PhaseEvent::Ready && e.episode == p.episode {
-                    ready = true;
-                    if let Some(v) = e.label.strip_prefix('v').and_then(|v| v.parse::<u64>().ok()) {
-                        self.expected_policy = Some(v);
-                    }
+                if let Some(v) = w.event(&e.msg, p) {
+                    self.expected_policy = Some(v);
                 }
             }
-            if switched.is_none() && !retried && seq >= start_seq + SWITCH_RETRY_TICKS {
+            if w.switched.is_none() && !retried && seq >= start_seq + SWITCH_RETRY_TICKS {
                 warn!(phase = %p.name, controller = %p.controller, "no command from the requested controller yet; sending the mode again");
                 self.switch(&ControlMode { t_ns: now_ns(), ..mode.clone() }).await?;
                 retried = true;
             }
-            if seq + 1 >= end_seq && ready {
+            if seq + 1 >= end_seq && w.ready {
                 break;
             }
             if p.kind == PhaseKind::Update && seq + 1 >= end_seq && Instant::now() > ready_deadline {
@@ -518,25 +522,7 @@ impl Driver<'_> {
             seq = self.next_frame().await?.seq;
             self.progress.tick(seq - start_seq + 1);
         }
-        let end = seq + 1;
-        self.links.episode.put(&event(PhaseEvent::End, end)).await?;
-        if switched.is_none() {
-            warn!(phase = %p.name, controller = %p.controller, "the requested controller never answered in this phase (refused mode? see graph.log)");
-        }
-        let measured_from_seq = (start_seq + p.settle_ticks).max(switched.unwrap_or(start_seq));
-        let commands_file = if p.record_commands { Some(self.write_commands(p, &commands)?) } else { None };
-        let wall_s = t0.elapsed().as_secs_f64();
-        info!(phase = %p.name, start_seq, end_seq = end, wall_s = format!("{wall_s:.2}"), "phase done");
-        Ok(PhaseOutcome {
-            phase: p.clone(),
-            start_seq,
-            end_seq: end,
-            switched_seq: switched,
-            measured_from_seq,
-            wall_s,
-            commands_file,
-            policy_version,
-        })
+        Ok((w, seq + 1))
     }
 
     fn write_commands(&self, p: &Phase, commands: &BTreeMap<u64, [f32; 2]>) -> anyhow::Result<String> {
@@ -624,6 +610,74 @@ fn consecutive_commands(commands: &BTreeMap<u64, [f32; 2]>) -> (Vec<(u64, [f32; 
         rows.push((seq, a));
     }
     (rows, filled)
+}
+
+/// What the conductor saw of a phase's commands and events.
+struct Watch {
+    /// First tick the requested controller answered.
+    switched: Option<u64>,
+    /// The commands to record for a later replay, by tick.
+    commands: BTreeMap<u64, [f32; 2]>,
+    /// The newest policy version seen answering.
+    policy_version: u64,
+    /// The learner reported ready (always, outside update phases).
+    ready: bool,
+}
+
+impl Watch {
+    fn command(&mut self, c: &FlapCommand, p: &Phase, start_seq: u64) {
+        if c.seq < start_seq {
+            return;
+        }
+        if self.switched.is_none() && answered_by(&c.controller, &p.controller) {
+            self.switched = Some(c.seq);
+        }
+        if c.controller.starts_with("react:") {
+            self.policy_version = self.policy_version.max(c.policy_version);
+        }
+        if p.record_commands && self.switched.is_some() {
+            self.commands.entry(c.seq).or_insert(c.action);
+        }
+    }
+
+    /// The learner's Ready for this phase's episode: the version it released, if named.
+    fn event(&mut self, e: &EpisodeEvent, p: &Phase) -> Option<u64> {
+        if e.event != PhaseEvent::Ready || e.episode != p.episode {
+            return None;
+        }
+        self.ready = true;
+        e.label.strip_prefix('v').and_then(|v| v.parse::<u64>().ok())
+    }
+}
+
+/// The mode a phase asks for; a replay names the commands its phase recorded.
+fn mode_for(p: &Phase, done: &[PhaseOutcome]) -> anyhow::Result<ControlMode> {
+    let mut mode = ControlMode {
+        t_ns: now_ns(),
+        controller: p.controller.clone(),
+        deterministic: p.deterministic,
+        params: p.params.clone(),
+        source: String::new(),
+    };
+    if p.kind == PhaseKind::Replay {
+        let src = p.of.and_then(|o| done.get(o)).and_then(|o| o.commands_file.clone());
+        mode.source = src.with_context(|| format!("phase {}: the phase to replay recorded no commands", p.name))?;
+        mode.params.clear();
+    }
+    Ok(mode)
+}
+
+/// The phase's start or end on the `episode` topic.
+fn phase_event(p: &Phase, event: PhaseEvent, seq: u64) -> EpisodeEvent {
+    EpisodeEvent {
+        t_ns: now_ns(),
+        seq,
+        episode: p.episode,
+        phase: episode_phase(p.kind),
+        event,
+        phase_ticks: p.ticks,
+        label: p.name.clone(),
+    }
 }
 
 #[cfg(test)]
