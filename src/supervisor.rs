@@ -57,108 +57,32 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
         .unwrap_or_else(|| PathBuf::from("."));
     let plan = m.plan(host.as_deref(), &react_dir)?;
     let serves_router = m.serves_router(host.as_deref());
-    let check = opts.check;
-    if check {
+    if opts.check {
         print_plan(&m, host.as_deref(), &plan, serves_router);
     }
-
     let state = tempfile::Builder::new().prefix("react-up-").tempdir().context("creating the state directory")?;
-    let mut launches = Vec::with_capacity(plan.len());
-    for l in plan {
-        let config_file = match (&l.spec.config, &l.config_file) {
-            (Some(table), _) => {
-                let path = state.path().join(format!("{}.toml", l.name));
-                let text =
-                    toml::to_string(table).with_context(|| format!("node {}: serialising [node.config]", l.name))?;
-                std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
-                Some(path)
-            }
-            (None, f) => f.clone(),
-        };
-        launches.push(LaunchSpec { config_file, ..l });
-    }
-    if check {
+    let launches = write_configs(plan, state.path())?;
+    if opts.check {
         return Ok(if check_node_configs(&launches).await { ExitCode::SUCCESS } else { ExitCode::from(2) });
     }
     // An authenticated bus: the policy is rewritten from this manifest at every start.
     let access = crate::access::prepare(&m)?;
-
-    // Signals: the first stops the graph gracefully, a second kills it.
-    let shutdown = Shutdown::new();
-    let kill_now = Shutdown::new();
-    {
-        use tokio::signal::unix::{signal, SignalKind};
-        let mut int = signal(SignalKind::interrupt()).context("installing SIGINT handler")?;
-        let mut term = signal(SignalKind::terminate()).context("installing SIGTERM handler")?;
-        let (s, k) = (shutdown.clone(), kill_now.clone());
-        tokio::spawn(async move {
-            tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
-            info!("stopping the graph (Ctrl-C again to kill)");
-            s.trigger();
-            tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
-            warn!("killing the graph");
-            k.trigger();
-        });
-    }
-
-    let mut denial_watch = None;
-    let router = if serves_router {
-        let listen = m.router_listen();
-        let args =
-            BusArgs { mode: Some(Mode::Router), listen: listen.clone(), access: access.clone(), ..BusArgs::default() };
-        let bus = Bus::open(&args)
-            .await
-            .with_context(|| format!("serving the bus on {} (is another `react up` using it?)", listen.join(", ")))?;
-        info!(endpoints = %listen.join(", "), "bus router up");
-        if access.is_some() {
-            denial_watch = Some(tokio::spawn(watch_access_denials(bus.clone(), shutdown.clone())));
-        }
-        Some(bus)
-    } else {
-        None
-    };
-
-    let mut env = vec![("REACT_CONNECT".to_string(), m.bus.connect.join(","))];
-    if let Some(z) = m.zenoh_config_path() {
-        env.push(("REACT_ZENOH_CONFIG".to_string(), z.display().to_string()));
-    }
-    if let Some(dir) = &access {
-        // Each node joins as itself (REACT_BUS_USER, set per node in `spawn`).
-        env.push(("REACT_BUS_ACCESS".to_string(), dir.display().to_string()));
-    }
-    // The logger records the manifest a run was started from.
-    let manifest_path = std::fs::canonicalize(&m.file).unwrap_or_else(|_| m.file.clone());
-    env.push(("REACT_MANIFEST".to_string(), manifest_path.display().to_string()));
+    let (shutdown, kill_now) = stop_signals()?;
+    let (router, denial_watch) =
+        if serves_router { serve_router(&m, access.clone(), &shutdown).await? } else { (None, None) };
     let grace = Duration::from_millis(m.supervisor.grace_ms);
     let width = launches.iter().map(|l| l.name.len()).max().unwrap_or(0);
     info!(manifest = %m.file.display(), graph = %m.name, host = host.as_deref().unwrap_or("(single host)"), nodes = launches.len(), "starting graph");
-
     let mut tasks = JoinSet::new();
     for l in launches {
-        let ctx = NodeCtx { env: env.clone(), shutdown: shutdown.clone(), kill_now: kill_now.clone(), grace, width };
+        let env = node_env(&m, access.as_deref());
+        let ctx = NodeCtx { env, shutdown: shutdown.clone(), kill_now: kill_now.clone(), grace, width };
         tasks.spawn(async move {
-            let required = l.spec.required;
-            let name = l.name.clone();
+            let (name, required) = (l.name.clone(), l.spec.required);
             (name, required, supervise(l, ctx).await)
         });
     }
-
-    let mut failed_required = Vec::new();
-    while let Some(joined) = tasks.join_next().await {
-        let Ok((name, required, outcome)) = joined else {
-            continue;
-        };
-        match outcome {
-            Outcome::Failed(why) if required => {
-                error!(node = %name, "required node failed: {why}; stopping the graph");
-                failed_required.push(name);
-                shutdown.trigger();
-            }
-            Outcome::Failed(why) => warn!(node = %name, "optional node failed: {why}"),
-            Outcome::Exited => info!(node = %name, "node finished"),
-            Outcome::Stopped => {}
-        }
-    }
+    let failed_required = join_nodes(tasks, &shutdown).await;
     // A host that serves the bus keeps serving it after its own nodes are done (other
     // hosts' nodes and tools depend on it) until Ctrl-C or a required failure.
     if router.is_some() && failed_required.is_empty() && !shutdown.is_triggered() {
@@ -182,6 +106,100 @@ pub async fn up(opts: UpOptions) -> anyhow::Result<ExitCode> {
         error!("graph failed: {}", failed_required.join(", "));
         Ok(ExitCode::FAILURE)
     }
+}
+
+/// Each node's inline `[node.config]` written to `<dir>/<node>.toml` for it to load.
+fn write_configs(plan: Vec<LaunchSpec>, dir: &Path) -> anyhow::Result<Vec<LaunchSpec>> {
+    plan.into_iter()
+        .map(|l| {
+            let config_file = match (&l.spec.config, &l.config_file) {
+                (Some(table), _) => {
+                    let path = dir.join(format!("{}.toml", l.name));
+                    let text = toml::to_string(table)
+                        .with_context(|| format!("node {}: serialising [node.config]", l.name))?;
+                    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+                    Some(path)
+                }
+                (None, f) => f.clone(),
+            };
+            Ok(LaunchSpec { config_file, ..l })
+        })
+        .collect()
+}
+
+/// The graph's stop signals: the first SIGINT or SIGTERM stops it gracefully, a second
+/// kills it.
+fn stop_signals() -> anyhow::Result<(Shutdown, Shutdown)> {
+    use tokio::signal::unix::{signal, SignalKind};
+    let (shutdown, kill_now) = (Shutdown::new(), Shutdown::new());
+    let mut int = signal(SignalKind::interrupt()).context("installing SIGINT handler")?;
+    let mut term = signal(SignalKind::terminate()).context("installing SIGTERM handler")?;
+    let (s, k) = (shutdown.clone(), kill_now.clone());
+    tokio::spawn(async move {
+        tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
+        info!("stopping the graph (Ctrl-C again to kill)");
+        s.trigger();
+        tokio::select! { _ = int.recv() => {}, _ = term.recv() => {} }
+        warn!("killing the graph");
+        k.trigger();
+    });
+    Ok((shutdown, kill_now))
+}
+
+/// The bus router this host serves, and on an authenticated bus the task that reports
+/// what its access control refused.
+async fn serve_router(
+    m: &Manifest,
+    access: Option<PathBuf>,
+    shutdown: &Shutdown,
+) -> anyhow::Result<(Option<Bus>, Option<tokio::task::JoinHandle<()>>)> {
+    let listen = m.router_listen();
+    let authenticated = access.is_some();
+    let args = BusArgs { mode: Some(Mode::Router), listen: listen.clone(), access, ..BusArgs::default() };
+    let bus = Bus::open(&args)
+        .await
+        .with_context(|| format!("serving the bus on {} (is another `react up` using it?)", listen.join(", ")))?;
+    info!(endpoints = %listen.join(", "), "bus router up");
+    let watch = authenticated.then(|| tokio::spawn(watch_access_denials(bus.clone(), shutdown.clone())));
+    Ok((Some(bus), watch))
+}
+
+/// The environment every node gets: where the bus is, its access, the manifest.
+fn node_env(m: &Manifest, access: Option<&Path>) -> Vec<(String, String)> {
+    let mut env = vec![("REACT_CONNECT".to_string(), m.bus.connect.join(","))];
+    if let Some(z) = m.zenoh_config_path() {
+        env.push(("REACT_ZENOH_CONFIG".to_string(), z.display().to_string()));
+    }
+    if let Some(dir) = access {
+        // Each node joins as itself (REACT_BUS_USER, set per node in `spawn`).
+        env.push(("REACT_BUS_ACCESS".to_string(), dir.display().to_string()));
+    }
+    // The logger records the manifest a run was started from.
+    let manifest_path = std::fs::canonicalize(&m.file).unwrap_or_else(|_| m.file.clone());
+    env.push(("REACT_MANIFEST".to_string(), manifest_path.display().to_string()));
+    env
+}
+
+/// Waits for every node's supervisor; a required node's failure stops the graph.
+/// Returns the required nodes that failed.
+async fn join_nodes(mut tasks: JoinSet<(String, bool, Outcome)>, shutdown: &Shutdown) -> Vec<String> {
+    let mut failed_required = Vec::new();
+    while let Some(joined) = tasks.join_next().await {
+        let Ok((name, required, outcome)) = joined else {
+            continue;
+        };
+        match outcome {
+            Outcome::Failed(why) if required => {
+                error!(node = %name, "required node failed: {why}; stopping the graph");
+                failed_required.push(name);
+                shutdown.trigger();
+            }
+            Outcome::Failed(why) => warn!(node = %name, "optional node failed: {why}"),
+            Outcome::Exited => info!(node = %name, "node finished"),
+            Outcome::Stopped => {}
+        }
+    }
+    failed_required
 }
 
 /// Runs every REACT node binary of the plan with `--check-config` on the config it would
