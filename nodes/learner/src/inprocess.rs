@@ -47,6 +47,12 @@ pub struct InProcessOptions {
     /// recorded. 0 = off (the lab's). Varies the held deflection between the episodes a
     /// batch compares, which per-tick noise around a slowly moving mean cannot.
     pub offset_exploration: f64,
+    /// Explore with noise of this fixed spread added to the deterministic action tanh(μ)
+    /// (after the offset), instead of SAC's sampled action; the mean and offset are held
+    /// within ±(1 − 3σ), so the applied spread is the same at every held level (near the
+    /// bounds the squash and the clamp shrink SAC's, and the critics credit the level
+    /// with the dither it no longer pays for). `None`: SAC's (the lab's).
+    pub action_noise: Option<f64>,
 }
 
 /// One point of the learning curve (curve.jsonl).
@@ -105,6 +111,9 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
         "--offset-exploration must be 0 to 2, got {}",
         opts.offset_exploration
     );
+    if let Some(sigma) = opts.action_noise {
+        anyhow::ensure!(sigma > 0.0 && sigma <= 0.3, "--action-noise must be in (0, 0.3], got {sigma}");
+    }
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut trainer = Trainer::new(&opts.trainer)?;
     info!(
@@ -112,6 +121,8 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
         config = %trainer.describe_with(opts.updates_per_episode),
         envs = opts.envs,
         exploration = %opts.exploration,
+        offsets = opts.offset_exploration,
+        action_noise = ?opts.action_noise,
         update_to_data = trainer.update_to_data_ratio(
             opts.updates_per_episode,
             opts.interaction_ticks as usize,
@@ -241,11 +252,15 @@ fn run_episode(
             let p = Tensor::from_slice(&prev).reshape([n, 1, 2]).to_device(actor.device());
             let (mean, log_std, next) = actor.forward(&o, &p, &state);
             state = next;
-            let e = Tensor::from_slice(&eps).reshape([n, 1, 2]).to_device(actor.device());
-            let a = react_rl::actor::squashed_from_noise(&mean, &log_std, &e).action;
+            let a = if opts.action_noise.is_some() {
+                mean.tanh()
+            } else {
+                let e = Tensor::from_slice(&eps).reshape([n, 1, 2]).to_device(actor.device());
+                react_rl::actor::squashed_from_noise(&mean, &log_std, &e).action
+            };
             Ok(Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1))?)
         })?;
-        let applied = behaviour_actions(&actions, opts, episode);
+        let applied = behaviour_actions(&actions, &eps, opts, episode);
         for (i, e) in envs.iter_mut().enumerate() {
             let a = [applied[2 * i], applied[2 * i + 1]];
             let cmd = FlapCommand {
@@ -293,14 +308,20 @@ fn episode_offset(opts: &InProcessOptions, episode: u64, env: usize) -> f32 {
 }
 
 /// The commands applied (and recorded): the policy's, `[l0, r0, l1, r1, …]` per env,
-/// shifted by each env's episode offset and clamped.
-fn behaviour_actions(policy: &[f32], opts: &InProcessOptions, episode: u64) -> Vec<f32> {
+/// shifted by each env's episode offset and clamped; with [`InProcessOptions::action_noise`]
+/// σ, the policy's are its mean, held within ±(1 − 3σ) with the offset, plus σ·`noise`.
+fn behaviour_actions(policy: &[f32], noise: &[f32], opts: &InProcessOptions, episode: u64) -> Vec<f32> {
+    let sigma = opts.action_noise.unwrap_or(0.0) as f32;
+    let inner = 1.0 - 3.0 * sigma;
     policy
         .chunks(2)
         .enumerate()
         .flat_map(|(i, a)| {
             let off = episode_offset(opts, episode, i);
-            a.iter().map(move |x| (x + off).clamp(-1.0, 1.0))
+            a.iter().zip(&noise[2 * i..2 * i + 2]).map(move |(x, n)| match opts.action_noise {
+                Some(_) => ((x + off).clamp(-inner, inner) + sigma * n).clamp(-1.0, 1.0),
+                None => (x + off).clamp(-1.0, 1.0),
+            })
         })
         .collect()
 }
@@ -384,6 +405,7 @@ mod tests {
             checkpoint_every: 1,
             exploration: Exploration::White,
             offset_exploration: w,
+            action_noise: None,
         }
     }
 
@@ -407,10 +429,29 @@ mod tests {
         let policy = [0.1, -0.2, 0.95, 0.0];
         let (o0, o1) = (episode_offset(&o, 3, 0), episode_offset(&o, 3, 1));
         let expected = [(0.1 + o0).clamp(-1.0, 1.0), (-0.2 + o0).clamp(-1.0, 1.0), (0.95 + o1).clamp(-1.0, 1.0), o1];
-        assert_eq!(behaviour_actions(&policy, &o, 3), expected);
+        let noise = [0.3; 4];
+        assert_eq!(behaviour_actions(&policy, &noise, &o, 3), expected, "SAC's sample: the noise is in it already");
         assert!(o0 != 0.0 && o1 != 0.0);
-        assert_eq!(behaviour_actions(&policy, &options(0.0), 3), policy);
+        assert_eq!(behaviour_actions(&policy, &noise, &options(0.0), 3), policy);
         // Offsets change between episodes.
-        assert_ne!(behaviour_actions(&policy, &o, 4), behaviour_actions(&policy, &o, 3));
+        assert_ne!(behaviour_actions(&policy, &noise, &o, 4), behaviour_actions(&policy, &noise, &o, 3));
+    }
+
+    #[test]
+    fn fixed_action_noise_keeps_its_spread_at_every_held_level() {
+        let o = InProcessOptions { action_noise: Some(0.05), ..options(0.0) };
+        // Means from the centre to the bound: the applied noise is σ·n at each, the mean
+        // held within ±(1 − 3σ) = ±0.85.
+        for mean in [0.0f32, 0.5, 0.84, 0.95, 1.0, -1.0] {
+            let held = mean.clamp(-0.85, 0.85);
+            for n in [-2.0f32, -1.0, 0.5, 2.9] {
+                let a = behaviour_actions(&[mean, mean, 0.0, 0.0], &[n, -n, 0.0, 0.0], &o, 1);
+                assert!((a[0] - (held + 0.05 * n)).abs() < 1e-6, "mean {mean}, noise {n}: {}", a[0]);
+                assert!((a[1] - (held - 0.05 * n)).abs() < 1e-6, "mean {mean}, noise {}: {}", -n, a[1]);
+            }
+        }
+        // Beyond 3σ the bound still holds.
+        let a = behaviour_actions(&[1.0, 1.0, 0.0, 0.0], &[4.0, 0.0, 0.0, 0.0], &o, 1);
+        assert_eq!(a[0], 1.0);
     }
 }

@@ -103,6 +103,11 @@ enum Cmd {
         /// different deflections. 0: off (the lab's).
         #[arg(long, default_value_t = 0.0)]
         offset_exploration: f64,
+        /// In-process: explore with noise of this fixed spread σ (in [-1, 1] units, its
+        /// correlation from --exploration) added to the deterministic action, the mean held
+        /// within ±(1 − 3σ), instead of SAC's sampled action [default: SAC's, the lab's].
+        #[arg(long)]
+        action_noise: Option<f64>,
     },
     /// Deterministic policies and tuned baselines on the same seeds, in-process (the
     /// policy server's controllers on the wake model); writes OUT.json and OUT.md.
@@ -206,6 +211,7 @@ fn main() -> ExitCode {
             no_obs_norm,
             exploration,
             offset_exploration,
+            action_noise,
         } => TrainerConfig::preset(&preset, &critic, seed)
             .and_then(|t| t.with_replay_budget(replay_mib))
             .and_then(|t| t.with_temperature(target_entropy, alpha))
@@ -229,6 +235,7 @@ fn main() -> ExitCode {
                         checkpoint_every,
                         exploration,
                         offset_exploration,
+                        action_noise,
                     };
                     react_learner::inprocess::train(&opts).map(|_| ())
                 } else if !from.is_empty() {

@@ -23,6 +23,7 @@ fn in_process_training_writes_curve_figure_and_resumable_state() {
         checkpoint_every: 1,
         exploration: Exploration::White,
         offset_exploration: 0.0,
+        action_noise: None,
     };
     let curve = train(&opts).unwrap();
     assert_eq!(curve.len(), 2);
@@ -98,6 +99,7 @@ fn without_the_normaliser_the_policy_sees_raw_cp() {
         checkpoint_every: 1,
         exploration: Exploration::White,
         offset_exploration: 0.0,
+        action_noise: None,
     };
     train(&opts).unwrap();
     let ck = react_rl::Checkpoint::load(&dir.path().join("policy.safetensors")).unwrap();
@@ -124,6 +126,7 @@ fn action_autocorrelation(exploration: Exploration) -> f64 {
         checkpoint_every: 1,
         exploration,
         offset_exploration: 0.0,
+        action_noise: None,
     };
     train(&opts).unwrap();
     let t = Trainer::load(&dir.path().join("learner")).unwrap();
