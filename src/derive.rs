@@ -7,6 +7,11 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
+use react_actuator_bridge::ActuatorBridgeConfig;
+use react_logger::LoggerConfig;
+use react_wake_sim::node::{Clock, WakeSimConfig};
+use serde::de::DeserializeOwned;
+use serde::Serialize;
 use toml::{Table, Value};
 
 use crate::manifest::Manifest;
@@ -43,6 +48,24 @@ fn node_config<'a>(node: &'a mut Table, name: &str, manifest: &Path) -> anyhow::
         .or_insert_with(|| Value::Table(Table::new()))
         .as_table_mut()
         .context("node.config is not a table")
+}
+
+/// Edits a node's inline `[node.config]` as its crate's config type: parsed (defaults
+/// filled in, unknown keys refused, naming the node), edited, and written back whole, so
+/// the derived manifest says every setting the node ran with.
+fn edit_config<C: Serialize + DeserializeOwned>(
+    node: &mut Table,
+    manifest: &Path,
+    edit: impl FnOnce(&mut C),
+) -> anyhow::Result<()> {
+    let name = name_of(node);
+    let table = node_config(node, &name, manifest)?;
+    let mut config: C = Value::Table(table.clone())
+        .try_into()
+        .with_context(|| format!("{}: node {name}: [node.config]", manifest.display()))?;
+    edit(&mut config);
+    *table = Table::try_from(&config).with_context(|| format!("node {name}: writing its derived config"))?;
+    Ok(())
 }
 
 fn bin_of(node: &Table) -> &str {
@@ -150,13 +173,11 @@ pub fn derive(
     };
     let run_parent = run_dir.parent().unwrap_or(Path::new("."));
     let run_name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    {
-        let t = nodes[logger].as_table_mut().context("logger node is not a table")?;
-        let name = name_of(t);
-        let c = node_config(t, &name, deploy)?;
-        c.insert("dir".into(), Value::String(absolute(run_parent).to_string_lossy().into_owned()));
-        c.insert("run".into(), Value::String(run_name));
-    }
+    let t = nodes[logger].as_table_mut().context("logger node is not a table")?;
+    edit_config(t, deploy, |c: &mut LoggerConfig| {
+        c.dir = absolute(run_parent);
+        c.run = run_name;
+    })?;
     {
         let t = nodes[server].as_table_mut().context("policy-server node is not a table")?;
         let name = name_of(t);
@@ -175,23 +196,18 @@ pub fn derive(
             .insert("dir".into(), Value::String(absolute(run_dir).to_string_lossy().into_owned()));
     }
     if lockstep {
-        // In lockstep rig time stands still while the loop waits: a wall-clock deadline
-        // there would only turn a slow machine into held ticks.
-        let i = bridge.context("bridge")?;
-        let t = nodes[i].as_table_mut().context("actuator-bridge node is not a table")?;
-        let name = name_of(t);
-        let c = node_config(t, &name, deploy)?;
-        raise(c, "deadline_ms", 5_000);
-        raise(c, "source_timeout_ms", 600_000);
-        // Lockstep ticks as fast as the loop answers: a per-second frame limit would only
-        // slow the run down.
-        c.insert("max_frame_rate_hz".into(), Value::Integer(0));
-        // The envelope's hold runs in rig time there, which is the tick count.
-        let envelope = c.entry("envelope").or_insert_with(|| Value::Table(Table::new()));
-        envelope
-            .as_table_mut()
-            .context("actuator-bridge: envelope is not a table")?
-            .insert("neutral_within_ms".into(), Value::Integer(0));
+        let t = nodes[bridge.context("bridge")?].as_table_mut().context("actuator-bridge node is not a table")?;
+        edit_config(t, deploy, |c: &mut ActuatorBridgeConfig| {
+            // In lockstep rig time stands still while the loop waits: a wall-clock
+            // deadline there would only turn a slow machine into held ticks.
+            c.deadline_ms = c.deadline_ms.max(5_000);
+            c.source_timeout_ms = c.source_timeout_ms.max(600_000);
+            // Lockstep ticks as fast as the loop answers: a per-second frame limit
+            // would only slow the run down.
+            c.max_frame_rate_hz = 0;
+            // The envelope's hold runs in rig time there, which is the tick count.
+            c.envelope.neutral_within_ms = 0;
+        })?;
     }
     let loop_nodes: Vec<String> = [Some(logger), Some(server), bridge, learner, piv]
         .into_iter()
@@ -201,27 +217,24 @@ pub fn derive(
     let mut simulator = None;
     if let Some(i) = sim {
         let t = nodes[i].as_table_mut().context("wake-sim node is not a table")?;
-        let name = name_of(t);
-        let c = node_config(t, &name, deploy)?;
-        c.insert("clock".into(), Value::String(if lockstep { "lockstep" } else { "realtime" }.into()));
-        if let Some(model) = scenario.simulator_model {
-            let table = c.entry("model").or_insert(Value::Table(Table::new()));
-            let table = table.as_table_mut().context("the simulator's `model` config is not a table")?;
-            table.insert("model".into(), Value::try_from(model).context("writing the simulator model")?);
-        }
-        if let Some(first) = phases.first() {
-            c.insert("u_inf_mps".into(), Value::Float(first.u_inf_mps));
-            c.insert("seed".into(), Value::Integer(first.reset_seed.unwrap_or(scenario.seed) as i64));
-        }
-        let mut after: Vec<Value> = c.get("start_after").and_then(Value::as_array).cloned().unwrap_or_default();
-        for n in loop_nodes.iter().chain(std::iter::once(&CONDUCTOR.to_string())) {
-            if !after.iter().any(|v| v.as_str() == Some(n)) {
-                after.push(Value::String(n.clone()));
+        simulator = Some(name_of(t));
+        edit_config(t, deploy, |c: &mut WakeSimConfig| {
+            c.clock = if lockstep { Clock::Lockstep } else { Clock::Realtime };
+            if let Some(model) = scenario.simulator_model {
+                c.model.model = model;
             }
-        }
-        c.insert("start_after".into(), Value::Array(after));
-        c.entry("start_timeout_ms").or_insert(Value::Integer(120_000));
-        simulator = Some(name);
+            if let Some(first) = phases.first() {
+                c.u_inf_mps = first.u_inf_mps;
+                c.seed = first.reset_seed.unwrap_or(scenario.seed);
+            }
+            for n in loop_nodes.iter().chain(std::iter::once(&CONDUCTOR.to_string())) {
+                if !c.start_after.contains(n) {
+                    c.start_after.push(n.clone());
+                }
+            }
+            // The run's nodes (a learner loading libtorch) may take a while to come up.
+            c.start_timeout_ms = c.start_timeout_ms.max(120_000);
+        })?;
     }
     if sim.is_none() && scenario.simulator_model.is_some() {
         eprintln!("react run: simulator_model is ignored: {} has no simulator node", deploy.display());
@@ -243,13 +256,6 @@ pub fn derive(
     Ok(Derived { text, rig, endpoint, simulator, lockstep, wait_for, grace_ms: checked.supervisor.grace_ms, access })
 }
 
-fn raise(c: &mut Table, key: &str, at_least: i64) {
-    let cur = c.get(key).and_then(Value::as_integer).unwrap_or(0);
-    if cur < at_least {
-        c.insert(key.into(), Value::Integer(at_least));
-    }
-}
-
 pub fn absolute(p: &Path) -> PathBuf {
     std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
 }
@@ -260,18 +266,61 @@ mod tests {
     use super::*;
     use crate::plan;
 
-    /// The actuator bridge's config in the manifest derived from deploy/sim.toml.
-    fn bridge_config(clock: &str) -> Table {
+    /// The manifest derived from `deploy` (deploy/sim.toml by default) for the paired
+    /// benchmark with `sets`.
+    fn derived(deploy: Option<&Path>, sets: &[String]) -> anyhow::Result<Table> {
         let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-        let sets = [format!("clock={clock}")];
-        let scenario = Scenario::load(&root.join("scenarios/paired-benchmark.toml"), &sets).unwrap();
+        let scenario = Scenario::load(&root.join("scenarios/paired-benchmark.toml"), sets).unwrap();
         let phases = plan::expand(&scenario).unwrap();
         let dir = tempfile::tempdir().unwrap();
-        let d = derive(&root.join("deploy/sim.toml"), &scenario, &phases, dir.path(), None).unwrap();
-        let raw: Table = toml::from_str(&d.text).unwrap();
+        let deploy = deploy.map_or_else(|| root.join("deploy/sim.toml"), Path::to_path_buf);
+        let d = derive(&deploy, &scenario, &phases, dir.path(), None)?;
+        Ok(toml::from_str(&d.text).unwrap())
+    }
+
+    fn node_of(raw: &Table, bin: &str) -> Table {
         let nodes = raw["node"].as_array().unwrap();
-        let bridge = nodes.iter().find(|n| bin_of(n.as_table().unwrap()) == "react-actuator-bridge").unwrap();
-        bridge["config"].as_table().unwrap().clone()
+        let node = nodes.iter().find(|n| bin_of(n.as_table().unwrap()) == bin).unwrap();
+        node["config"].as_table().unwrap().clone()
+    }
+
+    /// The actuator bridge's config in the manifest derived from deploy/sim.toml.
+    fn bridge_config(clock: &str) -> Table {
+        node_of(&derived(None, &[format!("clock={clock}")]).unwrap(), "react-actuator-bridge")
+    }
+
+    #[test]
+    fn the_simulator_and_the_logger_get_the_runs_settings_as_their_own_config_types() {
+        let raw = derived(None, &["clock=lockstep".into(), "seed=7".into(), "simulator_model=v2".into()]).unwrap();
+        let sim: WakeSimConfig = Value::Table(node_of(&raw, "react-wake-sim")).try_into().unwrap();
+        assert_eq!((sim.clock, sim.seed, sim.model.model), (Clock::Lockstep, 7, react_wake_sim::ModelVersion::V2));
+        for n in ["logger", "policy-server", "actuator-bridge", CONDUCTOR] {
+            assert!(sim.start_after.iter().any(|a| a == n), "{n} in {:?}", sim.start_after);
+        }
+        assert!(sim.start_timeout_ms >= 120_000);
+        let logger: LoggerConfig = Value::Table(node_of(&raw, "react-logger")).try_into().unwrap();
+        assert!(logger.dir.is_absolute() && !logger.run.is_empty(), "{logger:?}");
+        let bridge: ActuatorBridgeConfig = Value::Table(node_of(&raw, "react-actuator-bridge")).try_into().unwrap();
+        assert_eq!((bridge.max_frame_rate_hz, bridge.source_timeout_ms), (0, 600_000));
+    }
+
+    #[test]
+    fn a_misspelt_setting_of_an_edited_node_fails_the_derivation_naming_the_node() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let text = std::fs::read_to_string(root.join("deploy/sim.toml")).unwrap();
+        let typo = text.replacen("deadline_ms = 8", "deadline_msec = 8", 1);
+        assert_ne!(typo, text);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("sim.toml");
+        // The manifest's relative paths resolve from the repository, as the original's do.
+        std::fs::write(
+            &p,
+            typo.replace("\"zenoh-local.json5\"", &format!("{:?}", root.join("deploy/zenoh-local.json5"))),
+        )
+        .unwrap();
+        let e = derived(Some(&p), &["clock=lockstep".into()]).expect_err("unknown field");
+        let msg = format!("{e:#}");
+        assert!(msg.contains("node actuator-bridge") && msg.contains("deadline_msec"), "{msg}");
     }
 
     #[test]
