@@ -25,7 +25,7 @@ use react_policy_server::Controller;
 use react_rl::{Exploration, Precision};
 use react_wake_sim::bench_controllers::{Candidate, Plant};
 use react_wake_sim::headroom::{candidates_from_tuned, run_paired, uncontrolled, Paired};
-use react_wake_sim::run::Driver;
+use react_wake_sim::simulate::Driver;
 use react_wake_sim::{FlowSetting, ModalState, ModelVersion, WakeModel, WakeParams};
 use serde::Serialize;
 

@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use crate::model::{ModalState, WakeModel};
 use crate::probe::COP_REF;
-use crate::run::Driver;
+use crate::simulate::Driver;
 
 /// The model under test and what estimators fit to it once (lazily).
 #[derive(Debug)]

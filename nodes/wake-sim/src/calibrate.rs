@@ -11,7 +11,7 @@ use crate::headroom::Headroom;
 use crate::model::{FlowSetting, WakeModel};
 use crate::params::{ModelVersion, ParamError, WakeParams};
 use crate::probe::Probe;
-use crate::run::{run, run_driven, RunRecord, Warmup};
+use crate::simulate::{driven, probed, RunRecord, Warmup};
 
 /// One acceptance target with its measured value.
 #[derive(Debug, Clone, Serialize)]
@@ -75,7 +75,7 @@ impl Ctx {
     }
     /// A controlled run at 15 m/s from the controlled checks' seed.
     fn controlled(&self, probe: Probe) -> RunRecord {
-        run(
+        probed(
             &self.plant.model,
             Self::flow(15.0, false),
             self.opts.seed + 1,
@@ -93,14 +93,7 @@ impl Ctx {
     fn driven(&self, c: &Candidate, u: f64, seed: u64) -> Option<RunRecord> {
         let mut d = c.driver(&self.plant).ok()?;
         let warm = Warmup { ticks: WARM, neutral: false };
-        Some(run_driven(
-            &self.plant.model,
-            Self::flow(u, false),
-            seed,
-            warm,
-            ticks(self.opts.control_seconds),
-            d.as_mut(),
-        ))
+        Some(driven(&self.plant.model, Self::flow(u, false), seed, warm, ticks(self.opts.control_seconds), d.as_mut()))
     }
 }
 
@@ -148,9 +141,9 @@ pub fn calibrate(params: &WakeParams, opts: &CalibrateOptions) -> Result<Vec<Che
     let model = WakeModel::new(params.clone(), Default::default(), FlowSetting::default(), opts.seed)?;
     let n = ticks(opts.seconds);
     let runs: Vec<RunRecord> =
-        opts.speeds.iter().map(|&u| run(&model, Ctx::flow(u, false), opts.seed, WARM, n, Probe::Neutral)).collect();
-    let no_flaps = run(&model, Ctx::flow(15.0, true), opts.seed, WARM, n, Probe::Neutral);
-    let base = run(&model, Ctx::flow(15.0, false), opts.seed + 1, WARM, ticks(opts.control_seconds), Probe::Neutral);
+        opts.speeds.iter().map(|&u| probed(&model, Ctx::flow(u, false), opts.seed, WARM, n, Probe::Neutral)).collect();
+    let no_flaps = probed(&model, Ctx::flow(15.0, true), opts.seed, WARM, n, Probe::Neutral);
+    let base = probed(&model, Ctx::flow(15.0, false), opts.seed + 1, WARM, ticks(opts.control_seconds), Probe::Neutral);
     let ctx = Ctx {
         plant: Plant::new(model),
         opts: opts.clone(),
@@ -464,8 +457,8 @@ fn low_passed_feedback(c: &Ctx) -> Vec<Check> {
     let flow = Ctx::flow(15.0, false);
     let nc = ticks(c.opts.control_seconds);
     let replay =
-        run(&c.plant.model, flow, c.opts.seed + 7, WARM, nc, Probe::Replay { actions: lp.actions.clone(), next: 0 });
-    let dd_replay = delta_drag(&run(&c.plant.model, flow, c.opts.seed + 7, WARM, nc, Probe::Neutral), &replay);
+        probed(&c.plant.model, flow, c.opts.seed + 7, WARM, nc, Probe::Replay { actions: lp.actions.clone(), next: 0 });
+    let dd_replay = delta_drag(&probed(&c.plant.model, flow, c.opts.seed + 7, WARM, nc, Probe::Neutral), &replay);
     vec![
         check(
             g,
@@ -606,8 +599,14 @@ fn static_symmetric_optimum(c: &Ctx) -> Vec<Check> {
 /// 15 m/s): a speed-dependent cost a policy trained at 15 m/s must adapt to.
 fn holding_power_vs_u(c: &Ctx) -> Vec<Check> {
     let hold = |u: f64| {
-        let r =
-            run(&c.plant.model, Ctx::flow(u, false), c.opts.seed, WARM, 3_000, Probe::Static { sym: 0.0, anti: 0.33 });
+        let r = probed(
+            &c.plant.model,
+            Ctx::flow(u, false),
+            c.opts.seed,
+            WARM,
+            3_000,
+            Probe::Static { sym: 0.0, anti: 0.33 },
+        );
         r.mean_power()
     };
     let (p15, p36) = (hold(15.0), hold(36.0));

@@ -7,7 +7,7 @@ use react_analysis::{density, moving_mean, psd};
 use crate::model::{FlowSetting, WakeModel};
 use crate::params::{ModelVersion, WakeParams};
 use crate::probe::Probe;
-use crate::run::run;
+use crate::simulate::probed;
 
 pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Result<()> {
     let params = WakeModel::new(model.clone(), Default::default(), FlowSetting::default(), seed)?;
@@ -16,7 +16,7 @@ pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u
     let mut spectra = Vec::new();
     let mut pdf = Vec::new();
     for &u in speeds {
-        let r = run(
+        let r = probed(
             &params,
             FlowSetting { u_inf_mps: u, ..Default::default() },
             seed,

@@ -15,7 +15,7 @@ use serde::Serialize;
 use crate::bench_controllers::{Candidate, Plant};
 use crate::model::{FlowSetting, WakeModel};
 use crate::probe::Probe;
-use crate::run::{run, run_driven, Driver, RunRecord, Warmup};
+use crate::simulate::{driven, probed, Driver, RunRecord, Warmup};
 
 const W: f64 = 0.216;
 const WARMUP_TICKS: u64 = 2_000;
@@ -180,7 +180,7 @@ pub fn run_paired(
                         .map(|&i| {
                             let mut d = make(i)?;
                             let warm = Warmup { ticks: WARMUP_TICKS, neutral: false };
-                            let r = run_driven(proto, flow, seeds[i], warm, ticks, d.as_mut());
+                            let r = driven(proto, flow, seeds[i], warm, ticks, d.as_mut());
                             let reference = references.get(&seeds[i]).ok_or("no reference for a seed")?;
                             Ok(paired_of(reference, &r))
                         })
@@ -199,7 +199,7 @@ pub fn run_paired(
 pub fn uncontrolled(proto: &WakeModel, u_mps: f64, seconds: f64, seeds: &[u64]) -> BTreeMap<u64, RunRecord> {
     let flow = FlowSetting { u_inf_mps: u_mps, ..Default::default() };
     let ticks = (seconds * 100.0) as u64;
-    seeds.iter().map(|&s| (s, run(proto, flow, s, WARMUP_TICKS, ticks, Probe::Neutral))).collect()
+    seeds.iter().map(|&s| (s, probed(proto, flow, s, WARMUP_TICKS, ticks, Probe::Neutral))).collect()
 }
 
 fn references(proto: &WakeModel, o: &HeadroomOptions, seconds: f64, seeds: &[u64]) -> BTreeMap<u64, RunRecord> {
@@ -456,8 +456,9 @@ fn replay_row(proto: &WakeModel, o: &HeadroomOptions, privileged: &Row) -> Row {
         .enumerate()
         .map(|(i, p)| {
             let seed = o.seed + 200 + i as u64;
-            let reference = run(proto, flow, seed, WARMUP_TICKS, ticks, Probe::Neutral);
-            let r = run(proto, flow, seed, WARMUP_TICKS, ticks, Probe::Replay { actions: p.actions.clone(), next: 0 });
+            let reference = probed(proto, flow, seed, WARMUP_TICKS, ticks, Probe::Neutral);
+            let r =
+                probed(proto, flow, seed, WARMUP_TICKS, ticks, Probe::Replay { actions: p.actions.clone(), next: 0 });
             paired_of(&reference, &r)
         })
         .collect();

@@ -29,4 +29,4 @@ pub mod node;
 pub mod piv;
 pub mod probe;
 pub mod pxi;
-pub mod run;
+pub mod simulate;

@@ -4,7 +4,7 @@
 
 use react_wake_sim::calibrate::{calibrate, CalibrateOptions};
 use react_wake_sim::probe::Probe;
-use react_wake_sim::run::run;
+use react_wake_sim::simulate::probed;
 use react_wake_sim::v2::effective_deflection;
 use react_wake_sim::{FlowSetting, ModelVersion, WakeModel, WakeParams};
 
@@ -47,14 +47,14 @@ fn the_bubble_forcing_lags_a_flap_step_by_its_time_constant() {
 #[test]
 fn symmetric_inward_deflection_weakens_the_bistability() {
     let m = model(WakeParams::v2());
-    let rest = run(&m, flow(15.0), 3, 2_000, 30_000, Probe::Neutral);
-    let inward = run(&m, flow(15.0), 3, 2_000, 30_000, Probe::Static { sym: 0.67, anti: 0.0 });
+    let rest = probed(&m, flow(15.0), 3, 2_000, 30_000, Probe::Neutral);
+    let inward = probed(&m, flow(15.0), 3, 2_000, 30_000, Probe::Static { sym: 0.67, anti: 0.0 });
     assert!(inward.y2 < 0.85 * rest.y2, "⟨y²⟩ {} inward vs {} at rest", inward.y2, rest.y2);
     // v1 has no such mechanism (its boat tail only changes the level).
     let v1 = model(WakeParams::default());
     let (r1, i1) = (
-        run(&v1, flow(15.0), 3, 2_000, 30_000, Probe::Neutral),
-        run(&v1, flow(15.0), 3, 2_000, 30_000, Probe::Static { sym: 0.67, anti: 0.0 }),
+        probed(&v1, flow(15.0), 3, 2_000, 30_000, Probe::Neutral),
+        probed(&v1, flow(15.0), 3, 2_000, 30_000, Probe::Static { sym: 0.67, anti: 0.0 }),
     );
     assert!((i1.y2 / r1.y2 - 1.0).abs() < 0.1, "v1: {} vs {}", i1.y2, r1.y2);
 }

@@ -1,4 +1,5 @@
-//! Running the model in-process for a while and summarising what a tunnel run measures.
+//! Running the model in-process for a while ([`probed`]: against a probe controller;
+//! [`driven`]: against a baseline law) and summarising what a tunnel run measures.
 
 use react_messages::aero::{cop_z, mean_base_pressure};
 use react_messages::N_TAPS;
@@ -52,10 +53,10 @@ impl Driver for Probe {
 
 /// Runs a copy of `proto` at `flow` from `seed` for `ticks` ticks (after `warmup`
 /// discarded ones) under `probe`.
-pub fn run(proto: &WakeModel, flow: FlowSetting, seed: u64, warmup: u64, ticks: u64, mut probe: Probe) -> RunRecord {
+pub fn probed(proto: &WakeModel, flow: FlowSetting, seed: u64, warmup: u64, ticks: u64, mut probe: Probe) -> RunRecord {
     // A replay starts with the first recorded action after the warm-up.
     let warmup_neutral = matches!(probe, Probe::Replay { .. });
-    run_driven(proto, flow, seed, Warmup { ticks: warmup, neutral: warmup_neutral }, ticks, &mut probe)
+    driven(proto, flow, seed, Warmup { ticks: warmup, neutral: warmup_neutral }, ticks, &mut probe)
 }
 
 /// The discarded start of a run: its length, and whether the flaps rest during it (else
@@ -67,7 +68,7 @@ pub struct Warmup {
 }
 
 /// [`run`] with any driver.
-pub fn run_driven(
+pub fn driven(
     proto: &WakeModel,
     flow: FlowSetting,
     seed: u64,
