@@ -8,7 +8,6 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use react_messages::topics::MessageKind;
 use serde::{Deserialize, Serialize};
 
 use crate::channels::Channels;
@@ -234,7 +233,7 @@ impl RunWriter {
         // An unknown key is recorded schemaless, still msgpack.
         let channel = seg
             .channels
-            .channel(&mut seg.writer, key, MessageKind::of_key(key), MSGPACK)
+            .for_key(&mut seg.writer, key, MSGPACK)
             .map_err(|e| WriteError::Mcap { path: seg.path.clone(), cause: e })?;
         self.sequence = self.sequence.wrapping_add(1);
         let header =
