@@ -87,6 +87,11 @@ enum Cmd {
         /// towards the bounds [default: off, SAC's sampled action, the lab's].
         #[arg(long)]
         mean_actor: bool,
+        /// Critics with a state-value branch, their action value centred on the actor's
+        /// mean action (V(s) + H(s, a) − H(s, ā)), so the action branch learns from the
+        /// exploration only [default: off, the lab's critics].
+        #[arg(long)]
+        advantage_head: bool,
         /// Replay budget, MiB [default: 2048]; the oldest episodes are evicted beyond it
         /// (an in-process episode of 4097 ticks is ≈ 1.1 MiB).
         #[arg(long)]
@@ -207,6 +212,7 @@ pub fn run() -> ExitCode {
             mean_penalty,
             mean_target,
             mean_actor,
+            advantage_head,
             replay_mib,
             no_obs_norm,
             exploration,
@@ -217,6 +223,7 @@ pub fn run() -> ExitCode {
             .and_then(|t| t.with_temperature(target_entropy, alpha))
             .and_then(|t| t.with_mean_penalty(mean_penalty))
             .and_then(|t| t.with_mean_action(mean_target, mean_actor))
+            .and_then(|t| t.with_advantage_head(advantage_head))
             .and_then(|t| t.with_obs_norm(!no_obs_norm))
             .and_then(|t| t.with_ensemble(critics, aggregation))
             .and_then(|trainer| {

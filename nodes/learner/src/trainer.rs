@@ -137,6 +137,16 @@ impl TrainerConfig {
         Ok(self)
     }
 
+    /// The preset's critics with an advantage head ([`react_rl::critic`]'s module doc);
+    /// `false` leaves the preset's.
+    pub fn with_advantage_head(mut self, on: bool) -> anyhow::Result<Self> {
+        if on {
+            self.critic = Some(self.critic_config()?.with_advantage(true));
+            self.validate()?;
+        }
+        Ok(self)
+    }
+
     /// The preset's SAC settings with a penalty on the actor's pre-tanh mean
     /// ([`react_rl::SacConfig::mean_penalty`]).
     pub fn with_mean_penalty(mut self, weight: Option<f64>) -> anyhow::Result<Self> {
@@ -420,8 +430,10 @@ impl Trainer {
         let penalty = if s.mean_penalty > 0.0 { format!(", mean penalty {}", s.mean_penalty) } else { String::new() };
         let target = if s.mean_target { ", critics' target on the mean action" } else { "" };
         let actor = if s.mean_actor { ", actor's Q term at the mean action" } else { "" };
+        let advantage = self.config.critic_config().is_ok_and(|c| c.advantage());
+        let head = if advantage { " with an advantage head" } else { "" };
         format!(
-            "{} preset, {} critics ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}{target}{actor}",
+            "{} preset, {} critics{head} ×{}, batch {} × {seq}, {updates} updates/episode, {temperature}, {norm}{penalty}{target}{actor}",
             self.config.preset, self.config.critic_kind, s.ensemble.critics, s.batch
         )
     }

@@ -158,3 +158,17 @@ fn a_replay_budget_is_validated_by_name_and_kept() {
     assert_eq!(small().with_replay_budget(Some(64)).unwrap().replay_budget_mib, 64);
     assert_eq!(small().with_replay_budget(None).unwrap().replay_budget_mib, small().replay_budget_mib);
 }
+
+#[test]
+fn a_saved_learner_keeps_its_critics_advantage_head() {
+    let dir = tempfile::tempdir().unwrap();
+    let state = dir.path().join("learner");
+    let config = TrainerConfig::preset("small", "mlp", 3).unwrap().with_advantage_head(true).unwrap();
+    let t = Trainer::new(&config).unwrap();
+    assert!(t.describe().contains("advantage head"), "{}", t.describe());
+    t.save(&state).unwrap();
+    let back = Trainer::load(&state).unwrap();
+    assert!(back.describe().contains("advantage head"), "{}", back.describe());
+    let plain = Trainer::new(&TrainerConfig::preset("small", "mlp", 3).unwrap().with_advantage_head(false).unwrap());
+    assert!(!plain.unwrap().describe().contains("advantage head"));
+}

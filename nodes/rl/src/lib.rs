@@ -37,7 +37,7 @@ pub use inference::{ActorStep, Precision, StepOutput};
 pub use obs::{ObsError, ObservationSpec, OBS_DIM};
 
 pub use config::ConfigError;
-pub use critic::{Critic, CriticConfig, CriticKind};
+pub use critic::{action_value, Critic, CriticConfig, CriticKind};
 pub use ensemble::{Ensemble, EnsembleConfig, TargetAggregation};
 pub use exploration::{Exploration, NoiseProcess};
 pub use replay::{Episode, EpisodeMeta, ReplayBuffer, ReplayError, SampleSpec};

@@ -174,3 +174,77 @@ fn target_copies_and_safetensors_files_reproduce_the_critic() {
         assert_eq!(max_abs(&(other.forward(&obs, &act, &prev) - before)), 0.0);
     }
 }
+
+/// Which branch a critic parameter belongs to: the advantage head's state value, the
+/// action head (instant branch and merge, or the MLP's layers), or the sequence branch.
+fn branch(name: &str) -> &'static str {
+    if name.starts_with("value.") {
+        "value"
+    } else if ["instant", "merge", "out", "fc"].iter().any(|p| name.starts_with(p)) {
+        "head"
+    } else {
+        "sequence"
+    }
+}
+
+/// The largest |gradient| per branch after back-propagating `loss` from zeroed grads.
+fn grads_by_branch(c: &dyn react_rl::Critic, loss: &Tensor) -> std::collections::BTreeMap<&'static str, f64> {
+    for mut v in c.var_store().trainable_variables() {
+        v.zero_grad();
+    }
+    react_rl::scan::backward(loss);
+    let mut out = std::collections::BTreeMap::new();
+    for (name, v) in c.var_store().variables() {
+        let g = v.grad();
+        let m = if g.defined() { max_abs(&g) } else { 0.0 };
+        let e = out.entry(branch(&name)).or_insert(0.0_f64);
+        *e = e.max(m);
+    }
+    out
+}
+
+#[test]
+fn an_advantage_head_learns_the_action_only_from_deviations_from_the_policy() {
+    for kind in [CriticKind::Mamba, CriticKind::Lstm, CriticKind::Mlp] {
+        tch::manual_seed(8);
+        let c = CriticConfig::small(kind).with_advantage(true).build(Device::Cpu).unwrap();
+        let (obs, act, prev) = inputs(2, 40);
+        let loss = |centre: &Tensor| {
+            let q = react_rl::action_value(c.as_ref(), &obs, &act, centre, &c.context(&obs, &prev));
+            (q - 1.0).square().mean(Kind::Float)
+        };
+        // Every action as the policy's mean: the action head learns nothing, the value all.
+        let at = grads_by_branch(c.as_ref(), &loss(&act));
+        assert!(at["value"] > 1e-4, "{kind:?}: {at:?}");
+        assert!(at["head"] <= 1e-9 * at["value"], "{kind:?}: the head learnt at the centre: {at:?}");
+        // Actions off the policy's: the head learns from the deviation.
+        let off = grads_by_branch(c.as_ref(), &loss(&(&act * 0.5)));
+        assert!(off["head"] > 1e-4, "{kind:?}: {off:?}");
+        if kind != CriticKind::Mlp {
+            assert!(at["sequence"] > 1e-4, "{kind:?}: the context reaches the value: {at:?}");
+        }
+        // The action's gradient is the head's: the centre is a constant even when it is
+        // the same tensor (the actor's loss differentiates through the action alone).
+        let a = act.copy().set_requires_grad(true);
+        let ctx = c.context(&obs, &prev).detach();
+        react_rl::action_value(c.as_ref(), &obs, &a, &a, &ctx).sum(Kind::Float).backward();
+        let b = act.copy().set_requires_grad(true);
+        c.head(&obs, &b, &ctx).sum(Kind::Float).backward();
+        let (ga, gb) = (a.grad(), b.grad());
+        assert!(max_abs(&gb) > 1e-4, "{kind:?}");
+        assert!(max_abs(&(ga - gb)) < 1e-6, "{kind:?}: the centre took part of the action's gradient");
+    }
+}
+
+#[test]
+fn critic_configs_from_before_the_advantage_head_load_without_one() {
+    let old = r#"{"kind":"mlp","obs_dim":65,"act_dim":2,"hidden":64,"layers":2}"#;
+    let cfg: CriticConfig = serde_json::from_str(old).unwrap();
+    assert!(!cfg.advantage());
+    assert_eq!(serde_json::to_string(&cfg).unwrap(), old, "a config without the head is written as before");
+    let on = cfg.with_advantage(true);
+    let json = serde_json::to_string(&on).unwrap();
+    assert!(serde_json::from_str::<CriticConfig>(&json).unwrap().advantage(), "{json}");
+    let c = on.build(Device::Cpu).unwrap();
+    assert!(c.var_store().variables().keys().any(|k| k.starts_with("value.")), "the value branch is in the store");
+}

@@ -143,9 +143,10 @@ fn small_critic(mamba: bool) -> CriticConfig {
             act_dim: 1,
             hidden: 32,
             mamba: MambaConfig { d_model: 16, d_state: 8, ..MambaConfig::small() },
+            advantage: false,
         })
     } else {
-        CriticConfig::Mlp(MlpCriticConfig { obs_dim: OBS, act_dim: 1, hidden: 32, layers: 2 })
+        CriticConfig::Mlp(MlpCriticConfig { obs_dim: OBS, act_dim: 1, hidden: 32, layers: 2, advantage: false })
     }
 }
 

@@ -314,3 +314,50 @@ fn the_probe_finds_the_symmetric_command_the_reward_prefers() {
     assert!(probe.states > 0 && probe.policy_u_s.abs() < 1.0);
     assert!(sac.probe_symmetric(&buf, 4, 1).is_err());
 }
+
+/// `episodes` random episodes whose every action is `held` on both flaps.
+fn replay_held(episodes: u64, l: usize, seed: i64, held: f32) -> ReplayBuffer {
+    tch::manual_seed(seed);
+    let mut buf = ReplayBuffer::new(1 << 26);
+    for id in 0..episodes {
+        let obs = Vec::<f32>::try_from(Tensor::randn([(l as i64 + 1) * 65], (Kind::Float, Device::Cpu))).unwrap();
+        let rew = Vec::<f32>::try_from(Tensor::randn([l as i64], (Kind::Float, Device::Cpu))).unwrap();
+        let meta = EpisodeMeta { id, speed_mps: 15.0, policy_version: 0, source: "test".into(), terminal: false };
+        buf.push(Episode::new(&obs, &vec![held; l * 2], &rew, (65, 2), meta).unwrap()).unwrap();
+    }
+    buf
+}
+
+#[test]
+fn an_advantage_head_is_centred_on_the_actors_mean_action() {
+    let _serial = serial();
+    let mu = 0.4_f64;
+    // Every recorded action is the pinned policy's mean, so the critics' action heads have
+    // nothing to learn from (only the state value and the context move); recorded actions
+    // elsewhere teach them.
+    let moved = |held: f32| {
+        tch::manual_seed(11);
+        let critic = CriticConfig::small(CriticKind::Mlp).with_advantage(true);
+        let mut sac = Sac::new(&ActorConfig::small(), &critic, config(), Device::Cpu).unwrap();
+        pin_policy(&sac.actor, mu, -1.0);
+        let params = |sac: &Sac| -> Vec<(String, Tensor)> {
+            let mut v: Vec<_> = sac.ensemble.critics[0].var_store().variables().into_iter().collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v.into_iter().map(|(k, t)| (k, t.copy())).collect()
+        };
+        let before = params(&sac);
+        sac.update_from(&replay_held(2, 30, 7, held), 1).unwrap();
+        let mut change = (0.0_f64, 0.0_f64);
+        for ((name, b), (_, a)) in before.iter().zip(params(&sac)) {
+            let d = (a - b).abs().max().double_value(&[]);
+            let slot = if name.starts_with("value.") { &mut change.0 } else { &mut change.1 };
+            *slot = slot.max(d);
+        }
+        change
+    };
+    let (value, head) = moved(mu.tanh() as f32);
+    assert!(value > 1e-5, "the state value did not learn: {value}");
+    assert_eq!(head, 0.0, "the action head learnt from actions at the policy's mean");
+    let (_, head) = moved(-0.5);
+    assert!(head > 1e-5, "the action head did not learn from actions off the mean: {head}");
+}

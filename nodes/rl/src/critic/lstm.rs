@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Init, Module};
 use tch::{Device, Kind, Tensor};
 
-use super::{linear, Critic, CriticConfig, InstantHead};
+use super::{linear, Critic, CriticConfig, InstantHead, ValueHead};
 use crate::config::{check_count, ConfigError};
 use crate::obs::OBS_DIM;
 
@@ -19,11 +19,15 @@ pub struct LstmCriticConfig {
     /// Width of the instant branch, the merge layer and the LSTM's input layer.
     pub hidden: usize,
     pub lstm_hidden: usize,
+    /// A state-value branch and the action value centred on the policy (the module doc of
+    /// [`crate::critic`]); absent in configs from before it: off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub advantage: bool,
 }
 
 impl LstmCriticConfig {
     pub fn paper() -> Self {
-        Self { obs_dim: OBS_DIM, act_dim: 2, hidden: 512, lstm_hidden: 512 }
+        Self { obs_dim: OBS_DIM, act_dim: 2, hidden: 512, lstm_hidden: 512, advantage: false }
     }
 
     pub fn small() -> Self {
@@ -47,6 +51,7 @@ pub struct LstmCritic {
     /// `weight_ih [4H, hidden]`, `weight_hh [4H, H]`, `bias_ih`, `bias_hh [4H]`.
     lstm: [Tensor; 4],
     seq_norm: nn::LayerNorm,
+    value: Option<ValueHead>,
 }
 
 impl LstmCritic {
@@ -67,7 +72,9 @@ impl LstmCritic {
             let _ = b_ih.narrow(0, l, l).fill_(1.0);
         });
         let seq_norm = nn::layer_norm(&root / "seq_norm", vec![l], Default::default());
-        Self { vs, config: CriticConfig::Lstm(config), head, seq_in, lstm: [w_ih, w_hh, b_ih, b_hh], seq_norm }
+        let value = ValueHead::new(&root, config.advantage, config.obs_dim, config.hidden, config.lstm_hidden);
+        let lstm = [w_ih, w_hh, b_ih, b_hh];
+        Self { vs, config: CriticConfig::Lstm(config), head, seq_in, lstm, seq_norm, value }
     }
 }
 
@@ -83,6 +90,10 @@ impl Critic for LstmCritic {
 
     fn head(&self, obs: &Tensor, act: &Tensor, context: &Tensor) -> Tensor {
         self.head.forward(obs, act, context)
+    }
+
+    fn value(&self, obs: &Tensor, context: &Tensor) -> Option<Tensor> {
+        self.value.as_ref().map(|v| v.forward(obs, context))
     }
 
     fn var_store(&self) -> &nn::VarStore {

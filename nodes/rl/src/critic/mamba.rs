@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Tensor};
 
-use super::{linear, Critic, CriticConfig, InstantHead};
+use super::{linear, Critic, CriticConfig, InstantHead, ValueHead};
 use crate::config::{check_count, ConfigError};
 use crate::mamba::{MambaBlock, MambaConfig};
 use crate::obs::OBS_DIM;
@@ -20,11 +20,15 @@ pub struct MambaCriticConfig {
     pub hidden: usize,
     /// The sequence branch's block; its input layer is `d_model` wide.
     pub mamba: MambaConfig,
+    /// A state-value branch and the action value centred on the policy (the module doc of
+    /// [`crate::critic`]); absent in configs from before it: off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub advantage: bool,
 }
 
 impl MambaCriticConfig {
     pub fn paper() -> Self {
-        Self { obs_dim: OBS_DIM, act_dim: 2, hidden: 512, mamba: MambaConfig::paper() }
+        Self { obs_dim: OBS_DIM, act_dim: 2, hidden: 512, mamba: MambaConfig::paper(), advantage: false }
     }
 
     pub fn small() -> Self {
@@ -47,6 +51,7 @@ pub struct MambaCritic {
     seq_in: nn::Linear,
     block: MambaBlock,
     seq_norm: nn::LayerNorm,
+    value: Option<ValueHead>,
 }
 
 impl MambaCritic {
@@ -59,7 +64,9 @@ impl MambaCritic {
         let seq_in = linear(&root / "seq_in", config.obs_dim + config.act_dim, dm);
         let block = MambaBlock::new(&root / "mamba", config.mamba.clone());
         let seq_norm = nn::layer_norm(&root / "seq_norm", vec![dm as i64], Default::default());
-        Self { vs, config: CriticConfig::Mamba(config), head, seq_in, block, seq_norm }
+        // Created last, so the other weights are those of the same seed without it.
+        let value = ValueHead::new(&root, config.advantage, config.obs_dim, config.hidden, dm);
+        Self { vs, config: CriticConfig::Mamba(config), head, seq_in, block, seq_norm, value }
     }
 
     /// The Mamba block (e.g. to switch its scan implementation in a benchmark).
@@ -76,6 +83,10 @@ impl Critic for MambaCritic {
 
     fn head(&self, obs: &Tensor, act: &Tensor, context: &Tensor) -> Tensor {
         self.head.forward(obs, act, context)
+    }
+
+    fn value(&self, obs: &Tensor, context: &Tensor) -> Option<Tensor> {
+        self.value.as_ref().map(|v| v.forward(obs, context))
     }
 
     fn var_store(&self) -> &nn::VarStore {

@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
-use super::{linear, Critic, CriticConfig};
+use super::{linear, Critic, CriticConfig, ValueHead};
 use crate::config::{check_count, ConfigError};
 use crate::obs::OBS_DIM;
 
@@ -17,11 +17,15 @@ pub struct MlpCriticConfig {
     pub hidden: usize,
     /// Hidden layers.
     pub layers: usize,
+    /// A state-value branch and the action value centred on the policy (the module doc of
+    /// [`crate::critic`]); absent in configs from before it: off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub advantage: bool,
 }
 
 impl MlpCriticConfig {
     pub fn paper() -> Self {
-        Self { obs_dim: OBS_DIM, act_dim: 2, hidden: 512, layers: 2 }
+        Self { obs_dim: OBS_DIM, act_dim: 2, hidden: 512, layers: 2, advantage: false }
     }
 
     pub fn small() -> Self {
@@ -42,6 +46,7 @@ pub struct MlpCritic {
     config: CriticConfig,
     layers: Vec<nn::Linear>,
     out: nn::Linear,
+    value: Option<ValueHead>,
 }
 
 impl MlpCritic {
@@ -55,7 +60,8 @@ impl MlpCritic {
             width = config.hidden;
         }
         let out = linear(&root / "out", width, 1);
-        Self { vs, config: CriticConfig::Mlp(config), layers, out }
+        let value = ValueHead::new(&root, config.advantage, config.obs_dim, config.hidden, 0);
+        Self { vs, config: CriticConfig::Mlp(config), layers, out, value }
     }
 }
 
@@ -69,6 +75,11 @@ impl Critic for MlpCritic {
     fn head(&self, obs: &Tensor, act: &Tensor, _context: &Tensor) -> Tensor {
         let x = self.layers.iter().fold(Tensor::cat(&[obs, act], -1), |x, l| l.forward(&x).relu());
         self.out.forward(&x)
+    }
+
+    /// Without a sequence context the value branch sees `s_t` alone.
+    fn value(&self, obs: &Tensor, context: &Tensor) -> Option<Tensor> {
+        self.value.as_ref().map(|v| v.forward(obs, context))
     }
 
     fn var_store(&self) -> &nn::VarStore {

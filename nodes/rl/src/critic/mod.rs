@@ -15,6 +15,15 @@
 //!
 //! All three are strictly causal: `Q_τ` depends on inputs up to `τ` only (tested).
 //!
+//! **Advantage head** (`advantage = true` in any of the three configs; off by default, the
+//! lab's critics): a second, action-free branch gives a state value `V(s)` and the critic's
+//! action value is [`action_value`] `= V(s) + H(s, a) − H(s, ā)`, with `H` the head above
+//! and `ā` the policy's mean action at the same state (the dueling form of Wang et al. 2016,
+//! centred on the policy instead of an average over actions). `H` then learns only from how
+//! the taken action deviates from the policy's, the exploration, while the state's large
+//! value goes to `V`: an action input that correlates with the state (a held level that
+//! the policy changes slowly) cannot stand in for it.
+//!
 //! Back-propagate critic losses with [`crate::scan::backward`] (or [`crate::optim::Adam::
 //! backward_step`], which uses it): on a CPU the Mamba critic's scan is the fused kernel,
 //! whose gradient a plain `loss.backward()` does not reach.
@@ -43,7 +52,14 @@ pub trait Critic: Send + std::fmt::Debug {
     /// from [`Critic::context`] over the same positions.
     fn head(&self, obs: &Tensor, act: &Tensor, context: &Tensor) -> Tensor;
 
-    /// `Q [B, L, 1]` of `(s_t, a_t)` after the history `(s_≤t, a_<t)`.
+    /// The state value `V [B, L, 1]` of a critic with an advantage head (see the module
+    /// doc), from the same inputs as [`Critic::head`] but the action; `None` without one.
+    fn value(&self, _obs: &Tensor, _context: &Tensor) -> Option<Tensor> {
+        None
+    }
+
+    /// The head's `Q [B, L, 1]` of `(s_t, a_t)` after the history `(s_≤t, a_<t)` (for a
+    /// critic with an advantage head the action value is [`action_value`]).
     fn forward(&self, obs: &Tensor, act: &Tensor, prev_act: &Tensor) -> Tensor {
         self.head(obs, act, &self.context(obs, prev_act))
     }
@@ -138,6 +154,25 @@ impl CriticConfig {
         }
     }
 
+    /// Whether the critic has an advantage head (see the module doc).
+    pub fn advantage(&self) -> bool {
+        match self {
+            Self::Mamba(c) => c.advantage,
+            Self::Lstm(c) => c.advantage,
+            Self::Mlp(c) => c.advantage,
+        }
+    }
+
+    /// The same critic with or without an advantage head.
+    pub fn with_advantage(mut self, on: bool) -> Self {
+        match &mut self {
+            Self::Mamba(c) => c.advantage = on,
+            Self::Lstm(c) => c.advantage = on,
+            Self::Mlp(c) => c.advantage = on,
+        }
+        self
+    }
+
     /// A freshly initialised critic on `device` (seed libtorch first for reproducible
     /// weights).
     pub fn build(&self, device: Device) -> Result<Box<dyn Critic>, ConfigError> {
@@ -147,6 +182,17 @@ impl CriticConfig {
             Self::Lstm(c) => Box::new(LstmCritic::new(c.clone(), device)),
             Self::Mlp(c) => Box::new(MlpCritic::new(c.clone(), device)),
         })
+    }
+}
+
+/// The critic's action value of `act` at states whose policy mean action is `centre`
+/// (`[B, L, act_dim]`, treated as a constant): `V + H(act) − H(centre)` with an advantage
+/// head, `H(act)` without one (`centre` unused).
+pub fn action_value(critic: &dyn Critic, obs: &Tensor, act: &Tensor, centre: &Tensor, context: &Tensor) -> Tensor {
+    let q = critic.head(obs, act, context);
+    match critic.value(obs, context) {
+        Some(v) => v + q - critic.head(obs, &centre.detach(), context),
+        None => q,
     }
 }
 
@@ -163,6 +209,34 @@ pub(crate) fn linear(p: nn::Path<'_>, i: usize, o: usize) -> nn::Linear {
     let cfg =
         nn::LinearConfig { ws_init: nn::init::DEFAULT_KAIMING_UNIFORM, bs_init: Some(Init::Const(0.0)), bias: true };
     nn::linear(p, i as i64, o as i64, cfg)
+}
+
+/// The advantage head's state value: `s → Linear → ReLU → LayerNorm`, then `concat(·,
+/// context) → Linear → ReLU → Linear(1)`, the instant head's shape without the action.
+#[derive(Debug)]
+pub(crate) struct ValueHead {
+    instant: nn::Linear,
+    instant_norm: nn::LayerNorm,
+    merge: nn::Linear,
+    out: nn::Linear,
+}
+
+impl ValueHead {
+    /// `Some` when `advantage` (tensor names under `value/`).
+    pub(crate) fn new(root: &nn::Path<'_>, advantage: bool, obs_dim: usize, hidden: usize, context: usize) -> Option<Self> {
+        let p = root / "value";
+        advantage.then(|| Self {
+            instant: linear(&p / "instant", obs_dim, hidden),
+            instant_norm: nn::layer_norm(&p / "instant_norm", vec![hidden as i64], Default::default()),
+            merge: linear(&p / "merge", hidden + context, hidden),
+            out: linear(&p / "out", hidden, 1),
+        })
+    }
+
+    pub(crate) fn forward(&self, obs: &Tensor, context: &Tensor) -> Tensor {
+        let inst = self.instant_norm.forward(&self.instant.forward(obs).relu());
+        self.out.forward(&self.merge.forward(&Tensor::cat(&[&inst, context], -1)).relu())
+    }
 }
 
 /// The instant branch `concat(s, a) → Linear → ReLU → LayerNorm` and the merge

@@ -21,6 +21,10 @@
 //!    in our units by default ([`config::lab_target_entropy`]);
 //! 6. Polyak step of the targets.
 //!
+//! Critics with an advantage head ([`crate::critic`]) are evaluated everywhere above as
+//! [`action_value`], centred on the current actor's mean action `tanh μ_t` (no gradient)
+//! at the same position.
+//!
 //! `r̂` is the reward standardised as configured ([`RewardStandardisation`]) times the
 //! reward scale. Every expectation is over the loss positions (`mask`): burn-in and
 //! padding are excluded, though their inputs still shape the recurrent state.
@@ -44,7 +48,7 @@ use tch::{Device, Kind, Tensor};
 use crate::actor::{squashed_from_noise, Actor, ActorConfig};
 use crate::checkpoint::CheckpointError;
 use crate::config::ConfigError;
-use crate::critic::CriticConfig;
+use crate::critic::{action_value, CriticConfig};
 use crate::ensemble::{masked_mean, Ensemble};
 use crate::optim::Adam;
 use crate::replay::{ReplayBuffer, ReplayError, SampleSpec};
@@ -259,6 +263,9 @@ impl Sac {
         let (mean, log_std, _) = self.actor.forward(&batch.obs, &batch.prev_action, &self.actor.zero_state(b));
         let eps = mean.randn_like();
         let pi = squashed_from_noise(&mean, &log_std, &eps);
+        // Where an advantage head is centred (unused without one).
+        let centre = mean.tanh().detach();
+        let (centre_t, centre_next) = (centre.narrow(1, 0, s), centre.narrow(1, 1, s));
 
         // 2. The target.
         let (y, target_critics) = {
@@ -266,7 +273,7 @@ impl Sac {
             let reward = self.scaled_reward(&batch.reward, &batch.mask).unsqueeze(-1);
             let not_done = (batch.done.ones_like() - &batch.done).unsqueeze(-1);
             let (a_next, logp_next) = if self.config.mean_target {
-                (mean.tanh().narrow(1, 1, s).detach(), pi.log_prob.narrow(1, 1, s).zeros_like())
+                (centre_next.shallow_clone(), pi.log_prob.narrow(1, 1, s).zeros_like())
             } else {
                 (pi.action.narrow(1, 1, s).detach(), pi.log_prob.narrow(1, 1, s).detach())
             };
@@ -274,7 +281,10 @@ impl Sac {
                 .ensemble
                 .targets
                 .iter()
-                .map(|t| t.head(&obs_next, &a_next, &t.context(&obs_all, &batch.prev_action).narrow(1, 1, s)))
+                .map(|t| {
+                    let ctx = t.context(&obs_all, &batch.prev_action).narrow(1, 1, s);
+                    action_value(t.as_ref(), &obs_next, &a_next, &centre_next, &ctx)
+                })
                 .collect();
             let (agg, chosen) = self.config.ensemble.target.aggregate(&q, &mask, &mut self.rng);
             (reward + not_done * gamma * (agg - logp_next * alpha), chosen)
@@ -286,7 +296,8 @@ impl Sac {
         let mut critic_loss = 0.0;
         let mut qs = Vec::with_capacity(self.ensemble.len());
         for (critic, opt) in self.ensemble.critics.iter().zip(&mut self.critic_opts) {
-            let q = critic.forward(&obs_t, &batch.action, &prev_t);
+            let ctx = critic.context(&obs_t, &prev_t);
+            let q = action_value(critic.as_ref(), &obs_t, &batch.action, &centre_t, &ctx);
             let loss = masked_mean(&(&q - &y).square(), &mask);
             opt.zero_grad();
             // Through the fused scans too (scan::fused's doc).
@@ -304,8 +315,13 @@ impl Sac {
         let a_pi = pi.action.narrow(1, 0, s);
         let logp = pi.log_prob.narrow(1, 0, s);
         let min_q = |a: &Tensor| {
-            let q: Vec<Tensor> =
-                self.ensemble.critics.iter().zip(&contexts).map(|(c, ctx)| c.head(&obs_t, a, ctx)).collect();
+            let q: Vec<Tensor> = self
+                .ensemble
+                .critics
+                .iter()
+                .zip(&contexts)
+                .map(|(c, ctx)| action_value(c.as_ref(), &obs_t, a, &centre_t, ctx))
+                .collect();
             Tensor::stack(&q, 0).amin(0, false)
         };
         let q_term = if self.config.mean_actor {

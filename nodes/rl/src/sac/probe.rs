@@ -8,6 +8,7 @@ use serde::Serialize;
 use tch::{Kind, Tensor};
 
 use super::{Sac, SacError};
+use crate::critic::action_value;
 use crate::ensemble::masked_mean;
 use crate::replay::ReplayBuffer;
 
@@ -59,16 +60,22 @@ impl Sac {
             let obs = self.actor.normalise(&batch.obs).narrow(1, 0, s);
             let prev = batch.prev_action.narrow(1, 0, s);
             let contexts: Vec<Tensor> = self.ensemble.critics.iter().map(|c| c.context(&obs, &prev)).collect();
+            let (mean, _, _) = self.actor.forward(&batch.obs, &batch.prev_action, &self.actor.zero_state(b));
+            let centre = mean.narrow(1, 0, s).tanh();
             for (sum, u) in sums.iter_mut().zip(&grid) {
                 let a = batch.action.full_like(*u);
-                let q: Vec<Tensor> =
-                    self.ensemble.critics.iter().zip(&contexts).map(|(c, ctx)| c.head(&obs, &a, ctx)).collect();
+                let q: Vec<Tensor> = self
+                    .ensemble
+                    .critics
+                    .iter()
+                    .zip(&contexts)
+                    .map(|(c, ctx)| action_value(c.as_ref(), &obs, &a, &centre, ctx))
+                    .collect();
                 let q = Tensor::stack(&q, 0);
                 sum.0 += masked_mean(&q.amin(0, false), &mask).double_value(&[]);
                 sum.1 += masked_mean(&q.mean_dim(0, false, Kind::Float), &mask).double_value(&[]);
             }
-            let (mean, _, _) = self.actor.forward(&batch.obs, &batch.prev_action, &self.actor.zero_state(b));
-            let sym = mean.narrow(1, 0, s).tanh().mean_dim(-1, true, Kind::Float);
+            let sym = centre.mean_dim(-1, true, Kind::Float);
             policy += masked_mean(&sym, &mask).double_value(&[]);
             states += batch.mask.sum(Kind::Double).double_value(&[]);
         }
