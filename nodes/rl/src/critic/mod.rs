@@ -223,7 +223,13 @@ pub(crate) struct ValueHead {
 
 impl ValueHead {
     /// `Some` when `advantage` (tensor names under `value/`).
-    pub(crate) fn new(root: &nn::Path<'_>, advantage: bool, obs_dim: usize, hidden: usize, context: usize) -> Option<Self> {
+    pub(crate) fn new(
+        root: &nn::Path<'_>,
+        advantage: bool,
+        obs_dim: usize,
+        hidden: usize,
+        context: usize,
+    ) -> Option<Self> {
         let p = root / "value";
         advantage.then(|| Self {
             instant: linear(&p / "instant", obs_dim, hidden),
