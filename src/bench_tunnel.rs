@@ -36,7 +36,7 @@ fn spawn(name: &str, bin_name: &str, dir: &Path, ep: &str, config: &str) -> anyh
     std::fs::write(&cfg, config)?;
     let mut cmd = tokio::process::Command::new(bin(bin_name)?);
     // Killed, this bench must not leave the nodes running (kill_on_drop needs a drop).
-    crate::supervisor::set_parent_death_signal(cmd.as_std_mut());
+    react_graph::supervisor::set_parent_death_signal(cmd.as_std_mut());
     cmd.arg("--node-config")
         .arg(&cfg)
         .args(["--connect", ep, "--node-name", name])

@@ -18,7 +18,7 @@ use serde_json::json;
 
 use crate::checks::{check, Check, Judging};
 use crate::inspect::open_tool_bus;
-use crate::manifest::Manifest;
+use react_graph::manifest::Manifest;
 
 pub struct CheckOptions<'a> {
     pub manifest: &'a Path,
@@ -69,7 +69,7 @@ pub async fn check_rig(opts: CheckOptions<'_>) -> anyhow::Result<bool> {
     // discover the nodes by gossip before their liveliness tokens are visible).
     let args =
         BusArgs { connect: m.bus.connect.clone(), mode: Some(react_runtime::Mode::Client), ..BusArgs::default() };
-    let args = crate::access::tool_args(&m, args, crate::access::OBSERVER);
+    let args = react_graph::access::tool_args(&m, args, react_graph::access::OBSERVER);
     let bus = open_tool_bus(&args).await?;
     let result = run_checks(&bus, &rig, lockstep, opts.seconds, opts.judging).await;
     bus.close(Duration::from_secs(2)).await.ok();

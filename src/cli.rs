@@ -8,7 +8,9 @@ use clap::{Parser, Subcommand};
 use react_runtime::BusArgs;
 
 use crate::commands::{bench_cmd, estop_cmd, export_cmd, on_tool_bus, record_cmd, schema_cmd, seconds, signalled};
-use crate::{access, check_rig, checks, conductor, faults, inspect, play, report, supervisor};
+use crate::{check_rig, checks, faults, inspect, play};
+use react_conductor::report;
+use react_graph::{access, supervisor};
 
 /// REACT-rs: real-time RL flow control over a zenoh node graph.
 #[derive(Debug, Parser)]
@@ -432,8 +434,8 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             supervisor::up(supervisor::UpOptions { manifest, host, endpoint, check }).await
         }
         Cmd::Run { scenario, deploy, out, seed, sets, endpoint, check, no_report } => {
-            let opts = conductor::RunOptions { scenario, deploy, out, seed, sets, endpoint, check, no_report };
-            conductor::run(opts).await
+            let opts = react_conductor::RunOptions { scenario, deploy, out, seed, sets, endpoint, check, no_report };
+            react_conductor::run(opts).await
         }
         Cmd::Reproduce { budget, out, deploy, scenarios, endpoint, jobs, check, fresh } => {
             let o = crate::reproduce::ReproduceOptions { budget, out, deploy, scenarios, endpoint, jobs, check, fresh };

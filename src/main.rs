@@ -4,25 +4,16 @@
 //! conductor, and `report`), live monitoring (`tap`, `topics`, `nodes`, `pub`),
 //! recordings (`info`, `export`) and benchmarks (`bench`). It never links libtorch.
 
-mod access;
 mod bench_bus;
 mod bench_tunnel;
 mod check_rig;
 mod checks;
 mod cli;
 mod commands;
-mod conductor;
-mod derive;
 mod faults;
 mod inspect;
-mod manifest;
-mod plan;
 mod play;
-mod progress;
-mod report;
 mod reproduce;
-mod scenario;
-mod supervisor;
 
 use std::process::ExitCode;
 

@@ -186,7 +186,7 @@ impl Harness {
         let log = std::fs::File::create(dir.path().join("up.log"))?;
         let mut up = Command::new(std::env::current_exe().context("locating the react binary")?);
         // This process killed (Ctrl-C twice, SIGKILL) must not leave the graph running.
-        crate::supervisor::set_parent_death_signal(&mut up);
+        react_graph::supervisor::set_parent_death_signal(&mut up);
         let supervisor = up
             .arg("up")
             .arg(&manifest)

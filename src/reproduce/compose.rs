@@ -14,7 +14,7 @@ use serde::Deserialize;
 
 use super::runner::Stamp;
 use super::stages::{Layout, ABLATIONS, SWEEP_SPEEDS};
-use crate::report::ReportJson;
+use react_conductor::report::ReportJson;
 
 /// The paper's Table "Benchmark of REACT against model-based baselines" (15 m/s, tunnel):
 /// controller, St_max, ΔD %, ΔP %, P_act % of the power saved, E_net J per 10 min.

@@ -274,7 +274,7 @@ fn last_line(path: &Path) -> String {
 /// Writes a copy of `deploy` whose policy server starts with `checkpoint` (deterministic
 /// or sampling), with `base_dir` so its relative paths still resolve; then validates it.
 pub fn policy_manifest(deploy: &Path, checkpoint: &Path, deterministic: bool, out: &Path) -> anyhow::Result<()> {
-    let checked = crate::manifest::Manifest::load(deploy)?;
+    let checked = react_graph::manifest::Manifest::load(deploy)?;
     let text = std::fs::read_to_string(deploy).with_context(|| format!("reading {}", deploy.display()))?;
     let mut raw: Table = toml::from_str(&text).with_context(|| format!("parsing {}", deploy.display()))?;
     let base = std::path::absolute(&checked.dir).unwrap_or(checked.dir.clone());
@@ -294,7 +294,7 @@ pub fn policy_manifest(deploy: &Path, checkpoint: &Path, deterministic: bool, ou
         std::fs::create_dir_all(dir)?;
     }
     std::fs::write(out, toml::to_string(&raw)?).with_context(|| format!("writing {}", out.display()))?;
-    crate::manifest::Manifest::load(out)?;
+    react_graph::manifest::Manifest::load(out)?;
     Ok(())
 }
 

@@ -222,7 +222,7 @@ pub(crate) struct ValueHead {
 }
 
 impl ValueHead {
-    /// `Some` when `advantage` (tensor names under `value/`).
+    /// `Some` when `advantage` (tensor names under `value.`).
     pub(crate) fn new(
         root: &nn::Path<'_>,
         advantage: bool,

@@ -97,7 +97,7 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<ExitCode> {
     std::fs::write(&deploy_path, &derived.text)?;
     if let Some(dir) = &derived.access {
         // Nodes the run adds (a logger) join an authenticated bus as themselves too.
-        let graph = crate::manifest::Manifest::load(&deploy_path)?;
+        let graph = react_graph::manifest::Manifest::load(&deploy_path)?;
         let users: Vec<String> = graph.nodes.iter().map(|n| n.name.clone()).collect();
         let added = react_runtime::ensure_identities(dir, &users)?;
         if !added.is_empty() {
@@ -213,7 +213,7 @@ struct Links {
 async fn join(derived: &Derived, graph: &mut Graph, shutdown: &Shutdown) -> anyhow::Result<Links> {
     let args = BusArgs {
         access: derived.access.clone(),
-        user: derived.access.as_ref().map(|_| crate::access::CONDUCTOR.to_string()),
+        user: derived.access.as_ref().map(|_| react_graph::access::CONDUCTOR.to_string()),
         ..BusArgs::connect_to(derived.endpoint.clone(), Mode::Client)
     };
     let deadline = Instant::now() + Duration::from_secs(30);

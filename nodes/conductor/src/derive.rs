@@ -14,9 +14,9 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use toml::{Table, Value};
 
-use crate::manifest::Manifest;
 use crate::plan::Phase;
 use crate::scenario::{ClockChoice, PhaseKind, Protocol, Scenario};
+use react_graph::manifest::Manifest;
 
 /// The node name the conductor joins the bus as.
 pub const CONDUCTOR: &str = "conductor";
@@ -269,7 +269,7 @@ mod tests {
     /// The manifest derived from `deploy` (deploy/sim.toml by default) for the paired
     /// benchmark with `sets`.
     fn derived(deploy: Option<&Path>, sets: &[String]) -> anyhow::Result<Table> {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         let scenario = Scenario::load(&root.join("scenarios/paired-benchmark.toml"), sets).unwrap();
         let phases = plan::expand(&scenario).unwrap();
         let dir = tempfile::tempdir().unwrap();
@@ -306,7 +306,7 @@ mod tests {
 
     #[test]
     fn a_misspelt_setting_of_an_edited_node_fails_the_derivation_naming_the_node() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+        let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
         let text = std::fs::read_to_string(root.join("deploy/sim.toml")).unwrap();
         let typo = text.replacen("deadline_ms = 8", "deadline_msec = 8", 1);
         assert_ne!(typo, text);

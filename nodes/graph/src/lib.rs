@@ -1,0 +1,10 @@
+//! The node graph a deploy manifest describes, as the `react` CLI and the conductor use it:
+//!
+//! - [`manifest`]: the manifest file (hosts, nodes, bus, supervision), checked field by
+//!   field before anything starts;
+//! - [`access`]: the authenticated bus's identities and rights, derived from the graph;
+//! - [`supervisor`]: `react up`, this host's nodes as supervised child processes.
+
+pub mod access;
+pub mod manifest;
+pub mod supervisor;
