@@ -89,6 +89,59 @@ pub fn derive(
     if let Some(ep) = endpoint {
         checked.override_endpoint(ep)?;
     }
+    let mut raw = raw_manifest(deploy, &checked, endpoint)?;
+    let endpoint = checked.bus.connect.first().cloned().context("the manifest lists no bus endpoint")?;
+    let nodes = raw.entry("node").or_insert_with(|| Value::Array(Vec::new()));
+    let nodes = nodes.as_array_mut().context("`node` must be an array of tables")?;
+    let roles = Roles::find(nodes, deploy, scenario)?;
+    let rig = rig_of(&nodes[roles.server]);
+    let lockstep = lockstep(scenario, nodes, roles.sim, deploy)?;
+    roles.check_phases(phases, deploy)?;
+
+    let logger = logger_node(nodes);
+    edit_config(table(nodes, logger, "logger")?, deploy, |c: &mut LoggerConfig| {
+        c.dir = absolute(run_dir.parent().unwrap_or(Path::new(".")));
+        c.run = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    })?;
+    start_server_at_neutral(table(nodes, roles.server, "policy-server")?, deploy, run_dir)?;
+    if lockstep {
+        edit_config(table(nodes, roles.bridge, "actuator-bridge")?, deploy, bridge_for_lockstep)?;
+    }
+    let loop_nodes: Vec<String> = [Some(logger), Some(roles.server), Some(roles.bridge), roles.learner, roles.piv]
+        .into_iter()
+        .flatten()
+        .filter_map(|i| nodes[i].as_table().map(name_of))
+        .collect();
+    let mut wait_for = loop_nodes.clone();
+    let simulator = match roles.sim {
+        Some(i) => {
+            let t = table(nodes, i, "wake-sim")?;
+            edit_config(t, deploy, |c: &mut WakeSimConfig| {
+                simulator_for_run(c, scenario, phases, lockstep, &loop_nodes)
+            })?;
+            wait_for.push(name_of(t));
+            Some(name_of(t))
+        }
+        None => {
+            if scenario.simulator_model.is_some() {
+                eprintln!("react run: simulator_model is ignored: {} has no simulator node", deploy.display());
+            }
+            None
+        }
+    };
+    let text = format!(
+        "# Derived by `react run` from {} for scenario {:?}: the manifest this run started.\n{}",
+        deploy.display(),
+        scenario.name,
+        toml::to_string_pretty(&raw).context("writing the derived manifest")?
+    );
+    let access = checked.access_dir().map(|d| std::path::absolute(&d).unwrap_or(d));
+    Ok(Derived { text, rig, endpoint, simulator, lockstep, wait_for, grace_ms: checked.supervisor.grace_ms, access })
+}
+
+/// The user's manifest as a table, with its base directory made explicit (the derived
+/// manifest lives elsewhere) and the bus endpoint overridden if asked.
+fn raw_manifest(deploy: &Path, checked: &Manifest, endpoint: Option<&str>) -> anyhow::Result<Table> {
     let text = std::fs::read_to_string(deploy).with_context(|| format!("reading {}", deploy.display()))?;
     let mut raw: Table = toml::from_str(&text).with_context(|| format!("parsing {}", deploy.display()))?;
     let base = std::path::absolute(checked.dir.clone()).unwrap_or(checked.dir.clone());
@@ -102,43 +155,75 @@ pub fn derive(
             }
         }
     }
-    let endpoint = checked.bus.connect.first().cloned().context("the manifest lists no bus endpoint")?;
-    let nodes = raw.entry("node").or_insert_with(|| Value::Array(Vec::new()));
-    let nodes = nodes.as_array_mut().context("`node` must be an array of tables")?;
-    let find =
-        |nodes: &Vec<Value>, bin: &str| nodes.iter().position(|n| n.as_table().is_some_and(|t| bin_of(t) == bin));
-    let sim = find(nodes, "react-wake-sim");
-    let server = find(nodes, "react-policy-server");
-    let bridge = find(nodes, "react-actuator-bridge");
-    let learner = find(nodes, "react-learner");
-    let piv = find(nodes, "react-piv-trigger");
-    let Some(server) = server else {
-        bail!(
-            "{}: react run needs a policy-server node (bin = \"react-policy-server\") to switch controllers",
-            deploy.display()
-        );
-    };
-    if bridge.is_none() {
-        bail!("{}: no actuator-bridge node: the flaps are never driven without the safety envelope", deploy.display());
-    }
-    if scenario.protocol == Protocol::Episodes && learner.is_none() {
-        bail!("{}: protocol \"episodes\" needs a learner node (bin = \"react-learner\")", deploy.display());
-    }
-    if scenario.piv.is_some() && piv.is_none() {
-        bail!("{}: the scenario asks for PIV bursts ([piv]) but the deploy has no piv-trigger node", deploy.display());
-    }
-    // The rig every node of the loop is configured for.
-    let rig = nodes[server]
-        .as_table()
-        .and_then(|t| t.get("config"))
-        .and_then(|c| c.get("rig"))
-        .and_then(Value::as_str)
-        .unwrap_or("sim0")
-        .to_string();
+    Ok(raw)
+}
 
-    let sim_pxi =
-        sim.and_then(|i| nodes[i].as_table()).and_then(|t| t.get("config")).is_some_and(|c| c.get("pxi").is_some());
-    let lockstep = match (scenario.clock, sim) {
+/// Where the nodes a run drives are in the manifest's `node` array.
+struct Roles {
+    sim: Option<usize>,
+    server: usize,
+    bridge: usize,
+    learner: Option<usize>,
+    piv: Option<usize>,
+}
+
+impl Roles {
+    /// Finds them by binary and refuses a graph the scenario's protocol cannot run on.
+    fn find(nodes: &[Value], deploy: &Path, scenario: &Scenario) -> anyhow::Result<Self> {
+        let find = |bin: &str| nodes.iter().position(|n| n.as_table().is_some_and(|t| bin_of(t) == bin));
+        let (sim, learner, piv) = (find("react-wake-sim"), find("react-learner"), find("react-piv-trigger"));
+        let Some(server) = find("react-policy-server") else {
+            bail!(
+                "{}: react run needs a policy-server node (bin = \"react-policy-server\") to switch controllers",
+                deploy.display()
+            );
+        };
+        let Some(bridge) = find("react-actuator-bridge") else {
+            bail!(
+                "{}: no actuator-bridge node: the flaps are never driven without the safety envelope",
+                deploy.display()
+            );
+        };
+        if scenario.protocol == Protocol::Episodes && learner.is_none() {
+            bail!("{}: protocol \"episodes\" needs a learner node (bin = \"react-learner\")", deploy.display());
+        }
+        if scenario.piv.is_some() && piv.is_none() {
+            bail!(
+                "{}: the scenario asks for PIV bursts ([piv]) but the deploy has no piv-trigger node",
+                deploy.display()
+            );
+        }
+        Ok(Self { sim, server, bridge, learner, piv })
+    }
+
+    /// Refuses phases this graph cannot run.
+    fn check_phases(&self, phases: &[Phase], deploy: &Path) -> anyhow::Result<()> {
+        if self.sim.is_none() && phases.iter().any(|p| p.no_flaps) {
+            bail!(
+                "{}: no-flaps phases need the simulator (a tunnel cannot remove its flaps between phases)",
+                deploy.display()
+            );
+        }
+        if phases.iter().any(|p| p.kind == PhaseKind::Update) && self.learner.is_none() {
+            bail!("update phases need a learner node");
+        }
+        Ok(())
+    }
+}
+
+fn table<'a>(nodes: &'a mut [Value], i: usize, what: &str) -> anyhow::Result<&'a mut Table> {
+    nodes[i].as_table_mut().with_context(|| format!("{what} node is not a table"))
+}
+
+/// The rig every node of the loop is configured for: the policy server's.
+fn rig_of(server: &Value) -> String {
+    server.get("config").and_then(|c| c.get("rig")).and_then(Value::as_str).unwrap_or("sim0").to_string()
+}
+
+/// Whether the run ticks in lockstep: the scenario's clock against what the graph can do.
+fn lockstep(scenario: &Scenario, nodes: &[Value], sim: Option<usize>, deploy: &Path) -> anyhow::Result<bool> {
+    let sim_pxi = sim.and_then(|i| nodes[i].get("config")).is_some_and(|c| c.get("pxi").is_some());
+    Ok(match (scenario.clock, sim) {
         (ClockChoice::Auto, Some(_)) => !sim_pxi,
         (ClockChoice::Auto, None) | (ClockChoice::Realtime, _) => false,
         (ClockChoice::Lockstep, None) => {
@@ -151,109 +236,77 @@ pub fn derive(
             bail!("{}: the simulator emulates the PXI here, which runs on the real-time clock only", deploy.display())
         }
         (ClockChoice::Lockstep, Some(_)) => true,
-    };
-    if sim.is_none() && phases.iter().any(|p| p.no_flaps) {
-        bail!(
-            "{}: no-flaps phases need the simulator (a tunnel cannot remove its flaps between phases)",
-            deploy.display()
-        );
-    }
+    })
+}
 
-    // Logger: present, writing into the run folder.
-    let logger = match find(nodes, "react-logger") {
-        Some(i) => i,
-        None => {
-            let mut t = Table::new();
-            t.insert("name".into(), Value::String("logger".into()));
-            t.insert("bin".into(), Value::String("react-logger".into()));
-            t.insert("required".into(), Value::Boolean(true));
-            nodes.push(Value::Table(t));
-            nodes.len() - 1
+/// The logger node's index, a required one added when the manifest has none.
+fn logger_node(nodes: &mut Vec<Value>) -> usize {
+    if let Some(i) = nodes.iter().position(|n| n.as_table().is_some_and(|t| bin_of(t) == "react-logger")) {
+        return i;
+    }
+    let mut t = Table::new();
+    t.insert("name".into(), Value::String("logger".into()));
+    t.insert("bin".into(), Value::String("react-logger".into()));
+    t.insert("required".into(), Value::Boolean(true));
+    nodes.push(Value::Table(t));
+    nodes.len() - 1
+}
+
+/// The policy server starts at neutral; its replay baseline plays the commands the
+/// conductor writes into the run folder.
+fn start_server_at_neutral(t: &mut Table, deploy: &Path, run_dir: &Path) -> anyhow::Result<()> {
+    let name = name_of(t);
+    let c = node_config(t, &name, deploy)?;
+    c.insert("controller".into(), Value::String("neutral".into()));
+    let baselines = c.entry("baselines").or_insert_with(|| Value::Table(Table::new()));
+    let replay = baselines
+        .as_table_mut()
+        .context("policy-server: baselines is not a table")?
+        .entry("replay")
+        .or_insert_with(|| Value::Table(Table::new()));
+    replay
+        .as_table_mut()
+        .context("policy-server: baselines.replay is not a table")?
+        .insert("dir".into(), Value::String(absolute(run_dir).to_string_lossy().into_owned()));
+    Ok(())
+}
+
+fn bridge_for_lockstep(c: &mut ActuatorBridgeConfig) {
+    // In lockstep rig time stands still while the loop waits: a wall-clock deadline there
+    // would only turn a slow machine into held ticks.
+    c.deadline_ms = c.deadline_ms.max(5_000);
+    c.source_timeout_ms = c.source_timeout_ms.max(600_000);
+    // Lockstep ticks as fast as the loop answers: a per-second frame limit would only
+    // slow the run down.
+    c.max_frame_rate_hz = 0;
+    // The envelope's hold runs in rig time there, which is the tick count.
+    c.envelope.neutral_within_ms = 0;
+}
+
+/// The simulator on the run's clock, model, first speed and seed, waiting for the loop's
+/// nodes and the conductor before its first tick.
+fn simulator_for_run(
+    c: &mut WakeSimConfig,
+    scenario: &Scenario,
+    phases: &[Phase],
+    lockstep: bool,
+    loop_nodes: &[String],
+) {
+    c.clock = if lockstep { Clock::Lockstep } else { Clock::Realtime };
+    if let Some(model) = scenario.simulator_model {
+        c.model.model = model;
+    }
+    if let Some(first) = phases.first() {
+        c.u_inf_mps = first.u_inf_mps;
+        c.seed = first.reset_seed.unwrap_or(scenario.seed);
+    }
+    for n in loop_nodes.iter().chain(std::iter::once(&CONDUCTOR.to_string())) {
+        if !c.start_after.contains(n) {
+            c.start_after.push(n.clone());
         }
-    };
-    let run_parent = run_dir.parent().unwrap_or(Path::new("."));
-    let run_name = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let t = nodes[logger].as_table_mut().context("logger node is not a table")?;
-    edit_config(t, deploy, |c: &mut LoggerConfig| {
-        c.dir = absolute(run_parent);
-        c.run = run_name;
-    })?;
-    {
-        let t = nodes[server].as_table_mut().context("policy-server node is not a table")?;
-        let name = name_of(t);
-        let c = node_config(t, &name, deploy)?;
-        c.insert("controller".into(), Value::String("neutral".into()));
-        // Replay phases play the commands the conductor writes into the run directory.
-        let baselines = c.entry("baselines").or_insert_with(|| Value::Table(Table::new()));
-        let replay = baselines
-            .as_table_mut()
-            .context("policy-server: baselines is not a table")?
-            .entry("replay")
-            .or_insert_with(|| Value::Table(Table::new()));
-        replay
-            .as_table_mut()
-            .context("policy-server: baselines.replay is not a table")?
-            .insert("dir".into(), Value::String(absolute(run_dir).to_string_lossy().into_owned()));
     }
-    if lockstep {
-        let t = nodes[bridge.context("bridge")?].as_table_mut().context("actuator-bridge node is not a table")?;
-        edit_config(t, deploy, |c: &mut ActuatorBridgeConfig| {
-            // In lockstep rig time stands still while the loop waits: a wall-clock
-            // deadline there would only turn a slow machine into held ticks.
-            c.deadline_ms = c.deadline_ms.max(5_000);
-            c.source_timeout_ms = c.source_timeout_ms.max(600_000);
-            // Lockstep ticks as fast as the loop answers: a per-second frame limit
-            // would only slow the run down.
-            c.max_frame_rate_hz = 0;
-            // The envelope's hold runs in rig time there, which is the tick count.
-            c.envelope.neutral_within_ms = 0;
-        })?;
-    }
-    let loop_nodes: Vec<String> = [Some(logger), Some(server), bridge, learner, piv]
-        .into_iter()
-        .flatten()
-        .filter_map(|i| nodes[i].as_table().map(name_of))
-        .collect();
-    let mut simulator = None;
-    if let Some(i) = sim {
-        let t = nodes[i].as_table_mut().context("wake-sim node is not a table")?;
-        simulator = Some(name_of(t));
-        edit_config(t, deploy, |c: &mut WakeSimConfig| {
-            c.clock = if lockstep { Clock::Lockstep } else { Clock::Realtime };
-            if let Some(model) = scenario.simulator_model {
-                c.model.model = model;
-            }
-            if let Some(first) = phases.first() {
-                c.u_inf_mps = first.u_inf_mps;
-                c.seed = first.reset_seed.unwrap_or(scenario.seed);
-            }
-            for n in loop_nodes.iter().chain(std::iter::once(&CONDUCTOR.to_string())) {
-                if !c.start_after.contains(n) {
-                    c.start_after.push(n.clone());
-                }
-            }
-            // The run's nodes (a learner loading libtorch) may take a while to come up.
-            c.start_timeout_ms = c.start_timeout_ms.max(120_000);
-        })?;
-    }
-    if sim.is_none() && scenario.simulator_model.is_some() {
-        eprintln!("react run: simulator_model is ignored: {} has no simulator node", deploy.display());
-    }
-    let mut wait_for = loop_nodes;
-    if let Some(s) = &simulator {
-        wait_for.push(s.clone());
-    }
-    if phases.iter().any(|p| p.kind == PhaseKind::Update) && learner.is_none() {
-        bail!("update phases need a learner node");
-    }
-    let text = format!(
-        "# Derived by `react run` from {} for scenario {:?}: the manifest this run started.\n{}",
-        deploy.display(),
-        scenario.name,
-        toml::to_string_pretty(&raw).context("writing the derived manifest")?
-    );
-    let access = checked.access_dir().map(|d| std::path::absolute(&d).unwrap_or(d));
-    Ok(Derived { text, rig, endpoint, simulator, lockstep, wait_for, grace_ms: checked.supervisor.grace_ms, access })
+    // The run's nodes (a learner loading libtorch) may take a while to come up.
+    c.start_timeout_ms = c.start_timeout_ms.max(120_000);
 }
 
 pub fn absolute(p: &Path) -> PathBuf {
