@@ -45,7 +45,7 @@ use serde::Serialize;
 use tch::nn::{self, Init};
 use tch::{Device, Kind, Tensor};
 
-use crate::actor::{squashed_from_noise, Actor, ActorConfig};
+use crate::actor::{squashed_from_noise, Actor, ActorConfig, Sample};
 use crate::checkpoint::CheckpointError;
 use crate::config::ConfigError;
 use crate::critic::{action_value, CriticConfig};
@@ -245,60 +245,101 @@ impl Sac {
             moved = batch.to_device(self.device());
             &moved
         };
-        let (b, s) = batch.dims();
         let transitions = batch.mask.sum(Kind::Double).double_value(&[]);
         if transitions < 0.5 {
             return Err(SacError::Batch("no transition has mask 1".into()));
         }
-        let mask = batch.mask.unsqueeze(-1);
+        let alpha = self.alpha();
+        let v = self.policy_over(batch);
+        let (y, target_critics) = self.target(batch, &v, alpha);
+        let (critic_loss, qs) = self.critic_step(batch, &v, &y);
+        let actor = self.actor_step(batch, &v, alpha);
+        let mean_logp = self.temperature_step(&v);
+        // 6. The targets.
+        self.ensemble.soft_update(self.config.tau);
+        self.updates += 1;
+
+        let stack = Tensor::stack(&qs, 0);
+        let q_std =
+            if qs.len() > 1 { masked_mean(&stack.std_dim(0, false, false), &v.mask).double_value(&[]) } else { 0.0 };
+        Ok(UpdateStats {
+            update: self.updates,
+            critic_loss,
+            actor_loss: actor.loss,
+            alpha,
+            entropy: -mean_logp,
+            mean_q: masked_mean(&stack.mean_dim(0, false, Kind::Float), &v.mask).double_value(&[]),
+            q_std,
+            target_mean: masked_mean(&y, &v.mask).double_value(&[]),
+            bc_loss: actor.bc,
+            mean_penalty: actor.mean_penalty,
+            target_critics,
+            transitions: transitions as u64,
+        })
+    }
+
+    /// 1. The policy over all S + 1 positions, and the batch's views the steps share.
+    fn policy_over(&self, batch: &Batch) -> Views {
+        let (b, s) = batch.dims();
         // The critics see what the actor sees: observations through its normaliser (the
         // actor normalises its raw input itself).
         let obs_all = self.actor.normalise(&batch.obs).detach();
-        let (obs_t, prev_t) = (obs_all.narrow(1, 0, s), batch.prev_action.narrow(1, 0, s));
-        let obs_next = obs_all.narrow(1, 1, s);
-        let alpha = self.alpha();
-        let gamma = self.config.gamma;
-
-        // 1. The policy over all S + 1 positions.
         let (mean, log_std, _) = self.actor.forward(&batch.obs, &batch.prev_action, &self.actor.zero_state(b));
         let eps = mean.randn_like();
         let pi = squashed_from_noise(&mean, &log_std, &eps);
         // Where an advantage head is centred (unused without one).
         let centre = mean.tanh().detach();
-        let (centre_t, centre_next) = (centre.narrow(1, 0, s), centre.narrow(1, 1, s));
+        Views {
+            s,
+            mask: batch.mask.unsqueeze(-1),
+            obs_t: obs_all.narrow(1, 0, s),
+            prev_t: batch.prev_action.narrow(1, 0, s),
+            obs_next: obs_all.narrow(1, 1, s),
+            obs_all,
+            centre_t: centre.narrow(1, 0, s),
+            centre_next: centre.narrow(1, 1, s),
+            mean,
+            log_std,
+            eps,
+            pi,
+        }
+    }
 
-        // 2. The target.
-        let (y, target_critics) = {
-            let _g = tch::no_grad_guard();
-            let reward = self.scaled_reward(&batch.reward, &batch.mask).unsqueeze(-1);
-            let not_done = (batch.done.ones_like() - &batch.done).unsqueeze(-1);
-            let (a_next, logp_next) = if self.config.mean_target {
-                (centre_next.shallow_clone(), pi.log_prob.narrow(1, 1, s).zeros_like())
-            } else {
-                (pi.action.narrow(1, 1, s).detach(), pi.log_prob.narrow(1, 1, s).detach())
-            };
-            let q: Vec<Tensor> = self
-                .ensemble
-                .targets
-                .iter()
-                .map(|t| {
-                    let ctx = t.context(&obs_all, &batch.prev_action).narrow(1, 1, s);
-                    action_value(t.as_ref(), &obs_next, &a_next, &centre_next, &ctx)
-                })
-                .collect();
-            let (agg, chosen) = self.config.ensemble.target.aggregate(&q, &mask, &mut self.rng);
-            (reward + not_done * gamma * (agg - logp_next * alpha), chosen)
+    /// 2. The target `y` (no gradient) and which target critics the aggregation chose.
+    fn target(&mut self, batch: &Batch, v: &Views, alpha: f64) -> (Tensor, Vec<usize>) {
+        let _g = tch::no_grad_guard();
+        let s = v.s;
+        let reward = self.scaled_reward(&batch.reward, &batch.mask).unsqueeze(-1);
+        let not_done = (batch.done.ones_like() - &batch.done).unsqueeze(-1);
+        let (a_next, logp_next) = if self.config.mean_target {
+            (v.centre_next.shallow_clone(), v.pi.log_prob.narrow(1, 1, s).zeros_like())
+        } else {
+            (v.pi.action.narrow(1, 1, s).detach(), v.pi.log_prob.narrow(1, 1, s).detach())
         };
+        let q: Vec<Tensor> = self
+            .ensemble
+            .targets
+            .iter()
+            .map(|t| {
+                let ctx = t.context(&v.obs_all, &batch.prev_action).narrow(1, 1, s);
+                action_value(t.as_ref(), &v.obs_next, &a_next, &v.centre_next, &ctx)
+            })
+            .collect();
+        let (agg, chosen) = self.config.ensemble.target.aggregate(&q, &v.mask, &mut self.rng);
+        (reward + not_done * self.config.gamma * (agg - logp_next * alpha), chosen)
+    }
 
-        // 3. The critics, one backward each (their parameters are disjoint, so this is
-        // the gradient of the mean loss, with a peak memory of one critic's graph).
+    /// 3. The critics, one backward each (their parameters are disjoint, so this is the
+    /// gradient of the mean loss, with a peak memory of one critic's graph): the mean
+    /// loss and each critic's Q (detached).
+    fn critic_step(&mut self, batch: &Batch, v: &Views, y: &Tensor) -> (f64, Vec<Tensor>) {
         let n = self.ensemble.len() as f64;
         let mut critic_loss = 0.0;
         let mut qs = Vec::with_capacity(self.ensemble.len());
         for (critic, opt) in self.ensemble.critics.iter().zip(&mut self.critic_opts) {
-            let ctx = critic.context(&obs_t, &prev_t);
-            let q = action_value(critic.as_ref(), &obs_t, &batch.action, &centre_t, &ctx);
-            let loss = masked_mean(&(&q - &y).square(), &mask);
+            let ctx = critic.context(&v.obs_t, &v.prev_t);
+            let q = action_value(critic.as_ref(), &v.obs_t, &batch.action, &v.centre_t, &ctx);
+            let loss = masked_mean(&(&q - y).square(), &v.mask);
             opt.zero_grad();
             // Through the fused scans too (scan::fused's doc).
             crate::scan::backward(&(&loss / n));
@@ -306,46 +347,53 @@ impl Sac {
             critic_loss += loss.double_value(&[]) / n;
             qs.push(q.detach());
         }
+        (critic_loss, qs)
+    }
 
-        // 4. The actor against the updated critics.
+    /// 4. The actor against the updated critics.
+    fn actor_step(&mut self, batch: &Batch, v: &Views, alpha: f64) -> ActorTerms {
+        let s = v.s;
         let contexts: Vec<Tensor> = {
             let _g = tch::no_grad_guard();
-            self.ensemble.critics.iter().map(|c| c.context(&obs_t, &prev_t)).collect()
+            self.ensemble.critics.iter().map(|c| c.context(&v.obs_t, &v.prev_t)).collect()
         };
-        let a_pi = pi.action.narrow(1, 0, s);
-        let logp = pi.log_prob.narrow(1, 0, s);
+        let a_pi = v.pi.action.narrow(1, 0, s);
+        let logp = v.pi.log_prob.narrow(1, 0, s);
         let min_q = |a: &Tensor| {
             let q: Vec<Tensor> = self
                 .ensemble
                 .critics
                 .iter()
                 .zip(&contexts)
-                .map(|(c, ctx)| action_value(c.as_ref(), &obs_t, a, &centre_t, ctx))
+                .map(|(c, ctx)| action_value(c.as_ref(), &v.obs_t, a, &v.centre_t, ctx))
                 .collect();
             Tensor::stack(&q, 0).amin(0, false)
         };
         let q_term = if self.config.mean_actor {
-            q_at_mean(min_q, &mean.narrow(1, 0, s), &log_std.narrow(1, 0, s), &eps.narrow(1, 0, s))
+            q_at_mean(min_q, &v.mean.narrow(1, 0, s), &v.log_std.narrow(1, 0, s), &v.eps.narrow(1, 0, s))
         } else {
             min_q(&a_pi)
         };
-        let mut actor_loss = masked_mean(&(&logp * alpha - q_term), &mask);
-        let bc_loss = (self.config.bc_weight > 0.0).then(|| {
-            let bc = masked_mean(&(&a_pi - &batch.action).square(), &mask);
-            actor_loss = &actor_loss + &bc * self.config.bc_weight;
+        let mut loss = masked_mean(&(&logp * alpha - q_term), &v.mask);
+        let bc = (self.config.bc_weight > 0.0).then(|| {
+            let bc = masked_mean(&(&a_pi - &batch.action).square(), &v.mask);
+            loss = &loss + &bc * self.config.bc_weight;
             bc.double_value(&[])
         });
         let mean_penalty = (self.config.mean_penalty > 0.0).then(|| {
-            let m = masked_mean(&mean.narrow(1, 0, s).square().sum_dim_intlist(-1, true, Kind::Float), &mask);
-            actor_loss = &actor_loss + &m * self.config.mean_penalty;
+            let m = masked_mean(&v.mean.narrow(1, 0, s).square().sum_dim_intlist(-1, true, Kind::Float), &v.mask);
+            loss = &loss + &m * self.config.mean_penalty;
             m.double_value(&[])
         });
         self.actor_opt.zero_grad();
-        crate::scan::backward(&actor_loss);
+        crate::scan::backward(&loss);
         self.actor_opt.step();
+        ActorTerms { loss: loss.double_value(&[]), bc, mean_penalty }
+    }
 
-        // 5. The temperature.
-        let mean_logp = masked_mean(&logp.detach(), &mask);
+    /// 5. The temperature (when not fixed); returns the mean log-probability.
+    fn temperature_step(&mut self, v: &Views) -> f64 {
+        let mean_logp = masked_mean(&v.pi.log_prob.narrow(1, 0, v.s).detach(), &v.mask);
         let target = self.target_entropy();
         if let Some(opt) = &mut self.alpha_opt {
             let loss = -(&self.log_alpha * (&mean_logp + target)).sum(Kind::Float);
@@ -353,29 +401,33 @@ impl Sac {
             loss.backward();
             opt.step();
         }
-
-        // 6. The targets.
-        self.ensemble.soft_update(self.config.tau);
-        self.updates += 1;
-
-        let stack = Tensor::stack(&qs, 0);
-        let q_std =
-            if qs.len() > 1 { masked_mean(&stack.std_dim(0, false, false), &mask).double_value(&[]) } else { 0.0 };
-        Ok(UpdateStats {
-            update: self.updates,
-            critic_loss,
-            actor_loss: actor_loss.double_value(&[]),
-            alpha,
-            entropy: -mean_logp.double_value(&[]),
-            mean_q: masked_mean(&stack.mean_dim(0, false, Kind::Float), &mask).double_value(&[]),
-            q_std,
-            target_mean: masked_mean(&y, &mask).double_value(&[]),
-            bc_loss,
-            mean_penalty,
-            target_critics,
-            transitions: transitions as u64,
-        })
+        mean_logp.double_value(&[])
     }
+}
+
+/// One batch as the update's steps see it: `S` loss positions, the normalised
+/// observations, the policy over all `S + 1` positions and where an advantage head is
+/// centred.
+struct Views {
+    s: i64,
+    mask: Tensor,
+    obs_all: Tensor,
+    obs_t: Tensor,
+    prev_t: Tensor,
+    obs_next: Tensor,
+    centre_t: Tensor,
+    centre_next: Tensor,
+    mean: Tensor,
+    log_std: Tensor,
+    eps: Tensor,
+    pi: Sample,
+}
+
+/// What the actor's step reports.
+struct ActorTerms {
+    loss: f64,
+    bc: Option<f64>,
+    mean_penalty: Option<f64>,
 }
 
 /// The actor's Q term (what its loss subtracts) with [`SacConfig::mean_actor`], from
