@@ -255,7 +255,7 @@ impl Sac {
         let (critic_loss, qs) = self.critic_step(batch, &v, &y);
         let actor = self.actor_step(batch, &v, alpha);
         let mean_logp = self.temperature_step(&v);
-        // 6. The targets.
+        // Step 6: the targets.
         self.ensemble.soft_update(self.config.tau);
         self.updates += 1;
 
@@ -278,7 +278,7 @@ impl Sac {
         })
     }
 
-    /// 1. The policy over all S + 1 positions, and the batch's views the steps share.
+    /// Step 1: the policy over all S + 1 positions, and the batch's views the steps share.
     fn policy_over(&self, batch: &Batch) -> Views {
         let (b, s) = batch.dims();
         // The critics see what the actor sees: observations through its normaliser (the
@@ -305,7 +305,7 @@ impl Sac {
         }
     }
 
-    /// 2. The target `y` (no gradient) and which target critics the aggregation chose.
+    /// Step 2: the target `y` (no gradient) and which target critics the aggregation chose.
     fn target(&mut self, batch: &Batch, v: &Views, alpha: f64) -> (Tensor, Vec<usize>) {
         let _g = tch::no_grad_guard();
         let s = v.s;
@@ -329,7 +329,7 @@ impl Sac {
         (reward + not_done * self.config.gamma * (agg - logp_next * alpha), chosen)
     }
 
-    /// 3. The critics, one backward each (their parameters are disjoint, so this is the
+    /// Step 3: the critics, one backward each (their parameters are disjoint, so this is the
     /// gradient of the mean loss, with a peak memory of one critic's graph): the mean
     /// loss and each critic's Q (detached).
     fn critic_step(&mut self, batch: &Batch, v: &Views, y: &Tensor) -> (f64, Vec<Tensor>) {
@@ -350,7 +350,7 @@ impl Sac {
         (critic_loss, qs)
     }
 
-    /// 4. The actor against the updated critics.
+    /// Step 4: the actor against the updated critics.
     fn actor_step(&mut self, batch: &Batch, v: &Views, alpha: f64) -> ActorTerms {
         let s = v.s;
         let contexts: Vec<Tensor> = {
@@ -391,7 +391,7 @@ impl Sac {
         ActorTerms { loss: loss.double_value(&[]), bc, mean_penalty }
     }
 
-    /// 5. The temperature (when not fixed); returns the mean log-probability.
+    /// Step 5: the temperature (when not fixed); returns the mean log-probability.
     fn temperature_step(&mut self, v: &Views) -> f64 {
         let mean_logp = masked_mean(&v.pi.log_prob.narrow(1, 0, v.s).detach(), &v.mask);
         let target = self.target_entropy();
