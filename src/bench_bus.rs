@@ -5,6 +5,7 @@
 //! client), the only topology of an authenticated bus, open, with passwords and with
 //! mutual TLS, so that the cost of authentication is measured in the same run.
 
+use std::path::Path;
 use std::process::Stdio;
 use std::time::{Duration, Instant};
 
@@ -12,7 +13,8 @@ use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
 use react_messages::{decode, encode, now_ns, topics, NodeName, RigName, SensorFrame};
 use react_runtime::{
-    ensure_certificates, ensure_identities, write_policy, Bus, BusArgs, Mode, Proof, Rights, SubscribeOptions,
+    ensure_certificates, ensure_identities, write_policy, Bus, BusArgs, Mode, Proof, Publisher, Rights,
+    SubscribeOptions,
 };
 use serde_json::json;
 use tokio::io::AsyncReadExt;
@@ -99,11 +101,38 @@ pub async fn bench_bus(opts: BenchBusOptions, reference: Option<HopLatency>) -> 
         _ => None,
     };
     let access_dir = access.as_ref().map(|d| d.path().to_path_buf());
-    let (bus, _router) = match opts.topology {
+    let (bus, _router) = open_publisher_side(&opts, &endpoint, access_dir.as_deref()).await?;
+    let publisher = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
+    let mut child = spawn_sink(&opts, &rig, &endpoint, access_dir.as_deref())?;
+    // The sink declares its subscriber before its liveliness token, on the same link:
+    // once the token is visible, the subscription is too.
+    bus.wait_for_node(&format!("{SINK}-{rig}"), Duration::from_secs(20)).await?;
+    let sent = publish_frames(&publisher, &opts).await?;
+
+    let mut out = String::new();
+    let mut stdout = child.stdout.take().context("sink stdout")?;
+    tokio::time::timeout(Duration::from_secs(60), stdout.read_to_string(&mut out))
+        .await
+        .context("the sink did not report within 60 s")??;
+    let _ = child.wait().await;
+    bus.close(Duration::from_secs(2)).await.ok();
+    let sink: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
+    print_results(&opts, &endpoint, &sink, sent, reference)
+}
+
+/// The publishing process's bus: a peer listening on `endpoint`, or a client of a router
+/// this process starts there (as the benchmark's publisher on an authenticated bus).
+async fn open_publisher_side(
+    opts: &BenchBusOptions,
+    endpoint: &str,
+    access_dir: Option<&Path>,
+) -> anyhow::Result<(Bus, Option<Bus>)> {
+    let access = access_dir.map(Path::to_path_buf);
+    Ok(match opts.topology {
         Topology::Peer => {
             let args = BusArgs {
                 mode: Some(Mode::Peer),
-                listen: vec![endpoint.clone()],
+                listen: vec![endpoint.to_string()],
                 low_latency: opts.low_latency,
                 ..BusArgs::default()
             };
@@ -112,47 +141,59 @@ pub async fn bench_bus(opts: BenchBusOptions, reference: Option<HopLatency>) -> 
         Topology::Routed(_) => {
             let router = BusArgs {
                 mode: Some(Mode::Router),
-                listen: vec![endpoint.clone()],
+                listen: vec![endpoint.to_string()],
                 low_latency: opts.low_latency,
-                access: access_dir.clone(),
+                access: access.clone(),
                 ..BusArgs::default()
             };
             let router = Bus::open(&router).await.context("the benchmark's router")?;
             let client = BusArgs {
                 low_latency: opts.low_latency,
-                access: access_dir.clone(),
-                user: access_dir.as_ref().map(|_| PUBLISHER.to_string()),
-                ..BusArgs::connect_to(endpoint.clone(), Mode::Client)
+                user: access.as_ref().map(|_| PUBLISHER.to_string()),
+                access,
+                ..BusArgs::connect_to(endpoint.to_string(), Mode::Client)
             };
             (Bus::open(&client).await?, Some(router))
         }
-    };
-    let publisher = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
+    })
+}
 
+/// `react bench bus-sink` as a child process reporting on its stdout.
+fn spawn_sink(
+    opts: &BenchBusOptions,
+    rig: &RigName,
+    endpoint: &str,
+    access_dir: Option<&Path>,
+) -> anyhow::Result<tokio::process::Child> {
     let exe = std::env::current_exe().context("locating the react binary")?;
-    let mut sink_args = vec!["bench", "bus-sink", "--rig", rig.as_str(), "--connect", &endpoint];
+    let mut sink_args = vec!["bench", "bus-sink", "--rig", rig.as_str(), "--connect", endpoint];
     if opts.low_latency {
         sink_args.push("--low-latency");
     }
     if matches!(opts.topology, Topology::Routed(_)) {
         sink_args.push("--client");
     }
-    let dir_arg = access_dir.as_ref().map(|d| d.display().to_string());
+    let dir_arg = access_dir.map(|d| d.display().to_string());
     if let Some(d) = &dir_arg {
         sink_args.extend(["--bus-access", d, "--bus-user", SINK]);
     }
-    let mut child = tokio::process::Command::new(exe)
+    tokio::process::Command::new(exe)
         .args(&sink_args)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .kill_on_drop(true)
         .spawn()
-        .context("starting the sink process")?;
+        .context("starting the sink process")
+}
 
-    // The sink declares its subscriber before its liveliness token, on the same link:
-    // once the token is visible, the subscription is too.
-    bus.wait_for_node(&format!("{SINK}-{rig}"), Duration::from_secs(20)).await?;
+/// What the publisher sent: the frame's size and how long the throughput burst took.
+struct Sent {
+    size: usize,
+    burst_secs: f64,
+}
 
+/// The paced latency frames, the unpaced throughput burst, then the end marker.
+async fn publish_frames(publisher: &Publisher<SensorFrame>, opts: &BenchBusOptions) -> anyhow::Result<Sent> {
     let mut f = frame();
     let mut every = tokio::time::interval(Duration::from_secs_f64(1.0 / opts.rate_hz));
     every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
@@ -164,26 +205,28 @@ pub async fn bench_bus(opts: BenchBusOptions, reference: Option<HopLatency>) -> 
         publisher.put_encoded(encode(&f)?).await?;
     }
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let pub_t0 = Instant::now();
+    let t0 = Instant::now();
     for i in 0..opts.throughput_count {
         f.seq = THROUGHPUT_BASE + i;
         f.t_ns = now_ns();
         publisher.put_encoded(encode(&f)?).await?;
     }
-    let pub_secs = pub_t0.elapsed().as_secs_f64();
+    let burst_secs = t0.elapsed().as_secs_f64();
     tokio::time::sleep(Duration::from_millis(200)).await;
     f.seq = END;
     publisher.put(&f).await?;
+    Ok(Sent { size, burst_secs })
+}
 
-    let mut out = String::new();
-    let mut stdout = child.stdout.take().context("sink stdout")?;
-    tokio::time::timeout(Duration::from_secs(60), stdout.read_to_string(&mut out))
-        .await
-        .context("the sink did not report within 60 s")??;
-    let _ = child.wait().await;
-    bus.close(Duration::from_secs(2)).await.ok();
-    let sink: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
-
+/// The JSON lines (the TCP floor first where it applies) and the hop's p50 and p99.
+fn print_results(
+    opts: &BenchBusOptions,
+    endpoint: &str,
+    sink: &serde_json::Value,
+    sent: Sent,
+    reference: Option<HopLatency>,
+) -> anyhow::Result<HopLatency> {
+    let size = sent.size;
     let lat = &sink["latency"];
     let with_floor = !opts.low_latency && opts.topology == Topology::Peer;
     let floor = if with_floor { Some(tcp_floor(opts.count, opts.rate_hz, size)?) } else { None };
@@ -226,7 +269,7 @@ pub async fn bench_bus(opts: BenchBusOptions, reference: Option<HopLatency>) -> 
             "zenoh_transport": if opts.low_latency { "lowlatency" } else { "default (express, QoS)" },
             "message": "SensorFrame", "bytes": size,
             "sent": opts.throughput_count, "received": thr["count"],
-            "publish_msgs_per_s": opts.throughput_count as f64 / pub_secs.max(1e-9),
+            "publish_msgs_per_s": opts.throughput_count as f64 / sent.burst_secs.max(1e-9),
             "receive_msgs_per_s": thr["msgs_per_s"],
             "receive_mib_per_s": thr["msgs_per_s"].as_f64().map(|r| r * size as f64 / (1024.0 * 1024.0)),
             "topology": opts.topology.describe(),
