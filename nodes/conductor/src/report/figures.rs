@@ -179,6 +179,24 @@ fn tap_maps(r: &mut Report<'_>, compared: &[Compared], groups: &[&Group]) {
 
 /// POD and turbulence statistics of the PIV bursts, per phase kind and controller.
 pub fn piv(r: &mut Report<'_>) {
+    let sets = piv_sets(r);
+    if sets.is_empty() {
+        return;
+    }
+    r.md.push_str("## PIV: POD and turbulence statistics\n\n");
+    let mut figs = PivFigures::default();
+    for (label, phases) in &sets {
+        if let Err(note) = figs.add(r, label, phases) {
+            r.notes.push(format!("PIV {label}: {note}"));
+        }
+    }
+    r.md.push('\n');
+    figs.write(r);
+}
+
+/// The phases with PIV frames, grouped: the uncontrolled ones together, the others by
+/// their controller group, in order of first appearance.
+fn piv_sets(r: &Report<'_>) -> Vec<(String, Vec<usize>)> {
     let mut sets: Vec<(String, Vec<usize>)> = Vec::new();
     for (i, p) in r.data.phases.iter().enumerate() {
         if p.piv.is_empty() {
@@ -193,26 +211,28 @@ pub fn piv(r: &mut Report<'_>) {
             None => sets.push((label, vec![i])),
         }
     }
-    if sets.is_empty() {
-        return;
-    }
-    r.md.push_str("## PIV: POD and turbulence statistics\n\n");
-    let mut bars = Vec::new();
-    let mut spectra = Vec::new();
-    let mut maps = Vec::new();
-    let mut grid_used: Option<Grid> = None;
-    for (label, phases) in &sets {
+    sets
+}
+
+/// What the PIV figures collect over the sets.
+#[derive(Default)]
+struct PivFigures {
+    bars: Vec<BarSet>,
+    spectra: Vec<Series>,
+    maps: Vec<FieldMap>,
+    grid: Option<Grid>,
+}
+
+impl PivFigures {
+    /// One set's POD line in the report and its bars, spectra and maps; why not, as a
+    /// note.
+    fn add(&mut self, r: &mut Report<'_>, label: &str, phases: &[usize]) -> Result<(), String> {
         let first = &r.phase(phases[0]).piv[0];
-        let grid = match Grid::new(
+        let grid = Grid::new(
             first.x_m.iter().map(|v| f64::from(*v)).collect(),
             first.z_m.iter().map(|v| f64::from(*v)).collect(),
-        ) {
-            Ok(g) => g,
-            Err(e) => {
-                r.notes.push(format!("PIV {label}: {e}"));
-                continue;
-            }
-        };
+        )
+        .map_err(|e| e.to_string())?;
         let frames: Vec<_> = phases.iter().flat_map(|&i| r.phase(i).piv.iter()).collect();
         let snaps: Vec<VectorField> = frames
             .iter()
@@ -223,16 +243,9 @@ pub fn piv(r: &mut Report<'_>) {
             })
             .collect();
         if snaps.len() < 8 {
-            r.notes.push(format!("PIV {label}: only {} frames; no POD", snaps.len()));
-            continue;
+            return Err(format!("only {} frames; no POD", snaps.len()));
         }
-        let pod = match react_analysis::pod::pod(&grid, &snaps) {
-            Ok(p) => p,
-            Err(e) => {
-                r.notes.push(format!("PIV {label}: POD: {e}"));
-                continue;
-            }
-        };
+        let pod = react_analysis::pod::pod(&grid, &snaps).map_err(|e| format!("POD: {e}"))?;
         let fractions = pod.energy_fractions();
         let _ = writeln!(
             r.md,
@@ -243,7 +256,7 @@ pub fn piv(r: &mut Report<'_>) {
             100.0 * fractions.get(2).copied().unwrap_or(f64::NAN),
             pod.modes_for_energy(0.9)
         );
-        bars.push(BarSet { label: label.clone(), values: fractions });
+        self.bars.push(BarSet { label: label.to_string(), values: fractions });
         let rate = frames.first().map_or(0.0, |_| burst_rate(r, phases[0]));
         let burst_frames = frames.iter().filter(|f| f.burst == frames[0].burst).count();
         let u = r.phase(phases[0]).u_inf_mps;
@@ -251,54 +264,52 @@ pub fn piv(r: &mut Report<'_>) {
             if let Ok(s) = pod.coefficient_spectra(2, rate, burst_frames, 4096) {
                 for (m, sp) in s.iter().enumerate() {
                     if let Ok(points) = sp.premultiplied_vs_strouhal(grid_w(r), u) {
-                        spectra.push(Series { label: format!("{label}, a{}", m + 1), points });
+                        self.spectra.push(Series { label: format!("{label}, a{}", m + 1), points });
                     }
                 }
             }
         }
         if let Ok(stats) = flow::flow_stats(&grid, &snaps) {
-            if maps.len() < 12 {
-                maps.push(FieldMap {
-                    title: format!("{label}: mean u"),
-                    unit: "m/s".into(),
-                    values: stats.mean.u_mps.clone(),
-                });
-                maps.push(FieldMap {
-                    title: format!("{label}: TKE"), unit: "m²/s²".into(), values: stats.tke.clone()
-                });
-                maps.push(FieldMap {
-                    title: format!("{label}: production"),
-                    unit: "m²/s³".into(),
-                    values: stats.production.clone(),
-                });
-                if let Some(m1) = pod.modes.first() {
-                    maps.push(FieldMap {
-                        title: format!("{label}: POD mode 1 (w)"),
-                        unit: "-".into(),
-                        values: m1.w_mps.clone(),
-                    });
-                }
+            if self.maps.len() < 12 {
+                self.add_maps(label, &stats, pod.modes.first());
             }
         }
-        grid_used.get_or_insert(grid);
+        self.grid.get_or_insert(grid);
+        Ok(())
     }
-    r.md.push('\n');
-    if let Some(grid) = grid_used {
-        let res = figures::field_maps_png(r.path("piv-fields.png"), &grid, &maps, 4);
-        r.figure("piv-fields.png", "PIV: mean streamwise velocity, TKE, production and the leading POD mode", res);
+
+    fn add_maps(&mut self, label: &str, stats: &flow::FlowStats, mode1: Option<&VectorField>) {
+        let map = |title: &str, unit: &str, values: &[f64]| FieldMap {
+            title: format!("{label}: {title}"),
+            unit: unit.into(),
+            values: values.to_vec(),
+        };
+        self.maps.push(map("mean u", "m/s", &stats.mean.u_mps));
+        self.maps.push(map("TKE", "m²/s²", &stats.tke));
+        self.maps.push(map("production", "m²/s³", &stats.production));
+        if let Some(m1) = mode1 {
+            self.maps.push(map("POD mode 1 (w)", "-", &m1.w_mps));
+        }
     }
-    if !bars.is_empty() {
-        let res = figures::mode_energy_bars_png(r.path("pod-energy.png"), "POD mode energy", &bars, 10);
-        r.figure("pod-energy.png", "POD mode energy fractions", res);
-    }
-    if !spectra.is_empty() {
-        let res = figures::premultiplied_psd_png(
-            r.path("pod-psd.png"),
-            "Premultiplied spectra of POD coefficients",
-            "f·S(f)",
-            &spectra,
-        );
-        r.figure("pod-psd.png", "Premultiplied spectra of the two leading POD coefficients against St", res);
+
+    fn write(self, r: &mut Report<'_>) {
+        if let Some(grid) = &self.grid {
+            let res = figures::field_maps_png(r.path("piv-fields.png"), grid, &self.maps, 4);
+            r.figure("piv-fields.png", "PIV: mean streamwise velocity, TKE, production and the leading POD mode", res);
+        }
+        if !self.bars.is_empty() {
+            let res = figures::mode_energy_bars_png(r.path("pod-energy.png"), "POD mode energy", &self.bars, 10);
+            r.figure("pod-energy.png", "POD mode energy fractions", res);
+        }
+        if !self.spectra.is_empty() {
+            let res = figures::premultiplied_psd_png(
+                r.path("pod-psd.png"),
+                "Premultiplied spectra of POD coefficients",
+                "f·S(f)",
+                &self.spectra,
+            );
+            r.figure("pod-psd.png", "Premultiplied spectra of the two leading POD coefficients against St", res);
+        }
     }
 }
 
