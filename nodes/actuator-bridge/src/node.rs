@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 use react_messages::{
     now_ns, topics, ActuatorStatus, EStop, EStopReset, FlapCommand, FlapSetpoint, RigName, SensorFrame, SetpointReason,
 };
-use react_runtime::{Bus, FieldError, NodeConfig, Outbox, RateLimited, Shutdown, StatsRecorder};
+use react_runtime::{Bus, FieldError, NodeConfig, Outbox, RateLimited, Shutdown, StatsRecorder, Subscriber};
 use serde::{Deserialize, Serialize};
 use tracing::{error, info, warn};
 
@@ -129,42 +129,16 @@ pub async fn run(config: ActuatorBridgeConfig, bus: Bus, shutdown: Shutdown) -> 
     // Nothing on the tick path awaits the network: setpoints leave through a bounded queue.
     let setpoints = bus.publisher::<FlapSetpoint>(&topics::setpoint(&rig)).await?.into_outbox(SETPOINT_QUEUE);
     let mut status_queries = bus.queryable(&topics::actuator_status(&rig)).await?;
-    let mut envelope = Envelope::new(config.envelope.clone());
-    let latch_file = LatchFile::new(config.latch_path());
-    let latch = start_latch(&latch_file, config.operators.clone());
-    if latch.engaged().is_some() {
-        envelope.engage_estop();
-    }
-    let persister = Persister::spawn(latch_file.clone());
+    let mut bridge = Bridge::start(&config, backend, setpoints, bus.stats().clone());
     info!(
         rig = %rig,
-        backend = %backend.describe(),
+        backend = %bridge.backend.describe(),
         deadline_ms = config.deadline_ms,
-        ticks_to_neutral = envelope.config().ticks_to_neutral(),
-        neutral_within_ms = envelope.config().neutral_within_ms,
-        latch_file = %latch_file.path().display(),
+        ticks_to_neutral = bridge.envelope.config().ticks_to_neutral(),
+        neutral_within_ms = bridge.envelope.config().neutral_within_ms,
+        latch_file = %config.latch_path().display(),
         "actuator bridge ready"
     );
-    let mut bridge = Bridge {
-        envelope,
-        backend,
-        setpoints,
-        matcher: TickMatcher::new(Duration::from_millis(config.deadline_ms)),
-        gate: FrameGate::new(config.max_frame_rate_hz, Duration::from_millis(config.source_timeout_ms)),
-        frames_refused: 0,
-        stats: bus.stats().clone(),
-        log: RateLimited::per_second(),
-        source_lost: true,
-        writes: 0,
-        write_errors: 0,
-        latch,
-        persister,
-        latch_unsaved: false,
-        resets_refused: 0,
-        neutral_between_ticks: 0,
-    };
-    // A fresh or unreadable file becomes a valid record of the state we start in.
-    bridge.persister.save(bridge.latch.record().clone(), None);
     // Whatever the flaps did before this process started, they start at neutral.
     bridge.drive_neutral("start-up");
     let source_timeout = Duration::from_millis(config.source_timeout_ms);
@@ -187,19 +161,9 @@ pub async fn run(config: ActuatorBridgeConfig, bus: Bus, shutdown: Shutdown) -> 
                 tokio::spawn(async move { q.reply_message(&status).await });
             }
             Some(f) = frames.recv() => {
-                // A burst (the bridge or its link stalled): each frame passes the gate, the
-                // newest admitted one is served and the other admitted ones are skipped.
                 let now = Instant::now();
-                let (mut newest, mut skipped) = (None, 0u64);
-                let burst = std::iter::once(f.msg.seq).chain(std::iter::from_fn(|| frames.try_recv().map(|r| r.msg.seq)));
-                for seq in burst {
-                    if bridge.admit(seq, now) && newest.replace(seq).is_some() {
-                        skipped += 1;
-                    }
-                }
-                if let Some(seq) = newest {
+                if bridge.on_frames(f.msg.seq, &mut frames, now) {
                     last_frame_at = now;
-                    bridge.on_frame(seq, skipped, now);
                 }
             }
             Some(c) = commands.recv() => bridge.on_command(c.msg),
@@ -277,6 +241,59 @@ fn start_latch(file: &LatchFile, operators: Vec<String>) -> Latch {
 }
 
 impl Bridge {
+    /// The bridge in the state the latch file records (a fresh or unreadable file is
+    /// rewritten as a valid record of it), the flaps not yet driven.
+    fn start(
+        config: &ActuatorBridgeConfig,
+        backend: Backend,
+        setpoints: Outbox<FlapSetpoint>,
+        stats: std::sync::Arc<StatsRecorder>,
+    ) -> Bridge {
+        let mut envelope = Envelope::new(config.envelope.clone());
+        let latch_file = LatchFile::new(config.latch_path());
+        let latch = start_latch(&latch_file, config.operators.clone());
+        if latch.engaged().is_some() {
+            envelope.engage_estop();
+        }
+        let persister = Persister::spawn(latch_file);
+        let bridge = Bridge {
+            envelope,
+            backend,
+            setpoints,
+            matcher: TickMatcher::new(Duration::from_millis(config.deadline_ms)),
+            gate: FrameGate::new(config.max_frame_rate_hz, Duration::from_millis(config.source_timeout_ms)),
+            frames_refused: 0,
+            stats,
+            log: RateLimited::per_second(),
+            source_lost: true,
+            writes: 0,
+            write_errors: 0,
+            latch,
+            persister,
+            latch_unsaved: false,
+            resets_refused: 0,
+            neutral_between_ticks: 0,
+        };
+        bridge.persister.save(bridge.latch.record().clone(), None);
+        bridge
+    }
+
+    /// A frame and whatever queued behind it (the bridge or its link stalled): each passes
+    /// the gate, the newest admitted one is served and the other admitted ones are
+    /// skipped. Whether one was served.
+    fn on_frames(&mut self, first: u64, frames: &mut Subscriber<SensorFrame>, now: Instant) -> bool {
+        let (mut newest, mut skipped) = (None, 0u64);
+        let burst = std::iter::once(first).chain(std::iter::from_fn(|| frames.try_recv().map(|r| r.msg.seq)));
+        for seq in burst {
+            if self.admit(seq, now) && newest.replace(seq).is_some() {
+                skipped += 1;
+            }
+        }
+        let Some(seq) = newest else { return false };
+        self.on_frame(seq, skipped, now);
+        true
+    }
+
     fn status(&self) -> ActuatorStatus {
         ActuatorStatus {
             t_ns: now_ns(),
