@@ -14,7 +14,9 @@ use react_messages::rig::{Air, RigGeometry};
 use react_messages::{
     now_ns, topics, FlapSetpoint, PivFrame, PivTrigger, RigName, SensorFrame, SimControlReply, SimControlRequest,
 };
-use react_runtime::{Bus, FieldError, NodeConfig, Publisher, RateLimited, Shutdown, StatsRecorder};
+use react_runtime::{
+    Bus, FieldError, IncomingQuery, NodeConfig, Publisher, Queryable, RateLimited, Shutdown, StatsRecorder, Subscriber,
+};
 use serde::{Deserialize, Serialize};
 use tokio::sync::oneshot;
 use tracing::{info, warn};
@@ -130,61 +132,23 @@ pub async fn run(config: WakeSimConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
     let (ctl_tx, ctl_rx) = std_mpsc::sync_channel::<ControlMsg>(16);
 
     // The emulated PXI takes its actions over UDP only, like the real one.
-    let mut setpoints = match config.pxi {
+    let setpoints = match config.pxi {
         None => Some(bus.subscribe::<FlapSetpoint>(&topics::setpoint(&rig)).await?),
         Some(_) => None,
     };
-    let mut triggers = bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig)).await?;
-    let mut control = bus.queryable(&topics::sim_control(&rig)).await?;
+    let triggers = bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig)).await?;
+    let control = bus.queryable(&topics::sim_control(&rig)).await?;
     let sensors = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
     let piv = bus.publisher::<PivFrame>(&topics::piv_frame(&rig)).await?;
     let pxi = match &config.pxi {
         Some(p) => Some(PxiLink::open(p).with_context(|| "opening the PXI emulation sockets")?),
         None => None,
     };
-    for n in &config.start_after {
-        let timeout = Duration::from_millis(config.start_timeout_ms);
-        info!(node = %n, "waiting for a node before the first tick");
-        bus.wait_for_node(n, timeout)
-            .await
-            .with_context(|| format!("start_after: {n} did not come up within {timeout:?}"))?;
-    }
-    if !config.start_after.is_empty() {
-        // Liveliness comes first in a node's start; its subscriptions follow within moments.
-        tokio::time::sleep(Duration::from_millis(500)).await;
-    }
+    wait_for_start(&bus, &config).await?;
     info!(rig = %rig, clock = ?config.clock, u = config.u_inf_mps, seed = config.seed, pxi = config.pxi.is_some(), "wake simulator ready");
 
     // Async side: forward setpoints and triggers to the tick thread, serve control queries.
-    let forward = {
-        let shutdown = shutdown.clone();
-        tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = shutdown.wait() => break,
-                    Some(sp) = recv_opt(&mut setpoints) => { let _ = sp_tx.try_send(sp.msg); }
-                    Some(t) = triggers.recv() => { let _ = trig_tx.try_send(t.msg); }
-                    Some(q) = control.recv() => {
-                        match q.decode::<SimControlRequest>() {
-                            Ok(req) => {
-                                let (tx, rx) = oneshot::channel();
-                                if ctl_tx.try_send((req, tx)).is_err() {
-                                    let _ = q.reply_err("simulator busy: too many pending control requests").await;
-                                    continue;
-                                }
-                                match tokio::time::timeout(Duration::from_secs(5), rx).await {
-                                    Ok(Ok(reply)) => { let _ = q.reply_message(&reply).await; }
-                                    _ => { let _ = q.reply_err("simulator did not apply the request within 5 s").await; }
-                                }
-                            }
-                            Err(e) => { let _ = q.reply_err(&e).await; }
-                        }
-                    }
-                    else => break,
-                }
-            }
-        })
-    };
+    let forward = tokio::spawn(forward_inputs(shutdown.clone(), setpoints, triggers, control, sp_tx, trig_tx, ctl_tx));
 
     let ctx = TickLoop {
         model,
@@ -211,6 +175,68 @@ pub async fn run(config: WakeSimConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
         Ok(Ok(r)) => r,
         Ok(Err(_)) => anyhow::bail!("the tick thread panicked"),
         Err(e) => anyhow::bail!("joining the tick thread: {e}"),
+    }
+}
+
+/// Waits for the nodes of `start_after` before the first tick.
+async fn wait_for_start(bus: &Bus, config: &WakeSimConfig) -> anyhow::Result<()> {
+    for n in &config.start_after {
+        let timeout = Duration::from_millis(config.start_timeout_ms);
+        info!(node = %n, "waiting for a node before the first tick");
+        bus.wait_for_node(n, timeout)
+            .await
+            .with_context(|| format!("start_after: {n} did not come up within {timeout:?}"))?;
+    }
+    if !config.start_after.is_empty() {
+        // Liveliness comes first in a node's start; its subscriptions follow within moments.
+        tokio::time::sleep(Duration::from_millis(500)).await;
+    }
+    Ok(())
+}
+
+/// Forwards setpoints and PIV triggers to the tick thread and serves control queries
+/// until shutdown.
+async fn forward_inputs(
+    shutdown: Shutdown,
+    mut setpoints: Option<Subscriber<FlapSetpoint>>,
+    mut triggers: Subscriber<PivTrigger>,
+    mut control: Queryable,
+    sp_tx: std_mpsc::SyncSender<FlapSetpoint>,
+    trig_tx: std_mpsc::SyncSender<PivTrigger>,
+    ctl_tx: std_mpsc::SyncSender<ControlMsg>,
+) {
+    loop {
+        tokio::select! {
+            _ = shutdown.wait() => break,
+            Some(sp) = recv_opt(&mut setpoints) => { let _ = sp_tx.try_send(sp.msg); }
+            Some(t) = triggers.recv() => { let _ = trig_tx.try_send(t.msg); }
+            Some(q) = control.recv() => serve_control(q, &ctl_tx).await,
+            else => break,
+        }
+    }
+}
+
+/// A control query applied by the tick thread between two ticks, answered within 5 s.
+async fn serve_control(q: IncomingQuery, ctl_tx: &std_mpsc::SyncSender<ControlMsg>) {
+    let req = match q.decode::<SimControlRequest>() {
+        Ok(req) => req,
+        Err(e) => {
+            let _ = q.reply_err(&e).await;
+            return;
+        }
+    };
+    let (tx, rx) = oneshot::channel();
+    if ctl_tx.try_send((req, tx)).is_err() {
+        let _ = q.reply_err("simulator busy: too many pending control requests").await;
+        return;
+    }
+    match tokio::time::timeout(Duration::from_secs(5), rx).await {
+        Ok(Ok(reply)) => {
+            let _ = q.reply_message(&reply).await;
+        }
+        _ => {
+            let _ = q.reply_err("simulator did not apply the request within 5 s").await;
+        }
     }
 }
 
@@ -269,104 +295,66 @@ impl Jitter {
     }
 }
 
+/// The real-time tick grid: absolute deadlines from the start, overruns skipped.
+struct RealtimeClock {
+    start: Duration,
+    period: Duration,
+    tick_index: u64,
+    jitter: Jitter,
+}
+
+impl RealtimeClock {
+    fn new() -> Self {
+        Self {
+            start: monotonic_now(),
+            period: Duration::from_secs_f64(TICK_S),
+            tick_index: 0,
+            jitter: Jitter { samples: Vec::with_capacity(1024), last_log: Instant::now() },
+        }
+    }
+
+    /// Sleeps until the next tick; an overrun skips the ticks that passed, staying on the
+    /// absolute grid.
+    fn wait(&mut self, stats: &StatsRecorder) {
+        self.tick_index += 1;
+        let deadline = self.start + Duration::from_nanos(self.period.as_nanos() as u64 * self.tick_index);
+        sleep_until(deadline);
+        let late = monotonic_now().saturating_sub(deadline);
+        if late > self.period {
+            stats.deadline_miss();
+            self.tick_index += (late.as_nanos() / self.period.as_nanos()) as u64;
+        }
+        self.jitter.record(late.as_secs_f64() * 1e6);
+    }
+}
+
 impl TickLoop {
     fn run(mut self) -> anyhow::Result<()> {
         let mut frame = SensorFrame::zeroed(0, 0, 0.0, 0.0, 0.0);
         let mut applied = [0.0f32; 2];
         let mut bursts: Vec<Burst> = Vec::new();
         let reject_log = RateLimited::per_second();
-        let mut jitter = Jitter { samples: Vec::with_capacity(1024), last_log: Instant::now() };
-        let period = Duration::from_secs_f64(TICK_S);
-        let start = monotonic_now();
-        let mut tick_index: u64 = 0;
+        let mut clock = RealtimeClock::new();
         let mut ticks_done: u64 = 0;
-
-        // Lockstep starts when someone listens: a frame nobody receives would only
-        // become a missed tick.
-        if self.clock == Clock::Lockstep && self.pxi.is_none() {
-            let mut waited = Duration::ZERO;
-            while !self.sensors.has_subscribers_blocking() && !self.shutdown.is_triggered() {
-                if waited == Duration::from_secs(5) {
-                    info!("lockstep: waiting for a subscriber of the sensor frames");
-                }
-                std::thread::sleep(Duration::from_millis(10));
-                waited += Duration::from_millis(10);
-            }
-        }
+        self.wait_for_listener();
         // The first frame is measured with the flaps at rest.
         self.produce(applied, &mut frame)?;
         loop {
             if self.shutdown.is_triggered() || (self.max_ticks > 0 && ticks_done + 1 >= self.max_ticks) {
                 break;
             }
-            let answered = frame.seq;
-            // Wait for the next tick, collecting what the controller sent for `answered`.
-            let mut chosen: Option<[f32; 2]> = None;
-            match self.clock {
+            // Wait for the next tick, collecting what the controller sent for this frame.
+            let chosen = match self.clock {
                 Clock::Realtime => {
-                    tick_index += 1;
-                    let deadline = start + Duration::from_nanos(period.as_nanos() as u64 * tick_index);
-                    sleep_until(deadline);
-                    let late = monotonic_now().saturating_sub(deadline);
-                    if late > period {
-                        // Overrun: skip the ticks that passed, stay on the absolute grid.
-                        self.stats.deadline_miss();
-                        tick_index += (late.as_nanos() / period.as_nanos()) as u64;
-                    }
-                    jitter.record(late.as_secs_f64() * 1e6);
-                    if let Some(link) = &mut self.pxi {
-                        chosen = link.action(&self.stats, &reject_log);
-                    } else {
-                        while let Ok(sp) = self.sp_rx.try_recv() {
-                            if let Some(a) = self.accept(&sp, answered, &reject_log) {
-                                chosen = Some(a);
-                            }
-                        }
-                    }
+                    clock.wait(&self.stats);
+                    self.collect_realtime(frame.seq, &reject_log)
                 }
-                Clock::Lockstep => {
-                    let deadline = Instant::now() + self.lockstep_timeout;
-                    while chosen.is_none() && !self.shutdown.is_triggered() {
-                        let left = deadline.saturating_duration_since(Instant::now());
-                        if left.is_zero() {
-                            break;
-                        }
-                        // Short slices so shutdown is seen promptly.
-                        match self.sp_rx.recv_timeout(left.min(Duration::from_millis(50))) {
-                            Ok(sp) => chosen = self.accept(&sp, answered, &reject_log),
-                            Err(std_mpsc::RecvTimeoutError::Timeout) => {}
-                            Err(std_mpsc::RecvTimeoutError::Disconnected) => break,
-                        }
-                    }
-                    if chosen.is_none() && !self.shutdown.is_triggered() {
-                        self.stats.deadline_miss();
-                    }
-                }
-            }
+                Clock::Lockstep => self.collect_lockstep(frame.seq, &reject_log),
+            };
             if let Some(a) = chosen {
                 applied = a;
             }
-            // Between two ticks: control requests and PIV triggers.
-            while let Ok((req, reply)) = self.ctl_rx.try_recv() {
-                let r = self.apply_control(&req);
-                if req.reset {
-                    applied = [0.0; 2];
-                }
-                let _ = reply.send(r);
-            }
-            while let Ok(t) = self.trig_rx.try_recv() {
-                if t.frames == 0 || t.frames > self.max_piv_frames {
-                    self.stats.rejected();
-                    warn!(
-                        burst = t.burst,
-                        frames = t.frames,
-                        max = self.max_piv_frames,
-                        "PIV trigger refused: frame count out of range"
-                    );
-                    continue;
-                }
-                bursts.push(Burst { start_tick: self.model.seq() + 1, trigger: t, next_index: 0 });
-            }
+            self.between_ticks(&mut applied, &mut bursts);
             if self.shutdown.is_triggered() {
                 break;
             }
@@ -376,9 +364,88 @@ impl TickLoop {
             self.stats.record_step(t0.elapsed());
             ticks_done += 1;
         }
-        jitter.flush();
+        clock.jitter.flush();
         info!(ticks = self.model.seq(), rejected_actions = self.model.rejected_actions(), "wake simulator stopped");
         Ok(())
+    }
+
+    /// Lockstep starts when someone listens: a frame nobody receives would only become a
+    /// missed tick.
+    fn wait_for_listener(&self) {
+        if self.clock != Clock::Lockstep || self.pxi.is_some() {
+            return;
+        }
+        let mut waited = Duration::ZERO;
+        while !self.sensors.has_subscribers_blocking() && !self.shutdown.is_triggered() {
+            if waited == Duration::from_secs(5) {
+                info!("lockstep: waiting for a subscriber of the sensor frames");
+            }
+            std::thread::sleep(Duration::from_millis(10));
+            waited += Duration::from_millis(10);
+        }
+    }
+
+    /// In real time, after the tick's wait: the newest action that answers `answered`
+    /// (from the PXI link, or the setpoints that arrived meanwhile).
+    fn collect_realtime(&mut self, answered: u64, log: &RateLimited) -> Option<[f32; 2]> {
+        if let Some(link) = &mut self.pxi {
+            return link.action(&self.stats, log);
+        }
+        let mut chosen = None;
+        while let Ok(sp) = self.sp_rx.try_recv() {
+            if let Some(a) = self.accept(&sp, answered, log) {
+                chosen = Some(a);
+            }
+        }
+        chosen
+    }
+
+    /// In lockstep: the first action that answers `answered`, waited for up to the
+    /// lockstep timeout (a miss is counted).
+    fn collect_lockstep(&mut self, answered: u64, log: &RateLimited) -> Option<[f32; 2]> {
+        let deadline = Instant::now() + self.lockstep_timeout;
+        let mut chosen = None;
+        while chosen.is_none() && !self.shutdown.is_triggered() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                break;
+            }
+            // Short slices so shutdown is seen promptly.
+            match self.sp_rx.recv_timeout(left.min(Duration::from_millis(50))) {
+                Ok(sp) => chosen = self.accept(&sp, answered, log),
+                Err(std_mpsc::RecvTimeoutError::Timeout) => {}
+                Err(std_mpsc::RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        if chosen.is_none() && !self.shutdown.is_triggered() {
+            self.stats.deadline_miss();
+        }
+        chosen
+    }
+
+    /// Between two ticks: control requests (a reset puts the flaps at rest) and PIV
+    /// triggers (a frame count out of range is refused).
+    fn between_ticks(&mut self, applied: &mut [f32; 2], bursts: &mut Vec<Burst>) {
+        while let Ok((req, reply)) = self.ctl_rx.try_recv() {
+            let r = self.apply_control(&req);
+            if req.reset {
+                *applied = [0.0; 2];
+            }
+            let _ = reply.send(r);
+        }
+        while let Ok(t) = self.trig_rx.try_recv() {
+            if t.frames == 0 || t.frames > self.max_piv_frames {
+                self.stats.rejected();
+                warn!(
+                    burst = t.burst,
+                    frames = t.frames,
+                    max = self.max_piv_frames,
+                    "PIV trigger refused: frame count out of range"
+                );
+                continue;
+            }
+            bursts.push(Burst { start_tick: self.model.seq() + 1, trigger: t, next_index: 0 });
+        }
     }
 
     /// Steps the model with `applied` and publishes the frame.
