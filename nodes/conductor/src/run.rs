@@ -44,66 +44,18 @@ pub struct RunOptions {
 const SWITCH_RETRY_TICKS: u64 = 50;
 
 pub async fn run(opts: RunOptions) -> anyhow::Result<ExitCode> {
-    let mut sets = opts.sets.clone();
-    if let Some(seed) = opts.seed {
-        sets.push(format!("seed={seed}"));
-    }
-    let mut scenario = Scenario::load(&opts.scenario, &sets)?;
-    if let (Some(seed), Protocol::Replay) = (opts.seed, scenario.protocol) {
-        // Keep the replay's offset from the closed-loop seed.
-        let shift = seed as i64 - scenario.seeds[0] as i64;
-        scenario.seeds = scenario.seeds.iter().map(|s| (*s as i64 + shift).max(0) as u64).collect();
-    }
+    let (scenario, sets) = load_scenario(&opts)?;
     let phases = plan::expand(&scenario)?;
     let run_dir = match &opts.out {
         Some(d) => d.clone(),
         None => PathBuf::from("runs").join(format!("{}-{}", scenario.name, stamp())),
     };
     let derived = derive::derive(&opts.deploy, &scenario, &phases, &run_dir, opts.endpoint.as_deref())?;
-    let rig_s = plan::total_ticks(&phases) as f64 / TICKS_PER_S;
-    println!(
-        "scenario {} ({:?}): {} phases, {:.0} s of rig time, clock {}, rig {}, run folder {}",
-        scenario.name,
-        scenario.protocol,
-        phases.len(),
-        rig_s,
-        if derived.lockstep { "lockstep" } else { "realtime" },
-        derived.rig,
-        run_dir.display()
-    );
+    print_plan(&scenario, &phases, &derived, &run_dir, opts.check);
     if opts.check {
-        for p in &phases {
-            println!(
-                "  {:>3}  {:<40} {:<12} {:>7} ticks  U={} m/s",
-                p.index,
-                p.name,
-                format!("{:?}", p.kind),
-                p.ticks,
-                p.u_inf_mps
-            );
-        }
         return Ok(ExitCode::SUCCESS);
     }
-    if run_dir.join("phases.json").exists() {
-        bail!("{} already holds a run; choose another --out", run_dir.display());
-    }
-    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
-    let resolved = toml::to_string_pretty(&scenario).context("writing the resolved scenario")?;
-    std::fs::write(
-        run_dir.join("scenario.toml"),
-        format!("# {} with overrides {:?}\n{resolved}", opts.scenario.display(), sets),
-    )?;
-    let deploy_path = run_dir.join("deploy.toml");
-    std::fs::write(&deploy_path, &derived.text)?;
-    if let Some(dir) = &derived.access {
-        // Nodes the run adds (a logger) join an authenticated bus as themselves too.
-        let graph = react_graph::manifest::Manifest::load(&deploy_path)?;
-        let users: Vec<String> = graph.nodes.iter().map(|n| n.name.clone()).collect();
-        let added = react_runtime::ensure_identities(dir, &users)?;
-        if !added.is_empty() {
-            println!("bus access: new identities {} in {}", added.join(", "), dir.display());
-        }
-    }
+    let deploy_path = prepare_run_dir(&run_dir, &scenario, &opts, &sets, &derived)?;
 
     let shutdown = Shutdown::new();
     shutdown.listen_for_signals()?;
@@ -137,6 +89,79 @@ pub async fn run(opts: RunOptions) -> anyhow::Result<ExitCode> {
         println!("report: {}", report.display());
     }
     Ok(if log.complete { ExitCode::SUCCESS } else { ExitCode::from(130) })
+}
+
+/// The scenario with the `--set` overrides (and `--seed` as one), and those overrides.
+fn load_scenario(opts: &RunOptions) -> anyhow::Result<(Scenario, Vec<String>)> {
+    let mut sets = opts.sets.clone();
+    if let Some(seed) = opts.seed {
+        sets.push(format!("seed={seed}"));
+    }
+    let mut scenario = Scenario::load(&opts.scenario, &sets)?;
+    if let (Some(seed), Protocol::Replay) = (opts.seed, scenario.protocol) {
+        // Keep the replay's offset from the closed-loop seed.
+        let shift = seed as i64 - scenario.seeds[0] as i64;
+        scenario.seeds = scenario.seeds.iter().map(|s| (*s as i64 + shift).max(0) as u64).collect();
+    }
+    Ok((scenario, sets))
+}
+
+/// The run's one-line summary, and with `--check` every phase.
+fn print_plan(scenario: &Scenario, phases: &[Phase], derived: &Derived, run_dir: &Path, check: bool) {
+    println!(
+        "scenario {} ({:?}): {} phases, {:.0} s of rig time, clock {}, rig {}, run folder {}",
+        scenario.name,
+        scenario.protocol,
+        phases.len(),
+        plan::total_ticks(phases) as f64 / TICKS_PER_S,
+        if derived.lockstep { "lockstep" } else { "realtime" },
+        derived.rig,
+        run_dir.display()
+    );
+    if check {
+        for p in phases {
+            println!(
+                "  {:>3}  {:<40} {:<12} {:>7} ticks  U={} m/s",
+                p.index,
+                p.name,
+                format!("{:?}", p.kind),
+                p.ticks,
+                p.u_inf_mps
+            );
+        }
+    }
+}
+
+/// A fresh run folder with the resolved scenario and the derived manifest (and, on an
+/// authenticated bus, identities for the nodes the run adds); the manifest's path.
+fn prepare_run_dir(
+    run_dir: &Path,
+    scenario: &Scenario,
+    opts: &RunOptions,
+    sets: &[String],
+    derived: &Derived,
+) -> anyhow::Result<PathBuf> {
+    if run_dir.join("phases.json").exists() {
+        bail!("{} already holds a run; choose another --out", run_dir.display());
+    }
+    std::fs::create_dir_all(run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let resolved = toml::to_string_pretty(scenario).context("writing the resolved scenario")?;
+    std::fs::write(
+        run_dir.join("scenario.toml"),
+        format!("# {} with overrides {:?}\n{resolved}", opts.scenario.display(), sets),
+    )?;
+    let deploy_path = run_dir.join("deploy.toml");
+    std::fs::write(&deploy_path, &derived.text)?;
+    if let Some(dir) = &derived.access {
+        // Nodes the run adds (a logger) join an authenticated bus as themselves too.
+        let graph = react_graph::manifest::Manifest::load(&deploy_path)?;
+        let users: Vec<String> = graph.nodes.iter().map(|n| n.name.clone()).collect();
+        let added = react_runtime::ensure_identities(dir, &users)?;
+        if !added.is_empty() {
+            println!("bus access: new identities {} in {}", added.join(", "), dir.display());
+        }
+    }
+    Ok(deploy_path)
 }
 
 fn stamp() -> String {
