@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use react_messages::{now_ns, topics, FlowConditions, RigName, SensorFrame};
-use react_runtime::{Bus, FieldError, NodeConfig, Outbox, RateLimited, Shutdown, StatsRecorder};
+use react_runtime::{Bus, FieldError, NodeConfig, Outbox, RateLimited, Shutdown, StatsRecorder, Subscriber};
 use serde::{Deserialize, Serialize};
 use tracing::{info, warn};
 
@@ -127,27 +127,12 @@ pub async fn run(config: SensorBridgeConfig, bus: Bus, shutdown: Shutdown) -> an
     let flow: SharedFlow =
         Arc::new(Mutex::new((Flow { u_inf_mps: f.u_inf_mps, rho_kgm3: f.rho_kgm3, nu_m2s: f.nu_m2s }, None)));
 
-    let flow_task = if f.source == FlowSource::Topic {
-        let mut sub = bus.subscribe::<FlowConditions>(&topics::tunnel_flow(&rig)).await?;
-        let (flow, shutdown) = (flow.clone(), shutdown.clone());
-        Some(tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = shutdown.wait() => break,
-                    m = sub.recv() => match m {
-                        Some(m) => {
-                            let c = m.msg;
-                            if let Ok(mut g) = flow.lock() {
-                                *g = (Flow { u_inf_mps: c.u_inf_mps, rho_kgm3: c.rho_kgm3, nu_m2s: c.nu_m2s }, Some(Instant::now()));
-                            }
-                        }
-                        None => break,
-                    }
-                }
-            }
-        }))
-    } else {
-        None
+    let flow_task = match f.source {
+        FlowSource::Topic => {
+            let sub = bus.subscribe::<FlowConditions>(&topics::tunnel_flow(&rig)).await?;
+            Some(tokio::spawn(follow_flow(sub, flow.clone(), shutdown.clone())))
+        }
+        FlowSource::Config => None,
     };
     info!(
         rig = %rig,
@@ -178,6 +163,24 @@ pub async fn run(config: SensorBridgeConfig, bus: Bus, shutdown: Shutdown) -> an
         Ok(Ok(())) => Ok(()),
         Ok(Err(_)) => anyhow::bail!("the receive thread panicked"),
         Err(e) => anyhow::bail!("joining the receive thread: {e}"),
+    }
+}
+
+/// Keeps the shared flow conditions at the tunnel's latest, stamped with when they came.
+async fn follow_flow(mut sub: Subscriber<FlowConditions>, flow: SharedFlow, shutdown: Shutdown) {
+    loop {
+        tokio::select! {
+            _ = shutdown.wait() => break,
+            m = sub.recv() => match m {
+                Some(m) => {
+                    let c = m.msg;
+                    if let Ok(mut g) = flow.lock() {
+                        *g = (Flow { u_inf_mps: c.u_inf_mps, rho_kgm3: c.rho_kgm3, nu_m2s: c.nu_m2s }, Some(Instant::now()));
+                    }
+                }
+                None => break,
+            }
+        }
     }
 }
 
