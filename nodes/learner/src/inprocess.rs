@@ -104,16 +104,7 @@ fn event(episode: u64, phase: EpisodePhase, event: PhaseEvent, seq: u64, ticks: 
 
 /// Runs the loop; returns the curve.
 pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
-    anyhow::ensure!(opts.envs >= 1 && opts.envs <= 64, "--envs must be 1 to 64, got {}", opts.envs);
-    anyhow::ensure!(!opts.speeds.is_empty(), "give at least one speed");
-    anyhow::ensure!(
-        (0.0..=2.0).contains(&opts.offset_exploration),
-        "--offset-exploration must be 0 to 2, got {}",
-        opts.offset_exploration
-    );
-    if let Some(sigma) = opts.action_noise {
-        anyhow::ensure!(sigma > 0.0 && sigma <= 0.3, "--action-noise must be in (0, 0.3], got {sigma}");
-    }
+    opts.validate()?;
     std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
     let mut trainer = Trainer::new(&opts.trainer)?;
     info!(
@@ -130,21 +121,7 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
         ),
         "in-process training"
     );
-    let spec = ObservationSpec::default();
-    let mut envs = Vec::with_capacity(opts.envs);
-    for i in 0..opts.envs {
-        let mut model = WakeModel::paper(opts.seed + i as u64);
-        model.set_speed(opts.speeds[i % opts.speeds.len()]).map_err(|e| anyhow::anyhow!("speed: {e}"))?;
-        let area = model.rig().frontal_area_m2();
-        let assembly = AssemblyConfig {
-            reward: opts.trainer.reward,
-            max_gap_fraction: 0.0,
-            area_m2: area,
-            include_evaluation: false,
-        };
-        let frame = model.step([0.0; 2]);
-        envs.push(Env { model, frame, assembler: Assembler::new(spec.clone(), assembly) });
-    }
+    let mut envs = new_envs(opts)?;
     let bar = ProgressBar::with_draw_target(Some(opts.episodes as u64), ProgressDrawTarget::stderr_with_hz(4));
     bar.set_style(
         ProgressStyle::with_template("episode {pos}/{len} {wide_bar} {msg}")
@@ -162,38 +139,17 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
             break;
         }
         let eps = run_episode(&mut envs, &trainer, &mut noise, episode as u64, opts)?;
-        let n = eps.len().max(1) as f64;
-        let ret = eps.iter().map(RecordedEpisode::episode_return).sum::<f64>() / n;
-        let dd = eps.iter().map(|e| e.drag_change_pct).sum::<f64>() / n;
-        let (sym_mean, anti_std) = command_moments(&eps);
-        for e in &eps {
-            trainer.add(e)?;
-        }
-        let s = trainer.train(opts.updates_per_episode)?;
-        let p = CurvePoint {
-            episode,
-            wall_s: t_start.elapsed().as_secs_f64(),
-            episode_return: ret,
-            drag_change_pct: dd,
-            critic_loss: s.critic_loss,
-            actor_loss: s.actor_loss,
-            alpha: s.alpha,
-            entropy: s.entropy,
-            disagreement: s.disagreement,
-            updates: trainer.updates_done(),
-            sym_mean,
-            anti_std,
-        };
+        let p = learn_from(&mut trainer, &eps, episode, t_start, opts.updates_per_episode)?;
         writeln!(curve_file, "{}", serde_json::to_string(&p)?)?;
         bar.set_position(episode as u64);
         bar.set_message(format!(
-            "return {ret:+.3}  ΔD {dd:+.2} %  u_s {sym_mean:+.2}  critic disagreement {:.3}  α {:.3}  {:.0} s",
-            p.disagreement, p.alpha, p.wall_s
+            "return {:+.3}  ΔD {:+.2} %  u_s {:+.2}  critic disagreement {:.3}  α {:.3}  {:.0} s",
+            p.episode_return, p.drag_change_pct, p.sym_mean, p.disagreement, p.alpha, p.wall_s
         ));
         info!(
             episode,
-            ret = format!("{ret:.3}"),
-            drag_change_pct = format!("{dd:+.2}"),
+            ret = format!("{:.3}", p.episode_return),
+            drag_change_pct = format!("{:+.2}", p.drag_change_pct),
             disagreement = format!("{:.4}", p.disagreement),
             "episode"
         );
@@ -206,6 +162,75 @@ pub fn train(opts: &InProcessOptions) -> anyhow::Result<Vec<CurvePoint>> {
     checkpoint(&trainer, &opts.out, curve.len())?;
     plot(&curve, &opts.out)?;
     Ok(curve)
+}
+
+impl InProcessOptions {
+    fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.envs >= 1 && self.envs <= 64, "--envs must be 1 to 64, got {}", self.envs);
+        anyhow::ensure!(!self.speeds.is_empty(), "give at least one speed");
+        anyhow::ensure!(
+            (0.0..=2.0).contains(&self.offset_exploration),
+            "--offset-exploration must be 0 to 2, got {}",
+            self.offset_exploration
+        );
+        if let Some(sigma) = self.action_noise {
+            anyhow::ensure!(sigma > 0.0 && sigma <= 0.3, "--action-noise must be in (0, 0.3], got {sigma}");
+        }
+        Ok(())
+    }
+}
+
+/// One simulator per env, env `i` seeded `seed + i` at speed `speeds[i % len]`, stepped
+/// once at rest.
+fn new_envs(opts: &InProcessOptions) -> anyhow::Result<Vec<Env>> {
+    let spec = ObservationSpec::default();
+    let mut envs = Vec::with_capacity(opts.envs);
+    for i in 0..opts.envs {
+        let mut model = WakeModel::paper(opts.seed + i as u64);
+        model.set_speed(opts.speeds[i % opts.speeds.len()]).map_err(|e| anyhow::anyhow!("speed: {e}"))?;
+        let area = model.rig().frontal_area_m2();
+        let assembly = AssemblyConfig {
+            reward: opts.trainer.reward,
+            max_gap_fraction: 0.0,
+            area_m2: area,
+            include_evaluation: false,
+        };
+        let frame = model.step([0.0; 2]);
+        envs.push(Env { model, frame, assembler: Assembler::new(spec.clone(), assembly) });
+    }
+    Ok(envs)
+}
+
+/// The loop's episodes into the replay, the updates, and the loop's curve point.
+fn learn_from(
+    trainer: &mut Trainer,
+    eps: &[RecordedEpisode],
+    episode: usize,
+    t_start: Instant,
+    updates: usize,
+) -> anyhow::Result<CurvePoint> {
+    let n = eps.len().max(1) as f64;
+    let ret = eps.iter().map(RecordedEpisode::episode_return).sum::<f64>() / n;
+    let dd = eps.iter().map(|e| e.drag_change_pct).sum::<f64>() / n;
+    let (sym_mean, anti_std) = command_moments(eps);
+    for e in eps {
+        trainer.add(e)?;
+    }
+    let s = trainer.train(updates)?;
+    Ok(CurvePoint {
+        episode,
+        wall_s: t_start.elapsed().as_secs_f64(),
+        episode_return: ret,
+        drag_change_pct: dd,
+        critic_loss: s.critic_loss,
+        actor_loss: s.actor_loss,
+        alpha: s.alpha,
+        entropy: s.entropy,
+        disagreement: s.disagreement,
+        updates: trainer.updates_done(),
+        sym_mean,
+        anti_std,
+    })
 }
 
 fn run_episode(
