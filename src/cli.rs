@@ -2,12 +2,13 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 use react_runtime::BusArgs;
 
-use crate::commands::{bench_cmd, estop_cmd, export_cmd, on_tool_bus, record_cmd, schema_cmd, seconds, signalled};
+use crate::commands::{
+    bench_cmd, estop_cmd, export_cmd, info_cmd, on_tool_bus, play_cmd, record_cmd, schema_cmd, seconds, signalled,
+};
 use crate::{check_rig, checks, faults, inspect, play};
 use react_conductor::report;
 use react_graph::{access, supervisor};
@@ -263,43 +264,7 @@ pub enum Cmd {
     /// resets, PIV triggers and commands, policy releases) are left out unless
     /// --allow-actuation. Example: `react play runs/r1 --topics 'react/*/sensors'
     /// --remap react/t2=react/sim0 --rate 2`.
-    Play {
-        recording: PathBuf,
-        /// Pace relative to the recording (2 = twice as fast).
-        #[arg(long, default_value_t = 1.0, conflicts_with = "lockstep")]
-        rate: f64,
-        /// Paced by the graph: after each sensor frame, wait for the command answering it
-        /// (its rig's `cmd`, the same seq) before playing on.
-        #[arg(long)]
-        lockstep: bool,
-        /// How long a lockstep frame waits for its command before the playback goes on
-        /// (counted as unanswered).
-        #[arg(long, default_value_t = 1000, requires = "lockstep")]
-        lockstep_timeout_ms: u64,
-        /// Start again after the end, until Ctrl-C.
-        #[arg(long = "loop")]
-        repeat: bool,
-        /// Only keys this key expression matches (repeatable).
-        #[arg(long = "topics")]
-        topics: Vec<String>,
-        /// Leave out keys this key expression matches (repeatable).
-        #[arg(long)]
-        exclude: Vec<String>,
-        /// FROM=TO: publish keys under FROM (whole chunks) under TO instead (repeatable).
-        #[arg(long)]
-        remap: Vec<play::Remap>,
-        /// Skip the first S seconds of the recording.
-        #[arg(long, default_value_t = 0.0)]
-        start: f64,
-        /// Also play the messages that make the graph act (never next to a live rig).
-        #[arg(long)]
-        allow_actuation: bool,
-        /// Print the summary as one JSON object.
-        #[arg(long)]
-        json: bool,
-        #[command(flatten)]
-        bus: BusArgs,
-    },
+    Play(PlayArgs),
     /// The JSON Schema of a message type (its MessagePack map's fields, as `react tap`
     /// prints them); without a type, the types.
     ///
@@ -316,6 +281,46 @@ pub enum Cmd {
 }
 
 /// Which rig's e-stop, on which bus.
+/// `react play`.
+#[derive(Debug, clap::Args)]
+pub struct PlayArgs {
+    pub recording: PathBuf,
+    /// Pace relative to the recording (2 = twice as fast).
+    #[arg(long, default_value_t = 1.0, conflicts_with = "lockstep")]
+    pub rate: f64,
+    /// Paced by the graph: after each sensor frame, wait for the command answering it
+    /// (its rig's `cmd`, the same seq) before playing on.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// How long a lockstep frame waits for its command before the playback goes on
+    /// (counted as unanswered).
+    #[arg(long, default_value_t = 1000, requires = "lockstep")]
+    pub lockstep_timeout_ms: u64,
+    /// Start again after the end, until Ctrl-C.
+    #[arg(long = "loop")]
+    pub repeat: bool,
+    /// Only keys this key expression matches (repeatable).
+    #[arg(long = "topics")]
+    pub topics: Vec<String>,
+    /// Leave out keys this key expression matches (repeatable).
+    #[arg(long)]
+    pub exclude: Vec<String>,
+    /// FROM=TO: publish keys under FROM (whole chunks) under TO instead (repeatable).
+    #[arg(long)]
+    pub remap: Vec<play::Remap>,
+    /// Skip the first S seconds of the recording.
+    #[arg(long, default_value_t = 0.0)]
+    pub start: f64,
+    /// Also play the messages that make the graph act (never next to a live rig).
+    #[arg(long)]
+    pub allow_actuation: bool,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+    #[command(flatten)]
+    pub bus: BusArgs,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct EstopTarget {
     /// The rig.
@@ -475,43 +480,11 @@ pub async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Cmd::Info { recording, json } => {
-            let info = react_recording::RunInfo::of(&react_recording::read_run(&recording)?);
-            if json {
-                println!("{}", info.to_json());
-            } else {
-                print!("{info}");
-            }
-            Ok(ExitCode::SUCCESS)
-        }
+        Cmd::Info { recording, json } => info_cmd(&recording, json),
         Cmd::Record { keys, exclude, dir, run, duration, bus } => {
             record_cmd(keys, exclude, dir, run, duration, bus).await
         }
-        Cmd::Play {
-            recording,
-            rate,
-            lockstep,
-            lockstep_timeout_ms,
-            repeat,
-            topics,
-            exclude,
-            remap,
-            start,
-            allow_actuation,
-            json,
-            bus,
-        } => {
-            let selection = play::Selection { topics, exclude, remaps: remap, start_s: start, allow_actuation };
-            let pace = if lockstep {
-                play::Pace::Lockstep { timeout: Duration::from_millis(lockstep_timeout_ms) }
-            } else {
-                play::Pace::Recorded { rate }
-            };
-            let opts = play::PlayOptions { pace, repeat, json, selection };
-            let shutdown = signalled()?;
-            let schedule = play::prepare(&recording, &opts)?;
-            on_tool_bus(&bus, |b| async move { play::run(&b, &schedule, &opts, &shutdown).await }).await.map(ok)
-        }
+        Cmd::Play(args) => play_cmd(args).await,
         Cmd::Schema { type_name } => schema_cmd(type_name),
         Cmd::Export { recording, output, topics } => export_cmd(&recording, output, &topics),
         Cmd::Faults { soak_seconds, seed, no_timing, json, markdown, trace } => {

@@ -1,15 +1,15 @@
 //! The bodies of the `react` subcommands that are not a library call: the tool-bus
 //! wrapper, e-stop, record, schema, export and bench (`cli::run` dispatches).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Duration;
 
 use react_messages::RigName;
 use react_runtime::{estop, BusArgs, Mode, Shutdown};
 
-use crate::cli::{BenchCmd, EstopCmd};
-use crate::{bench_bus, bench_tunnel, inspect};
+use crate::cli::{BenchCmd, EstopCmd, PlayArgs};
+use crate::{bench_bus, bench_tunnel, inspect, play};
 
 pub(crate) fn seconds(s: f64, what: &str) -> anyhow::Result<Duration> {
     Duration::try_from_secs_f64(s)
@@ -96,6 +96,37 @@ pub(crate) async fn record_cmd(
 }
 
 /// `react schema [TYPE]`: the message types, or one's JSON Schema.
+pub(crate) fn info_cmd(recording: &Path, json: bool) -> anyhow::Result<ExitCode> {
+    let info = react_recording::RunInfo::of(&react_recording::read_run(recording)?);
+    if json {
+        println!("{}", info.to_json());
+    } else {
+        print!("{info}");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub(crate) async fn play_cmd(a: PlayArgs) -> anyhow::Result<ExitCode> {
+    let selection = play::Selection {
+        topics: a.topics,
+        exclude: a.exclude,
+        remaps: a.remap,
+        start_s: a.start,
+        allow_actuation: a.allow_actuation,
+    };
+    let pace = if a.lockstep {
+        play::Pace::Lockstep { timeout: Duration::from_millis(a.lockstep_timeout_ms) }
+    } else {
+        play::Pace::Recorded { rate: a.rate }
+    };
+    let opts = play::PlayOptions { pace, repeat: a.repeat, json: a.json, selection };
+    let shutdown = signalled()?;
+    let schedule = play::prepare(&a.recording, &opts)?;
+    on_tool_bus(&a.bus, |b| async move { play::run(&b, &schedule, &opts, &shutdown).await })
+        .await
+        .map(|()| ExitCode::SUCCESS)
+}
+
 pub(crate) fn schema_cmd(type_name: Option<String>) -> anyhow::Result<ExitCode> {
     use react_messages::topics::MessageKind;
     let Some(name) = type_name else {

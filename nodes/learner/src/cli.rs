@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use react_learner::trainer::TrainerConfig;
 use react_runtime::NodeArgs;
 
@@ -21,99 +21,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Cmd {
     /// Train without the bus: in-process simulators (--in-process) or recordings (--from).
-    Train {
-        /// Step simulator instances in this process.
-        #[arg(long, conflicts_with = "from")]
-        in_process: bool,
-        /// Recordings (MCAP files or run folders) to learn from offline.
-        #[arg(long, num_args = 1.., value_name = "RUN")]
-        from: Vec<PathBuf>,
-        /// small (CPU, CI), medium (small networks, the lab's training protocol) or paper.
-        #[arg(long, default_value = "small", value_parser = ["paper", "medium", "small"])]
-        preset: String,
-        /// Critic family: mamba (the paper's), lstm or mlp (ablations).
-        #[arg(long, default_value = "mamba", value_parser = ["mamba", "lstm", "mlp"])]
-        critic: String,
-        /// Critics in the ensemble [default: the preset's, 2].
-        #[arg(long)]
-        critics: Option<usize>,
-        /// How target critics are combined: min (default), redq:<subset> or
-        /// pessimism:<subset>:<beta>.
-        #[arg(long, value_parser = |s: &str| s.parse::<react_rl::TargetAggregation>())]
-        aggregation: Option<react_rl::TargetAggregation>,
-        #[arg(long, default_value_t = 2)]
-        envs: usize,
-        /// Speeds, m/s (env i runs at speeds[i % n]).
-        #[arg(long, num_args = 1.., default_value = "15")]
-        speeds: Vec<f64>,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[arg(long, default_value_t = 300)]
-        episodes: usize,
-        /// Stop after this many minutes of wall time.
-        #[arg(long)]
-        minutes: Option<f64>,
-        #[arg(long, default_value_t = 1000)]
-        baseline_ticks: u64,
-        #[arg(long, default_value_t = 4096)]
-        interaction_ticks: u64,
-        /// SAC updates after each episode (default: the preset's); offline: the total.
-        #[arg(long)]
-        updates: Option<usize>,
-        /// Offline: also learn from benchmark evaluation phases.
-        #[arg(long)]
-        evaluation: bool,
-        #[arg(long, default_value = "runs/train")]
-        out: PathBuf,
-        #[arg(long, default_value_t = 10)]
-        checkpoint_every: usize,
-        /// Target entropy of the automatic temperature [default: the preset's: small −6,
-        /// medium and paper the lab's −|A|(1 + ln 2.5) ≈ −3.83].
-        #[arg(long, allow_negative_numbers = true)]
-        target_entropy: Option<f64>,
-        /// A fixed temperature α instead of the automatic one.
-        #[arg(long)]
-        alpha: Option<f64>,
-        /// Weight of E[Σ μ²] on the actor's pre-tanh mean (SAC v1 used 1e-3) [default: 0,
-        /// the lab's].
-        #[arg(long)]
-        mean_penalty: Option<f64>,
-        /// Critics' target on the actor's mean action, without the entropy term (the value
-        /// of the deterministic policy evaluated) [default: off, SAC's soft value, the lab's].
-        #[arg(long)]
-        mean_target: bool,
-        /// The actor's Q term at its mean action for the mean (a deterministic policy
-        /// gradient), at the sample for the spread, so its own noise does not pull it
-        /// towards the bounds [default: off, SAC's sampled action, the lab's].
-        #[arg(long)]
-        mean_actor: bool,
-        /// Critics with a state-value branch, their action value centred on the actor's
-        /// mean action (V(s) + H(s, a) − H(s, ā)), so the action branch learns from the
-        /// exploration only [default: off, the lab's critics].
-        #[arg(long)]
-        advantage_head: bool,
-        /// Replay budget, MiB [default: 2048]; the oldest episodes are evicted beyond it
-        /// (an in-process episode of 4097 ticks is ≈ 1.1 MiB).
-        #[arg(long)]
-        replay_mib: Option<u64>,
-        /// Feed the actor raw Cp, as the lab did (no running observation normaliser).
-        #[arg(long)]
-        no_obs_norm: bool,
-        /// In-process: how the behaviour noise is correlated in time: white (SAC's
-        /// independent draws, the lab's), pink (power ∝ 1/f) or red:<ticks> (AR(1)).
-        #[arg(long, default_value = "white", value_parser = |s: &str| s.parse::<react_rl::Exploration>())]
-        exploration: react_rl::Exploration,
-        /// In-process: add a symmetric offset drawn per episode from U(−W, W) to both
-        /// flaps (clamped; recorded as applied), so the batches compare episodes held at
-        /// different deflections. 0: off (the lab's).
-        #[arg(long, default_value_t = 0.0)]
-        offset_exploration: f64,
-        /// In-process: explore with noise of this fixed spread σ (in [-1, 1] units, its
-        /// correlation from --exploration) added to the deterministic action, the mean held
-        /// within ±(1 − 3σ), instead of SAC's sampled action [default: SAC's, the lab's].
-        #[arg(long)]
-        action_noise: Option<f64>,
-    },
+    Train(TrainArgs),
     /// Deterministic policies and tuned baselines on the same seeds, in-process (the
     /// policy server's controllers on the wake model); writes OUT.json and OUT.md.
     ///
@@ -182,6 +90,151 @@ enum Cmd {
     },
 }
 
+/// `react-learner train`.
+#[derive(Debug, Args)]
+struct TrainArgs {
+    /// Step simulator instances in this process.
+    #[arg(long, conflicts_with = "from")]
+    in_process: bool,
+    /// Recordings (MCAP files or run folders) to learn from offline.
+    #[arg(long, num_args = 1.., value_name = "RUN")]
+    from: Vec<PathBuf>,
+    /// small (CPU, CI), medium (small networks, the lab's training protocol) or paper.
+    #[arg(long, default_value = "small", value_parser = ["paper", "medium", "small"])]
+    preset: String,
+    /// Critic family: mamba (the paper's), lstm or mlp (ablations).
+    #[arg(long, default_value = "mamba", value_parser = ["mamba", "lstm", "mlp"])]
+    critic: String,
+    /// Critics in the ensemble [default: the preset's, 2].
+    #[arg(long)]
+    critics: Option<usize>,
+    /// How target critics are combined: min (default), redq:<subset> or
+    /// pessimism:<subset>:<beta>.
+    #[arg(long, value_parser = |s: &str| s.parse::<react_rl::TargetAggregation>())]
+    aggregation: Option<react_rl::TargetAggregation>,
+    #[arg(long, default_value_t = 2)]
+    envs: usize,
+    /// Speeds, m/s (env i runs at speeds[i % n]).
+    #[arg(long, num_args = 1.., default_value = "15")]
+    speeds: Vec<f64>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long, default_value_t = 300)]
+    episodes: usize,
+    /// Stop after this many minutes of wall time.
+    #[arg(long)]
+    minutes: Option<f64>,
+    #[arg(long, default_value_t = 1000)]
+    baseline_ticks: u64,
+    #[arg(long, default_value_t = 4096)]
+    interaction_ticks: u64,
+    /// SAC updates after each episode (default: the preset's); offline: the total.
+    #[arg(long)]
+    updates: Option<usize>,
+    /// Offline: also learn from benchmark evaluation phases.
+    #[arg(long)]
+    evaluation: bool,
+    #[arg(long, default_value = "runs/train")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    checkpoint_every: usize,
+    /// Target entropy of the automatic temperature [default: the preset's: small −6,
+    /// medium and paper the lab's −|A|(1 + ln 2.5) ≈ −3.83].
+    #[arg(long, allow_negative_numbers = true)]
+    target_entropy: Option<f64>,
+    /// A fixed temperature α instead of the automatic one.
+    #[arg(long)]
+    alpha: Option<f64>,
+    /// Weight of E[Σ μ²] on the actor's pre-tanh mean (SAC v1 used 1e-3) [default: 0,
+    /// the lab's].
+    #[arg(long)]
+    mean_penalty: Option<f64>,
+    /// Critics' target on the actor's mean action, without the entropy term (the value
+    /// of the deterministic policy evaluated) [default: off, SAC's soft value, the lab's].
+    #[arg(long)]
+    mean_target: bool,
+    /// The actor's Q term at its mean action for the mean (a deterministic policy
+    /// gradient), at the sample for the spread, so its own noise does not pull it
+    /// towards the bounds [default: off, SAC's sampled action, the lab's].
+    #[arg(long)]
+    mean_actor: bool,
+    /// Critics with a state-value branch, their action value centred on the actor's
+    /// mean action (V(s) + H(s, a) − H(s, ā)), so the action branch learns from the
+    /// exploration only [default: off, the lab's critics].
+    #[arg(long)]
+    advantage_head: bool,
+    /// Replay budget, MiB [default: 2048]; the oldest episodes are evicted beyond it
+    /// (an in-process episode of 4097 ticks is ≈ 1.1 MiB).
+    #[arg(long)]
+    replay_mib: Option<u64>,
+    /// Feed the actor raw Cp, as the lab did (no running observation normaliser).
+    #[arg(long)]
+    no_obs_norm: bool,
+    /// In-process: how the behaviour noise is correlated in time: white (SAC's
+    /// independent draws, the lab's), pink (power ∝ 1/f) or red:<ticks> (AR(1)).
+    #[arg(long, default_value = "white", value_parser = |s: &str| s.parse::<react_rl::Exploration>())]
+    exploration: react_rl::Exploration,
+    /// In-process: add a symmetric offset drawn per episode from U(−W, W) to both
+    /// flaps (clamped; recorded as applied), so the batches compare episodes held at
+    /// different deflections. 0: off (the lab's).
+    #[arg(long, default_value_t = 0.0)]
+    offset_exploration: f64,
+    /// In-process: explore with noise of this fixed spread σ (in [-1, 1] units, its
+    /// correlation from --exploration) added to the deterministic action, the mean held
+    /// within ±(1 − 3σ), instead of SAC's sampled action [default: SAC's, the lab's].
+    #[arg(long)]
+    action_noise: Option<f64>,
+}
+
+impl TrainArgs {
+    /// The trainer's settings: the preset's, with what the flags change.
+    fn trainer(&self) -> anyhow::Result<TrainerConfig> {
+        TrainerConfig::preset(&self.preset, &self.critic, self.seed)
+            .and_then(|t| t.with_replay_budget(self.replay_mib))
+            .and_then(|t| t.with_temperature(self.target_entropy, self.alpha))
+            .and_then(|t| t.with_mean_penalty(self.mean_penalty))
+            .and_then(|t| t.with_mean_action(self.mean_target, self.mean_actor))
+            .and_then(|t| t.with_advantage_head(self.advantage_head))
+            .and_then(|t| t.with_obs_norm(!self.no_obs_norm))
+            .and_then(|t| t.with_ensemble(self.critics, self.aggregation.clone()))
+    }
+
+    fn run(self) -> anyhow::Result<()> {
+        let trainer = self.trainer()?;
+        if self.in_process {
+            let opts = react_learner::inprocess::InProcessOptions {
+                updates_per_episode: self.updates.unwrap_or(trainer.updates_per_episode()),
+                trainer,
+                envs: self.envs,
+                speeds: self.speeds,
+                seed: self.seed,
+                episodes: self.episodes,
+                max_minutes: self.minutes,
+                baseline_ticks: self.baseline_ticks,
+                interaction_ticks: self.interaction_ticks,
+                out: self.out,
+                checkpoint_every: self.checkpoint_every,
+                exploration: self.exploration,
+                offset_exploration: self.offset_exploration,
+                action_noise: self.action_noise,
+            };
+            react_learner::inprocess::train(&opts).map(|_| ())
+        } else if !self.from.is_empty() {
+            let opts = react_learner::offline::OfflineOptions {
+                trainer,
+                runs: self.from,
+                updates: self.updates.unwrap_or(1000),
+                include_evaluation: self.evaluation,
+                out: self.out,
+                max_gap_fraction: 0.02,
+            };
+            react_learner::offline::train(&opts)
+        } else {
+            Err(anyhow::anyhow!("say --in-process or --from <runs>"))
+        }
+    }
+}
+
 pub fn run() -> ExitCode {
     let cli = Cli::parse();
     let Some(cmd) = cli.cmd else {
@@ -189,76 +242,7 @@ pub fn run() -> ExitCode {
     };
     react_runtime::init_tracing("react-learner");
     let r = match cmd {
-        Cmd::Train {
-            in_process,
-            from,
-            preset,
-            critic,
-            critics,
-            aggregation,
-            envs,
-            speeds,
-            seed,
-            episodes,
-            minutes,
-            baseline_ticks,
-            interaction_ticks,
-            updates,
-            evaluation,
-            out,
-            checkpoint_every,
-            target_entropy,
-            alpha,
-            mean_penalty,
-            mean_target,
-            mean_actor,
-            advantage_head,
-            replay_mib,
-            no_obs_norm,
-            exploration,
-            offset_exploration,
-            action_noise,
-        } => TrainerConfig::preset(&preset, &critic, seed)
-            .and_then(|t| t.with_replay_budget(replay_mib))
-            .and_then(|t| t.with_temperature(target_entropy, alpha))
-            .and_then(|t| t.with_mean_penalty(mean_penalty))
-            .and_then(|t| t.with_mean_action(mean_target, mean_actor))
-            .and_then(|t| t.with_advantage_head(advantage_head))
-            .and_then(|t| t.with_obs_norm(!no_obs_norm))
-            .and_then(|t| t.with_ensemble(critics, aggregation))
-            .and_then(|trainer| {
-                if in_process {
-                    let opts = react_learner::inprocess::InProcessOptions {
-                        updates_per_episode: updates.unwrap_or(trainer.updates_per_episode()),
-                        trainer,
-                        envs,
-                        speeds,
-                        seed,
-                        episodes,
-                        max_minutes: minutes,
-                        baseline_ticks,
-                        interaction_ticks,
-                        out,
-                        checkpoint_every,
-                        exploration,
-                        offset_exploration,
-                        action_noise,
-                    };
-                    react_learner::inprocess::train(&opts).map(|_| ())
-                } else if !from.is_empty() {
-                    let opts = react_learner::offline::OfflineOptions {
-                        trainer,
-                        runs: from,
-                        updates: updates.unwrap_or(1000),
-                        include_evaluation: evaluation,
-                        out,
-                        max_gap_fraction: 0.02,
-                    };
-                    react_learner::offline::train(&opts)
-                } else {
-                    Err(anyhow::anyhow!("say --in-process or --from <runs>"))
-                }
-            }),
+        Cmd::Train(args) => args.run(),
         Cmd::Evaluate { policies, baselines, model, speeds, seconds, repeats, seed, threads, out } => {
             let o = react_learner::evaluate::EvaluateOptions {
                 policies,
