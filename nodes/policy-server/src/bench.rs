@@ -121,34 +121,64 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
         }
         v
     };
+    let unfused = unfused_tick(&actor, args.ticks);
+    line(with(json!({"impl": "tch-unfused-f32", "p50_us": unfused.p50, "p99_us": unfused.p99, "max_us": unfused.max})));
+    let best = fused_ticks(&ck, args.ticks, &with)?;
+    baseline_ticks(args.ticks, &with)?;
+    if args.pytorch {
+        match pytorch_reference(&cfg, args.threads, args.ticks) {
+            Ok(r) => {
+                line(with(r.clone()));
+                if let (Some((name, b)), Some(p50), Some(p99)) = (&best, r["p50_us"].as_f64(), r["p99_us"].as_f64()) {
+                    line(json!({
+                        "bench": "policy_tick_summary", "preset": args.preset, "threads": args.threads,
+                        "best": name, "best_p99_us": b.p99, "pytorch_p99_us": p99,
+                        "speedup_p50_vs_pytorch": p50 / b.p50, "speedup_p99_vs_pytorch": p99 / b.p99,
+                        "speedup_p99_vs_unfused_tch": unfused.p99 / b.p99,
+                    }));
+                }
+            }
+            Err(e) => line(with(json!({"impl": "pytorch-eager", "error": e}))),
+        }
+    }
+    Ok(())
+}
 
-    // The training network run step by step: what an unfused port of the PyTorch code costs.
-    let unfused = tch::no_grad(|| {
+/// The training network run step by step: what an unfused port of the PyTorch code costs.
+fn unfused_tick(actor: &Actor, ticks: usize) -> Percentiles {
+    tch::no_grad(|| {
         let mut state = actor.zero_state(1);
         let mut prev = Tensor::zeros([1, 1, 2], (Kind::Float, Device::Cpu));
         let obs = Tensor::randn([1, 1, 65], (Kind::Float, Device::Cpu)) * 0.3;
-        measure(args.ticks, || {
+        measure(ticks, || {
             let (mean, _ls, s) = actor.forward(&obs, &prev, &state);
             state = s;
             prev = mean.tanh();
             let mut out = [0f32; 2];
             let _ = prev.f_copy_data(&mut out, 2);
         })
-    });
-    line(with(json!({"impl": "tch-unfused-f32", "p50_us": unfused.p50, "p99_us": unfused.p99, "max_us": unfused.max})));
+    })
+}
 
+/// The policy server's own controller at each precision, beside the memory floor of its
+/// weights; the one with the lowest p99.
+fn fused_ticks(
+    ck: &Checkpoint,
+    ticks: usize,
+    with: &dyn Fn(serde_json::Value) -> serde_json::Value,
+) -> anyhow::Result<Option<(String, Percentiles)>> {
     let mut best: Option<(String, Percentiles)> = None;
     for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
-        let p = prepare(&ck, precision, 0, "bench".into()).map_err(anyhow::Error::msg)?;
+        let p = prepare(ck, precision, 0, "bench".into()).map_err(anyhow::Error::msg)?;
         let bytes = p.step.weight_bytes();
         let mut pc = PolicyController::new(p, false, react_rl::Exploration::White);
         let mut seq = 0u64;
         let frames: Vec<SensorFrame> = (0..64).map(frame).collect();
-        let tick = measure(args.ticks, || {
+        let tick = measure(ticks, || {
             seq += 1;
             let _ = std::hint::black_box(pc.act(&frames[(seq % 64) as usize]));
         });
-        let fl = floor(bytes, args.ticks);
+        let fl = floor(bytes, ticks);
         let name = format!(
             "tch-fused-{}",
             match precision {
@@ -168,8 +198,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
             best = Some((name, tick));
         }
     }
+    Ok(best)
+}
 
-    // The baselines, for scale.
+/// The baselines, for scale.
+fn baseline_ticks(ticks: usize, with: &dyn Fn(serde_json::Value) -> serde_json::Value) -> anyhow::Result<()> {
     let rig = react_messages::rig::RigGeometry::default();
     let b = BaselineConfig::default();
     let none = Default::default();
@@ -183,27 +216,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     ];
     for (name, c) in &mut baselines {
         let f = frame(1);
-        let t = measure(args.ticks, || {
+        let t = measure(ticks, || {
             let _ = std::hint::black_box(c.act(&f));
         });
         line(with(json!({"impl": name, "p50_us": t.p50, "p99_us": t.p99, "max_us": t.max})));
-    }
-
-    if args.pytorch {
-        match pytorch_reference(&cfg, args.threads, args.ticks) {
-            Ok(r) => {
-                line(with(r.clone()));
-                if let (Some((name, b)), Some(p50), Some(p99)) = (&best, r["p50_us"].as_f64(), r["p99_us"].as_f64()) {
-                    line(json!({
-                        "bench": "policy_tick_summary", "preset": args.preset, "threads": args.threads,
-                        "best": name, "best_p99_us": b.p99, "pytorch_p99_us": p99,
-                        "speedup_p50_vs_pytorch": p50 / b.p50, "speedup_p99_vs_pytorch": p99 / b.p99,
-                        "speedup_p99_vs_unfused_tch": unfused.p99 / b.p99,
-                    }));
-                }
-            }
-            Err(e) => line(with(json!({"impl": "pytorch-eager", "error": e}))),
-        }
     }
     Ok(())
 }
