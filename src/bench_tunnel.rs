@@ -104,7 +104,34 @@ pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
     let drained_by = tokio::time::Instant::now() + Duration::from_millis(300);
     while tokio::time::timeout_at(drained_by, pxi.recv(&mut buf)).await.is_ok() {}
 
-    let obs_to = format!("127.0.0.1:{obs_port}");
+    let Loop { h, late, lost, extra } = time_ticks(&pxi, &format!("127.0.0.1:{obs_port}"), &opts).await?;
+    let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+    println!(
+        "{}",
+        json!({
+            "bench": "tunnel_loop", "path": "PXI datagram → sensor-bridge → policy-server → actuator-bridge → PXI datagram",
+            "controller": opts.controller, "ticks": opts.ticks, "rate_hz": opts.rate_hz,
+            "p50_us": us(0.5), "p99_us": us(0.99), "max_us": h.max() as f64 / 1e3,
+            "answers_missing_within_tick": lost, "late_ticks": late, "extra_datagrams": extra,
+        })
+    );
+    bus.close(Duration::from_secs(2)).await.ok();
+    Ok(())
+}
+
+/// What the timed ticks measured: answer latencies, late ticks, missing answers and
+/// datagrams that answered nothing.
+struct Loop {
+    h: Histogram<u64>,
+    late: u64,
+    lost: u64,
+    extra: u64,
+}
+
+/// The observation datagrams at the PXI's rate (warm-up ticks first, untimed), each timed
+/// to its action datagram.
+async fn time_ticks(pxi: &UdpSocket, obs_to: &str, opts: &BenchTunnelOptions) -> anyhow::Result<Loop> {
+    let mut buf = [0u8; 64];
     let period = if opts.rate_hz > 0.0 { Some(Duration::from_secs_f64(1.0 / opts.rate_hz)) } else { None };
     let mut h = Histogram::<u64>::new_with_bounds(1, 10_000_000_000, 3)?;
     let (mut late, mut lost, mut extra) = (0u64, 0u64, 0u64);
@@ -121,7 +148,7 @@ pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
             extra += u64::from(k >= warmup);
         }
         let t0 = Instant::now();
-        pxi.send_to(&observation(k), &obs_to).await?;
+        pxi.send_to(&observation(k), obs_to).await?;
         // The PXI holds the action until its next tick: an answer after that is late.
         let budget = period.unwrap_or(Duration::from_secs(1));
         match tokio::time::timeout(budget, pxi.recv(&mut buf)).await {
@@ -142,16 +169,5 @@ pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
             }
         }
     }
-    let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
-    println!(
-        "{}",
-        json!({
-            "bench": "tunnel_loop", "path": "PXI datagram → sensor-bridge → policy-server → actuator-bridge → PXI datagram",
-            "controller": opts.controller, "ticks": opts.ticks, "rate_hz": opts.rate_hz,
-            "p50_us": us(0.5), "p99_us": us(0.99), "max_us": h.max() as f64 / 1e3,
-            "answers_missing_within_tick": lost, "late_ticks": late, "extra_datagrams": extra,
-        })
-    );
-    bus.close(Duration::from_secs(2)).await.ok();
-    Ok(())
+    Ok(Loop { h, late, lost, extra })
 }
