@@ -1,37 +1,7 @@
-//! `react-logger`: the recording node (default) and its benchmark.
+//! `react-logger`: the recording node (default) and its tools; arguments in `cli`.
 
-use std::process::ExitCode;
+mod cli;
 
-use clap::{Parser, Subcommand};
-use react_runtime::NodeArgs;
-
-#[derive(Debug, Parser)]
-#[command(name = "react-logger", version, about = "Records every topic to MCAP")]
-struct Cli {
-    #[command(subcommand)]
-    cmd: Option<Cmd>,
-    #[command(flatten)]
-    node: NodeArgs,
-}
-
-#[derive(Debug, Subcommand)]
-enum Cmd {
-    /// Sustained write rate and CPU per 100 Hz rig recorded (JSON lines).
-    Bench {
-        #[arg(long, default_value_t = 10)]
-        rigs: usize,
-        /// Rig time to record, s.
-        #[arg(long, default_value_t = 60)]
-        seconds: u64,
-    },
-}
-
-fn main() -> ExitCode {
-    let cli = Cli::parse();
-    match cli.cmd {
-        None => react_runtime::run_node("logger", cli.node, react_logger::run),
-        Some(Cmd::Bench { rigs, seconds }) => {
-            react_runtime::exit_status("bench", react_logger::bench::run(rigs, seconds))
-        }
-    }
+fn main() -> std::process::ExitCode {
+    cli::run()
 }
