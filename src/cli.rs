@@ -21,6 +21,8 @@ pub struct Cli {
     pub command: Cmd,
 }
 
+// Parsed once at start-up: the size of the largest variant costs nothing.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Cmd {
     /// Start this host's nodes of a deploy manifest and supervise them until Ctrl-C.

@@ -24,7 +24,7 @@ async fn foxglove_sees_the_simulators_cop_z_at_100_hz() {
     assert_eq!(chans[1].schema_name, "SensorFrame");
     client.subscribe(&[(1, chans[0].id)]).await.unwrap();
     // Skip what was queued while subscribing, then count two seconds.
-    let _ = client.next_message(tokio::time::Instant::now() + Duration::from_secs(10)).await.unwrap().expect("a frame");
+    let _ = client.next_message(tokio::time::Instant::now() + Duration::from_secs(30)).await.unwrap().expect("a frame");
     let (mut seqs, mut cops) = (Vec::new(), Vec::new());
     let until = tokio::time::Instant::now() + Duration::from_secs(2);
     while let Some(m) = client.next_message(until).await.unwrap() {

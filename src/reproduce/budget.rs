@@ -19,7 +19,26 @@ pub struct TrainBudget {
     pub exploration: &'static str,
     /// `None`: the preset's.
     pub target_entropy: Option<f64>,
+    pub options: LearnerOptions,
 }
+
+/// The learner options beyond the lab's SAC that the pipeline trains with (README, "In-process
+/// training": each measured side by side against the run without it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LearnerOptions {
+    /// `--offset-exploration W`: a symmetric offset per episode from U(−W, W).
+    pub offset_exploration: f64,
+    /// `--mean-actor`: the actor's Q term at its mean action.
+    pub mean_actor: bool,
+    /// `--advantage-head`: critics V(s) + H(s, a) − H(s, ā).
+    pub advantage_head: bool,
+}
+
+/// What the best measured runs used (W = 1.0, mean actor, advantage head: ΔD −2.80 and
+/// −2.90 %, E_net 199 and 209 J per 10 min at 15 m/s after 150 loops, two seeds), for REACT
+/// and every ablation variant alike.
+pub const REACT_OPTIONS: LearnerOptions =
+    LearnerOptions { offset_exploration: 1.0, mean_actor: true, advantage_head: true };
 
 /// Every stage's length for one budget.
 #[derive(Debug, Clone, PartialEq)]
@@ -75,6 +94,7 @@ fn smoke() -> Budget {
         interaction_ticks: 256,
         exploration: "pink",
         target_entropy: None,
+        options: REACT_OPTIONS,
     };
     Budget {
         name: "smoke",
@@ -97,8 +117,8 @@ fn smoke() -> Budget {
 }
 
 /// The `medium` preset (the lab's protocol on the small networks) for `h` hours with
-/// pink exploration, which found the feedback's direction where white did not (README);
-/// ablations on `small` for speed, all variants alike.
+/// pink exploration, which found the feedback's direction where white did not, and
+/// [`REACT_OPTIONS`] (README); ablations on `small` for speed, all variants alike.
 fn hours(h: f64) -> Budget {
     Budget {
         name: if h < 1.5 { "1h" } else { "2h" },
@@ -115,6 +135,7 @@ fn hours(h: f64) -> Budget {
             interaction_ticks: 4096,
             exploration: "pink",
             target_entropy: None,
+            options: REACT_OPTIONS,
         },
         ablation: TrainBudget {
             preset: "small",
@@ -126,6 +147,7 @@ fn hours(h: f64) -> Budget {
             interaction_ticks: 4096,
             exploration: "pink",
             target_entropy: Some(react_lab_target_entropy()),
+            options: REACT_OPTIONS,
         },
         eval_seconds: 600.0,
         eval_repeats: 3,

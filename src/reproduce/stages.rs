@@ -160,6 +160,16 @@ fn train_args(t: &TrainBudget, out: &Path, extra: &[&str]) -> Vec<String> {
     if let Some(h) = t.target_entropy {
         a.extend(["--target-entropy".into(), format!("{h:.4}")]);
     }
+    let o = &t.options;
+    if o.offset_exploration > 0.0 {
+        a.extend(["--offset-exploration".into(), o.offset_exploration.to_string()]);
+    }
+    if o.mean_actor {
+        a.push("--mean-actor".into());
+    }
+    if o.advantage_head {
+        a.push("--advantage-head".into());
+    }
     a.extend(strings(extra));
     a
 }
@@ -390,6 +400,23 @@ fn reynolds(b: &Budget, l: &Layout) -> Vec<Task> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::reproduce::budget::LearnerOptions;
+
+    #[test]
+    fn training_runs_carry_the_learner_options_and_the_lab_run_none() {
+        let b: Budget = "2h".parse().unwrap();
+        let with = train_args(&b.train, Path::new("/o"), &[]);
+        let joined = with.join(" ");
+        assert!(joined.contains("--offset-exploration 1 --mean-actor --advantage-head"), "{joined}");
+        let lab = TrainBudget {
+            options: LearnerOptions { offset_exploration: 0.0, mean_actor: false, advantage_head: false },
+            ..b.train.clone()
+        };
+        let without = train_args(&lab, Path::new("/o"), &[]).join(" ");
+        for flag in ["--offset-exploration", "--mean-actor", "--advantage-head"] {
+            assert!(!without.contains(flag), "{without}");
+        }
+    }
 
     fn layout() -> Layout {
         Layout {
