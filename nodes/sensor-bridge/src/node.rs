@@ -206,6 +206,41 @@ impl Receiver {
             })
     }
 
+    /// The flow conditions to stamp on a frame; on the topic source, a warning (at most
+    /// every 10 s after the first) while they are stale.
+    fn current_flow(&self, warned: &mut bool, log: &RateLimited) -> Flow {
+        let (flow, updated) =
+            self.flow.lock().map(|g| *g).unwrap_or((Flow { u_inf_mps: 0.0, rho_kgm3: 1.225, nu_m2s: 1.5e-5 }, None));
+        if self.flow_source == FlowSource::Topic {
+            let stale = updated.is_none_or(|t| t.elapsed() > self.stale_after);
+            if stale && (!*warned || log.allow().is_some()) {
+                warn!(
+                    u = flow.u_inf_mps,
+                    "no recent FlowConditions on the tunnel/flow topic: stamping the last known (or configured) U"
+                );
+                *warned = true;
+            }
+        }
+        flow
+    }
+
+    /// 1.5 periods without a datagram since the last good one: the PXI's ticks in between
+    /// were lost or late, each counted as a deadline miss.
+    fn count_gap(&self, last_good: Option<Instant>, arrived: Instant, seq: u64, log: &RateLimited) {
+        let Some(prev) = last_good else { return };
+        let dt = arrived - prev;
+        if dt <= self.period.mul_f64(1.5) {
+            return;
+        }
+        let missing = (dt.as_secs_f64() / self.period.as_secs_f64()).round() as u64 - 1;
+        for _ in 0..missing.max(1) {
+            self.stats.deadline_miss();
+        }
+        if let Some(suppressed) = log.allow() {
+            warn!(seq, gap_ms = dt.as_secs_f64() * 1e3, missing, suppressed, "gap in the PXI stream");
+        }
+    }
+
     fn run(self) {
         // One byte more than a datagram, so that an oversize one is seen as such.
         let mut buf = [0u8; react_messages::pxi::OBS_BYTES + 1];
@@ -238,43 +273,11 @@ impl Receiver {
                 }
                 continue;
             }
-            let (flow, updated) = self
-                .flow
-                .lock()
-                .map(|g| *g)
-                .unwrap_or((Flow { u_inf_mps: 0.0, rho_kgm3: 1.225, nu_m2s: 1.5e-5 }, None));
-            if self.flow_source == FlowSource::Topic {
-                let stale = updated.is_none_or(|t| t.elapsed() > self.stale_after);
-                if stale && (!flow_warned || flow_log.allow().is_some()) {
-                    warn!(
-                        u = flow.u_inf_mps,
-                        "no recent FlowConditions on the tunnel/flow topic: stamping the last known (or configured) U"
-                    );
-                    flow_warned = true;
-                }
-            }
+            let flow = self.current_flow(&mut flow_warned, &flow_log);
             match self.channels.decode(&buf[..n], seq + 1, t_ns, flow) {
                 Ok(frame) => {
                     seq += 1;
-                    if let Some(prev) = last_good {
-                        let dt = arrived - prev;
-                        // 1.5 periods without a datagram: the PXI's ticks in between were lost or late.
-                        if dt > self.period.mul_f64(1.5) {
-                            let missing = (dt.as_secs_f64() / self.period.as_secs_f64()).round() as u64 - 1;
-                            for _ in 0..missing.max(1) {
-                                self.stats.deadline_miss();
-                            }
-                            if let Some(suppressed) = gap_log.allow() {
-                                warn!(
-                                    seq,
-                                    gap_ms = dt.as_secs_f64() * 1e3,
-                                    missing,
-                                    suppressed,
-                                    "gap in the PXI stream"
-                                );
-                            }
-                        }
-                    }
+                    self.count_gap(last_good, arrived, seq, &gap_log);
                     last_good = Some(arrived);
                     self.stats.received();
                     // Never waits on the bus: a stalled link must not stop the receive loop.
