@@ -13,7 +13,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use react_messages::{EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, SensorFrame};
 use react_rl::checkpoint::Provenance;
 use react_rl::obs::{ObservationSpec, OBS_DIM};
-use react_rl::{Exploration, NoiseProcess};
+use react_rl::{Actor, Exploration, LstmState, NoiseProcess};
 use react_wake_sim::WakeModel;
 use serde::Serialize;
 use tch::{Kind, Tensor};
@@ -240,27 +240,12 @@ fn run_episode(
     episode: u64,
     opts: &InProcessOptions,
 ) -> anyhow::Result<Vec<RecordedEpisode>> {
-    // Baseline: flaps neutral, ⟨|C_d0|⟩ of this episode.
     for e in envs.iter_mut() {
-        let s0 = e.frame.seq;
-        e.assembler.on_event(&event(episode, EpisodePhase::Baseline, PhaseEvent::Start, s0, opts.baseline_ticks));
-        for _ in 0..opts.baseline_ticks {
-            e.assembler.on_frame(&e.frame);
-            e.model.step_into([0.0; 2], &mut e.frame);
-        }
-        e.assembler.on_event(&event(episode, EpisodePhase::Baseline, PhaseEvent::End, e.frame.seq, 0));
-        e.assembler.on_event(&event(
-            episode,
-            EpisodePhase::Interaction,
-            PhaseEvent::Start,
-            e.frame.seq,
-            opts.interaction_ticks,
-        ));
+        run_baseline(e, episode, opts);
     }
     // Interaction: the stochastic policy, all envs in one batch, LSTM state carried.
     let actor = trainer.actor();
-    let n = envs.len() as i64;
-    let mut state = actor.zero_state(n);
+    let mut state = actor.zero_state(envs.len() as i64);
     let mut prev = vec![0.0f32; 2 * envs.len()];
     let spec = ObservationSpec::default();
     let mut obs = vec![0.0f32; OBS_DIM * envs.len()];
@@ -272,19 +257,7 @@ fn run_episode(
             obs[i * OBS_DIM..(i + 1) * OBS_DIM].copy_from_slice(&o);
         }
         noise.next_into(&mut eps);
-        let actions: Vec<f32> = tch::no_grad(|| -> anyhow::Result<Vec<f32>> {
-            let o = Tensor::from_slice(&obs).reshape([n, 1, OBS_DIM as i64]).to_device(actor.device());
-            let p = Tensor::from_slice(&prev).reshape([n, 1, 2]).to_device(actor.device());
-            let (mean, log_std, next) = actor.forward(&o, &p, &state);
-            state = next;
-            let a = if opts.action_noise.is_some() {
-                mean.tanh()
-            } else {
-                let e = Tensor::from_slice(&eps).reshape([n, 1, 2]).to_device(actor.device());
-                react_rl::actor::squashed_from_noise(&mean, &log_std, &e).action
-            };
-            Ok(Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1))?)
-        })?;
+        let actions = policy_actions(actor, &mut state, &obs, &prev, &eps, opts.action_noise.is_some())?;
         let applied = behaviour_actions(&actions, &eps, opts, episode);
         for (i, e) in envs.iter_mut().enumerate() {
             let a = [applied[2 * i], applied[2 * i + 1]];
@@ -314,6 +287,47 @@ fn run_episode(
         }
     }
     Ok(out)
+}
+
+/// The episode's baseline phase, flaps neutral (its ⟨|C_d0|⟩ is the reward's reference),
+/// then the interaction's start.
+fn run_baseline(e: &mut Env, episode: u64, opts: &InProcessOptions) {
+    let s0 = e.frame.seq;
+    e.assembler.on_event(&event(episode, EpisodePhase::Baseline, PhaseEvent::Start, s0, opts.baseline_ticks));
+    for _ in 0..opts.baseline_ticks {
+        e.assembler.on_frame(&e.frame);
+        e.model.step_into([0.0; 2], &mut e.frame);
+    }
+    e.assembler.on_event(&event(episode, EpisodePhase::Baseline, PhaseEvent::End, e.frame.seq, 0));
+    let start = event(episode, EpisodePhase::Interaction, PhaseEvent::Start, e.frame.seq, opts.interaction_ticks);
+    e.assembler.on_event(&start);
+}
+
+/// One tick of the actor for every env in one batch (the LSTM state carried in `state`):
+/// the deterministic action `tanh μ` when a fixed-spread noise is added later, SAC's sample
+/// `tanh(μ + σ·eps)` otherwise.
+fn policy_actions(
+    actor: &Actor,
+    state: &mut LstmState,
+    obs: &[f32],
+    prev: &[f32],
+    eps: &[f32],
+    deterministic: bool,
+) -> anyhow::Result<Vec<f32>> {
+    let n = (prev.len() / 2) as i64;
+    tch::no_grad(|| {
+        let o = Tensor::from_slice(obs).reshape([n, 1, OBS_DIM as i64]).to_device(actor.device());
+        let p = Tensor::from_slice(prev).reshape([n, 1, 2]).to_device(actor.device());
+        let (mean, log_std, next) = actor.forward(&o, &p, state);
+        *state = next;
+        let a = if deterministic {
+            mean.tanh()
+        } else {
+            let e = Tensor::from_slice(eps).reshape([n, 1, 2]).to_device(actor.device());
+            react_rl::actor::squashed_from_noise(&mean, &log_std, &e).action
+        };
+        Ok(Vec::<f32>::try_from(a.to_kind(Kind::Float).to_device(tch::Device::Cpu).flatten(0, -1))?)
+    })
 }
 
 /// The symmetric offset of env `env` in `episode`: `W·(2u − 1)`, `u` uniform from a hash of
