@@ -193,7 +193,7 @@ impl Assembler {
     fn build(&mut self, c: Interaction, end: u64) -> Result<RecordedEpisode, EpisodeError> {
         let episode = c.episode;
         // A baseline serves the one interaction after it.
-        let (baseline_abs_cd, baseline_drag) = match c.baseline {
+        let (baseline_abs_cd, baseline_drag) = match &c.baseline {
             Some(b) if b.episode == episode && b.n > 0 && b.start < c.start => {
                 (b.sum_abs_cd / b.n as f64, b.sum_drag / b.n as f64)
             }
@@ -205,58 +205,13 @@ impl Assembler {
         if ticks < 2 {
             return Err(EpisodeError::TooShort { episode, ticks });
         }
-        let mut gaps = 0usize;
-        let mut obs = Vec::with_capacity(n_frames);
-        let mut inputs = Vec::with_capacity(n_frames);
-        let mut last: Option<([f32; OBS_DIM], RewardInput)> = None;
-        for i in 0..n_frames {
-            let observed = c.frames.get(i).and_then(Option::as_ref).and_then(|f| {
-                let o = self.spec.observe(f).ok()?;
-                Some((o, RewardInput::from_frame(f)))
-            });
-            let v = match (observed, last) {
-                (Some(v), _) => v,
-                (None, Some(prev)) => {
-                    gaps += 1;
-                    prev
-                }
-                (None, None) => {
-                    // Nothing to hold yet: the first usable frame stands in.
-                    gaps += 1;
-                    match (0..n_frames).find_map(|j| {
-                        c.frames
-                            .get(j)
-                            .and_then(Option::as_ref)
-                            .and_then(|f| self.spec.observe(f).ok().map(|o| (o, RewardInput::from_frame(f))))
-                    }) {
-                        Some(v) => v,
-                        None => {
-                            return Err(EpisodeError::Gaps {
-                                episode,
-                                gaps: ticks,
-                                ticks,
-                                limit: 100.0 * self.config.max_gap_fraction,
-                            })
-                        }
-                    }
-                }
-            };
-            last = Some(v);
-            obs.push(v.0);
-            inputs.push(v.1);
-        }
-        let mut actions = Vec::with_capacity(ticks);
-        let mut prev = [0.0f32; 2];
-        for i in 0..ticks {
-            match c.commands.get(i).copied().flatten() {
-                Some(a) => prev = a,
-                None => gaps += 1,
-            }
-            actions.push(prev);
-        }
-        let limit = self.config.max_gap_fraction * ticks as f64;
-        if gaps as f64 > limit {
-            return Err(EpisodeError::Gaps { episode, gaps, ticks, limit: 100.0 * self.config.max_gap_fraction });
+        let gaps_error =
+            |gaps| EpisodeError::Gaps { episode, gaps, ticks, limit: 100.0 * self.config.max_gap_fraction };
+        let (obs, inputs, frame_gaps) = self.observations(&c, n_frames).ok_or_else(|| gaps_error(ticks))?;
+        let (actions, command_gaps) = held_actions(&c, ticks);
+        let gaps = frame_gaps + command_gaps;
+        if gaps as f64 > self.config.max_gap_fraction * ticks as f64 {
+            return Err(gaps_error(gaps));
         }
         let mut reward = PowerReward::new(baseline_abs_cd, self.config.area_m2, self.config.reward);
         let mut rewards = Vec::with_capacity(ticks);
@@ -278,6 +233,55 @@ impl Assembler {
             first_seq: c.start,
         })
     }
+
+    /// The observation and reward input of each of the first `n_frames` frames, a missing or
+    /// unusable one holding the last (before the first usable one, the first usable one
+    /// stands in), and how many were held; `None` when no frame is usable.
+    fn observations(&self, c: &Interaction, n_frames: usize) -> Option<(Vec<[f32; OBS_DIM]>, Vec<RewardInput>, usize)> {
+        let observe = |i: usize| {
+            c.frames.get(i).and_then(Option::as_ref).and_then(|f| {
+                let o = self.spec.observe(f).ok()?;
+                Some((o, RewardInput::from_frame(f)))
+            })
+        };
+        let mut gaps = 0usize;
+        let mut obs = Vec::with_capacity(n_frames);
+        let mut inputs = Vec::with_capacity(n_frames);
+        let mut last: Option<([f32; OBS_DIM], RewardInput)> = None;
+        for i in 0..n_frames {
+            let v = match (observe(i), last) {
+                (Some(v), _) => v,
+                (None, Some(prev)) => {
+                    gaps += 1;
+                    prev
+                }
+                (None, None) => {
+                    gaps += 1;
+                    (0..n_frames).find_map(observe)?
+                }
+            };
+            last = Some(v);
+            obs.push(v.0);
+            inputs.push(v.1);
+        }
+        Some((obs, inputs, gaps))
+    }
+}
+
+/// The command of each of the `ticks` steps, a missing one holding the last (zero before
+/// the first), and how many were held.
+fn held_actions(c: &Interaction, ticks: usize) -> (Vec<[f32; 2]>, usize) {
+    let mut actions = Vec::with_capacity(ticks);
+    let mut prev = [0.0f32; 2];
+    let mut gaps = 0;
+    for i in 0..ticks {
+        match c.commands.get(i).copied().flatten() {
+            Some(a) => prev = a,
+            None => gaps += 1,
+        }
+        actions.push(prev);
+    }
+    (actions, gaps)
 }
 
 fn slot(c: &Interaction, seq: u64, max: usize) -> Option<usize> {
