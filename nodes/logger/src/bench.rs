@@ -31,6 +31,35 @@ pub fn run(rigs: usize, seconds: u64) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Rig `r`'s sensor frame, command and setpoint of one tick, encoded.
+fn rig_tick(tick: u64, t_ns: u64, r: usize) -> anyhow::Result<[Vec<u8>; 3]> {
+    let mut f = SensorFrame::zeroed(tick, t_ns, 15.0, 1.225, 1.5e-5);
+    for (i, p) in f.pressure_pa.iter_mut().enumerate() {
+        // Noisy like real taps (compression must not look better than it is).
+        let h = (tick.wrapping_mul(2_654_435_761) ^ (i as u64 * 40_503) ^ r as u64) % 1000;
+        *p = -13.7 - 0.01 * i as f32 + h as f32 * 1e-3;
+    }
+    f.drag_n = 1.357 + (tick % 13) as f32 * 1e-3;
+    f.flap_angle_rad = Some([0.01, -0.01]);
+    let c = FlapCommand {
+        seq: tick,
+        t_ns,
+        action: [0.1, -0.1],
+        controller: "proportional".into(),
+        policy_version: 0,
+        compute_us: 2.5,
+    };
+    let s = FlapSetpoint {
+        seq: tick,
+        t_ns,
+        action: [0.1, -0.1],
+        angle_rad: [0.026, -0.026],
+        limited: false,
+        reason: SetpointReason::Ok,
+    };
+    Ok([encode(&f)?, encode(&c)?, encode(&s)?])
+}
+
 fn one(rigs: usize, seconds: u64, fsync: bool) -> anyhow::Result<()> {
     let dir = tempfile::tempdir_in(".")?;
     let mut w = RunWriter::create(dir.path(), "bench", WriterOptions { fsync, ..WriterOptions::default() })?;
@@ -49,31 +78,7 @@ fn one(rigs: usize, seconds: u64, fsync: bool) -> anyhow::Result<()> {
     for tick in 0..ticks {
         let t_ns = 1_700_000_000_000_000_000 + tick * 10_000_000;
         for (r, k) in keys.iter().enumerate() {
-            let mut f = SensorFrame::zeroed(tick, t_ns, 15.0, 1.225, 1.5e-5);
-            for (i, p) in f.pressure_pa.iter_mut().enumerate() {
-                // Noisy like real taps (compression must not look better than it is).
-                let h = (tick.wrapping_mul(2_654_435_761) ^ (i as u64 * 40_503) ^ r as u64) % 1000;
-                *p = -13.7 - 0.01 * i as f32 + h as f32 * 1e-3;
-            }
-            f.drag_n = 1.357 + (tick % 13) as f32 * 1e-3;
-            f.flap_angle_rad = Some([0.01, -0.01]);
-            let c = FlapCommand {
-                seq: tick,
-                t_ns,
-                action: [0.1, -0.1],
-                controller: "proportional".into(),
-                policy_version: 0,
-                compute_us: 2.5,
-            };
-            let s = FlapSetpoint {
-                seq: tick,
-                t_ns,
-                action: [0.1, -0.1],
-                angle_rad: [0.026, -0.026],
-                limited: false,
-                reason: SetpointReason::Ok,
-            };
-            for (key, bytes) in [(&k[0], encode(&f)?), (&k[1], encode(&c)?), (&k[2], encode(&s)?)] {
+            for (key, bytes) in k.iter().zip(rig_tick(tick, t_ns, r)?) {
                 let pt = crate::node::publish_time_of(&bytes);
                 w.write(key, &bytes, t_ns + 150_000, pt)?;
                 payload_bytes += bytes.len() as u64;
