@@ -248,54 +248,61 @@ impl Manifest {
         }
         let mut seen: HashMap<&str, usize> = HashMap::new();
         for (i, n) in self.nodes.iter().enumerate() {
-            let field = |f: &str| format!("node[{i}].{f}");
-            NodeName::new(n.name.clone()).map_err(|e| self.err(field("name"), e.to_string()))?;
+            let field = format!("node[{i}].name");
+            NodeName::new(n.name.clone()).map_err(|e| self.err(&field, e.to_string()))?;
             if let Some(first) = seen.insert(&n.name, i) {
-                return Err(self.err(field("name"), format!("duplicate node name {:?} (also node[{first}])", n.name)));
+                return Err(self.err(field, format!("duplicate node name {:?} (also node[{first}])", n.name)));
             }
-            match (&n.bin, &n.command) {
-                (Some(_), Some(_)) => return Err(self.err(field("bin"), "give either `bin` or `command`, not both")),
-                (None, None) => {
-                    return Err(
-                        self.err(field("bin"), "expected `bin = \"react-<node>\"` or `command = [\"program\", ...]`")
-                    )
-                }
-                (Some(b), None) if b.trim().is_empty() => return Err(self.err(field("bin"), "must not be empty")),
-                (None, Some(c)) if c.is_empty() || c[0].trim().is_empty() => {
-                    return Err(self.err(field("command"), "expected a non-empty argv, e.g. [\"python3\", \"tap.py\"]"))
-                }
-                _ => {}
+            self.validate_node(i, n)?;
+        }
+        Ok(())
+    }
+
+    /// One node's fields but its name (checked, and for uniqueness, by the caller).
+    fn validate_node(&self, i: usize, n: &NodeSpec) -> Result<(), ManifestError> {
+        let field = |f: &str| format!("node[{i}].{f}");
+        match (&n.bin, &n.command) {
+            (Some(_), Some(_)) => return Err(self.err(field("bin"), "give either `bin` or `command`, not both")),
+            (None, None) => {
+                return Err(
+                    self.err(field("bin"), "expected `bin = \"react-<node>\"` or `command = [\"program\", ...]`")
+                )
             }
-            if n.config.is_some() && n.config_file.is_some() {
-                return Err(self.err(field("config"), "give either `config` or `config_file`, not both"));
+            (Some(b), None) if b.trim().is_empty() => return Err(self.err(field("bin"), "must not be empty")),
+            (None, Some(c)) if c.is_empty() || c[0].trim().is_empty() => {
+                return Err(self.err(field("command"), "expected a non-empty argv, e.g. [\"python3\", \"tap.py\"]"))
             }
-            if let Some(cf) = &n.config_file {
-                let p = self.dir.join(cf);
-                if !p.is_file() {
-                    return Err(self.err(field("config_file"), format!("no such file {}", p.display())));
-                }
+            _ => {}
+        }
+        if n.config.is_some() && n.config_file.is_some() {
+            return Err(self.err(field("config"), "give either `config` or `config_file`, not both"));
+        }
+        if let Some(cf) = &n.config_file {
+            let p = self.dir.join(cf);
+            if !p.is_file() {
+                return Err(self.err(field("config_file"), format!("no such file {}", p.display())));
             }
-            if n.backoff_ms == 0 || n.backoff_ms > 60_000 {
-                return Err(self.err(field("backoff_ms"), format!("expected 1 to 60000 ms, got {}", n.backoff_ms)));
+        }
+        if n.backoff_ms == 0 || n.backoff_ms > 60_000 {
+            return Err(self.err(field("backoff_ms"), format!("expected 1 to 60000 ms, got {}", n.backoff_ms)));
+        }
+        match &n.host {
+            Some(h) if !self.hosts.is_empty() && !self.hosts.contains_key(h) => {
+                return Err(
+                    self.err(field("host"), format!("unknown host {h:?}, expected one of {:?}", self.host_names()))
+                );
             }
-            match &n.host {
-                Some(h) if !self.hosts.is_empty() && !self.hosts.contains_key(h) => {
-                    return Err(
-                        self.err(field("host"), format!("unknown host {h:?}, expected one of {:?}", self.host_names()))
-                    );
-                }
-                None if self.hosts.len() > 1 => {
-                    return Err(self.err(
-                        field("host"),
-                        format!("the manifest has several hosts; expected one of {:?}", self.host_names()),
-                    ));
-                }
-                _ => {}
+            None if self.hosts.len() > 1 => {
+                return Err(self.err(
+                    field("host"),
+                    format!("the manifest has several hosts; expected one of {:?}", self.host_names()),
+                ));
             }
-            for k in n.env.keys() {
-                if k.is_empty() || k.contains('=') {
-                    return Err(self.err(field("env"), format!("invalid variable name {k:?}")));
-                }
+            _ => {}
+        }
+        for k in n.env.keys() {
+            if k.is_empty() || k.contains('=') {
+                return Err(self.err(field("env"), format!("invalid variable name {k:?}")));
             }
         }
         Ok(())
