@@ -1,6 +1,6 @@
 //! Command-line arguments shared by every node and tool that joins the bus.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::{Args, ValueEnum};
 use serde_json::json;
@@ -122,18 +122,7 @@ impl BusArgs {
         let mut set = |key: &str, value: serde_json::Value| {
             config.insert_json5(key, &value.to_string()).map_err(|e| RuntimeError::config(key, e.to_string()))
         };
-        let mode = match (&self.access, self.mode) {
-            (Some(_), Some(Mode::Peer)) => {
-                return Err(RuntimeError::config(
-                    "--mode",
-                    "peer is not allowed on an authenticated bus: only the router checks who sends what",
-                ))
-            }
-            // On an authenticated bus everything but the router is its client.
-            (Some(_), None) => Some(Mode::Client),
-            (None, mode) => mode.or(if from_file { None } else { Some(Mode::Peer) }),
-            (Some(_), mode) => mode,
-        };
+        let mode = self.effective_mode(from_file)?;
         if let Some(mode) = mode {
             set("mode", json!(mode.as_str()))?;
         }
@@ -172,30 +161,53 @@ impl BusArgs {
             set("open/return_conditions/connect_scouted", json!(false))?;
         }
         if let Some(dir) = &self.access {
-            let (joining, field, endpoints) = match (mode, self.user.as_deref()) {
-                (Some(Mode::Router), _) => (Joining::Router, "--listen", &self.listen),
-                (_, Some(user)) => (Joining::As(user), "--connect", &self.connect),
-                (_, None) => return Err(RuntimeError::config("--bus-user", "required with --bus-access")),
-            };
-            // Endpoints given only in the zenoh config file count too.
-            let key = if field == "--listen" { "listen/endpoints" } else { "connect/endpoints" };
-            let endpoints: Vec<String> = if endpoints.is_empty() {
-                config.get_json(key).ok().and_then(|j| serde_json::from_str(&j).ok()).unwrap_or_default()
-            } else {
-                endpoints.clone()
-            };
-            let proof = Proof::of_endpoints(field, &endpoints)?;
-            crate::access::apply(&mut config, dir, joining, proof)?;
-            if matches!(joining, Joining::Router) {
-                // Its own counters of refused messages (Bus::access_denials); clients may
-                // not query `@/**` (the policy denies every key it does not name).
-                config
-                    .insert_json5("adminspace/enabled", "true")
-                    .map_err(|e| RuntimeError::config("adminspace/enabled", e.to_string()))?;
-            }
+            self.apply_access(&mut config, dir, mode)?;
         }
         // Peers take the timestamps from payloads (t_ns); zenoh's own are not needed.
         Ok(config)
+    }
+
+    /// The session's mode: as asked, a client on an authenticated bus (only the router
+    /// checks who sends what, so no peers there), a peer by default without a config file.
+    fn effective_mode(&self, from_file: bool) -> Result<Option<Mode>, RuntimeError> {
+        Ok(match (&self.access, self.mode) {
+            (Some(_), Some(Mode::Peer)) => {
+                return Err(RuntimeError::config(
+                    "--mode",
+                    "peer is not allowed on an authenticated bus: only the router checks who sends what",
+                ))
+            }
+            // On an authenticated bus everything but the router is its client.
+            (Some(_), None) => Some(Mode::Client),
+            (None, mode) => mode.or(if from_file { None } else { Some(Mode::Peer) }),
+            (Some(_), mode) => mode,
+        })
+    }
+
+    /// The authenticated bus's credentials and rights from the access directory `dir`.
+    fn apply_access(&self, config: &mut zenoh::Config, dir: &Path, mode: Option<Mode>) -> Result<(), RuntimeError> {
+        let (joining, field, endpoints) = match (mode, self.user.as_deref()) {
+            (Some(Mode::Router), _) => (Joining::Router, "--listen", &self.listen),
+            (_, Some(user)) => (Joining::As(user), "--connect", &self.connect),
+            (_, None) => return Err(RuntimeError::config("--bus-user", "required with --bus-access")),
+        };
+        // Endpoints given only in the zenoh config file count too.
+        let key = if field == "--listen" { "listen/endpoints" } else { "connect/endpoints" };
+        let endpoints: Vec<String> = if endpoints.is_empty() {
+            config.get_json(key).ok().and_then(|j| serde_json::from_str(&j).ok()).unwrap_or_default()
+        } else {
+            endpoints.clone()
+        };
+        let proof = Proof::of_endpoints(field, &endpoints)?;
+        crate::access::apply(config, dir, joining, proof)?;
+        if matches!(joining, Joining::Router) {
+            // Its own counters of refused messages (Bus::access_denials); clients may not
+            // query `@/**` (the policy denies every key it does not name).
+            config
+                .insert_json5("adminspace/enabled", "true")
+                .map_err(|e| RuntimeError::config("adminspace/enabled", e.to_string()))?;
+        }
+        Ok(())
     }
 }
 
