@@ -162,22 +162,34 @@ pub struct Persister {
     jobs: std::sync::mpsc::Sender<(LatchRecord, Option<u64>)>,
     results: tokio::sync::mpsc::UnboundedSender<Persisted>,
     pub done: tokio::sync::mpsc::UnboundedReceiver<Persisted>,
+    /// Says when the writer thread has written everything queued and ended.
+    finished: std::sync::mpsc::Receiver<()>,
 }
 
 impl Persister {
     pub fn spawn(file: LatchFile) -> Self {
         let (jobs, rx) = std::sync::mpsc::channel::<(LatchRecord, Option<u64>)>();
         let (results, done) = tokio::sync::mpsc::unbounded_channel();
+        let (finished_tx, finished) = std::sync::mpsc::channel();
         let tx = results.clone();
         std::thread::spawn(move || {
             for (record, release) in rx {
                 let result = file.store(&record).map_err(|e| format!("writing {}: {e}", file.path().display()));
-                if tx.send(Persisted { release, result }).is_err() {
-                    break;
-                }
+                // Nobody reads the results once the bridge stops: the queued records are
+                // still written.
+                let _ = tx.send(Persisted { release, result });
             }
+            let _ = finished_tx.send(());
         });
-        Self { jobs, results, done }
+        Self { jobs, results, done, finished }
+    }
+
+    /// At shutdown: waits up to `timeout` for the queued records to reach the file, so a
+    /// stopped bridge leaves the latch as it last was; false when the wait ran out.
+    pub fn finish(self, timeout: std::time::Duration) -> bool {
+        let Self { jobs, finished, .. } = self;
+        drop(jobs);
+        finished.recv_timeout(timeout).is_ok()
     }
 
     /// Queues a record; never blocks.
@@ -249,5 +261,19 @@ mod tests {
         std::fs::write(f.path(), "{ half").unwrap();
         let e = f.load().unwrap_err().to_string();
         assert!(e.contains("estop-sim0.json") && e.contains("not a latch record"), "{e}");
+    }
+
+    #[test]
+    fn finishing_the_persister_writes_every_queued_record_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = LatchFile::new(dir.path().join("estop.json"));
+        let mut p = Persister::spawn(f.clone());
+        for id in 1..=200 {
+            p.save(LatchRecord { engaged: None, last_id: id }, None);
+        }
+        // Nobody reads the results (the bridge has stopped): the records are still written.
+        p.done.close();
+        assert!(p.finish(std::time::Duration::from_secs(20)));
+        assert_eq!(f.load().unwrap(), LatchRecord { engaged: None, last_id: 200 });
     }
 }

@@ -186,7 +186,14 @@ pub async fn run(config: ActuatorBridgeConfig, bus: Bus, shutdown: Shutdown) -> 
         }
     }
     bridge.drive_neutral("shutdown");
-    info!(estopped = bridge.envelope.estopped(), "actuator bridge stopped at neutral");
+    let estopped = bridge.envelope.estopped();
+    // Off the tick path (the loop has ended): the latch file as the bridge last held it.
+    let persister = bridge.persister;
+    let written = tokio::task::spawn_blocking(move || persister.finish(Duration::from_secs(2))).await.unwrap_or(false);
+    if !written {
+        warn!("the latch file's last record was not confirmed written within 2 s");
+    }
+    info!(estopped, "actuator bridge stopped at neutral");
     Ok(())
 }
 
