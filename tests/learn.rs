@@ -69,3 +69,132 @@ fn online_training_releases_versions_that_reach_the_policy_server() {
     let sidecar = std::fs::read_to_string(offline.join("policy.json")).unwrap();
     assert!(sidecar.contains("\"offline\""), "{sidecar}");
 }
+
+/// The drag of `rig`'s first `n` frames from tick `from` in a run's recording.
+fn drag_from(run: &std::path::Path, rig: &str, from: u64, n: usize) -> Vec<f32> {
+    let contents = react_recording::read_run(run).unwrap();
+    let key = format!("react/{rig}/sensors");
+    let mut frames: Vec<(u64, f32)> = contents
+        .messages
+        .iter()
+        .filter(|m| &*m.topic == key)
+        .filter_map(|m| m.decode::<react_messages::SensorFrame>().ok())
+        .filter(|f| f.seq >= from)
+        .map(|f| (f.seq, f.drag_n))
+        .collect();
+    frames.sort_by_key(|f| f.0);
+    frames.dedup_by_key(|f| f.0);
+    frames.into_iter().take(n).map(|f| f.1).collect()
+}
+
+#[test]
+fn two_rigs_feed_one_learner_that_releases_to_both() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let mut cmd = Command::new(react_bin());
+    cmd.arg("run")
+        .arg(repo_root().join("scenarios/train-online.toml"))
+        .arg("--deploy")
+        .arg(repo_root().join("deploy/farm.toml"))
+        .arg("--endpoint")
+        .arg(free_endpoint())
+        .arg("--out")
+        .arg(&out)
+        .args(["--set", "rigs=2", "--set", "episodes=3", "--set", "interaction_ticks=300", "--set", "baseline_seconds=1"])
+        .current_dir(dir.path())
+        .env("RUST_LOG", "info");
+    let mut p = Proc::spawn(&mut cmd);
+    let status = p.wait_exit(Duration::from_secs(300));
+    let log = std::fs::read_to_string(out.join("graph.log")).unwrap_or_default();
+    assert!(status.success(), "{status}\n{}\n{log}", p.output());
+
+    let mut newest = 0;
+    for (rig, file) in [("sim0", "phases.json"), ("sim1", "phases-sim1.json")] {
+        let phases: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join(file)).unwrap()).unwrap();
+        assert_eq!(phases["rig"], rig);
+        assert_eq!(phases["complete"], true);
+        let versions: Vec<u64> = phases["phases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|p| p["kind"] == "interaction")
+            .map(|p| p["policy_version"].as_u64().unwrap())
+            .collect();
+        assert_eq!(versions.len(), 3, "{rig}: {phases}");
+        // Each episode after the first runs a version released after the rig's last update.
+        assert!(versions[0] == 0 && versions[1] >= 1 && versions[2] > versions[1], "{rig}: {versions:?}");
+        newest = newest.max(versions[2]);
+        let recorded = log.matches(&format!("episode recorded rig={rig} ")).count();
+        assert_eq!(recorded, 3, "{rig}'s episodes reach the learner\n{log}");
+        let swapped = log.lines().filter(|l| l.contains(&format!("policy-server-{rig} ")) && l.contains("swapped in")).count();
+        assert!(swapped >= 2, "{rig}'s server swaps in released versions\n{log}");
+    }
+    assert!(newest >= 3, "one learner's versions for both rigs: {newest}");
+    // Each rig's simulator is reset to its own seed: the rigs' uncontrolled first ticks differ.
+    let start = |file: &str| -> u64 {
+        let phases: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join(file)).unwrap()).unwrap();
+        phases["phases"][0]["start_seq"].as_u64().unwrap()
+    };
+    let (a, b) = (drag_from(&out, "sim0", start("phases.json"), 50), drag_from(&out, "sim1", start("phases-sim1.json"), 50));
+    assert_eq!((a.len(), b.len()), (50, 50));
+    assert!(a.iter().zip(&b).filter(|(x, y)| x != y).count() > 40, "{a:?}\n{b:?}");
+
+    // Offline, a farm's recording gives each rig's episodes, assembled apart.
+    let o = Command::new(workspace_bin("react-learner"))
+        .args(["train", "--from"])
+        .arg(&out)
+        .args(["--updates", "2", "--out"])
+        .arg(dir.path().join("offline"))
+        .output()
+        .unwrap();
+    let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+    assert!(o.status.success() && text.contains("6 episodes, 2 updates"), "{text}");
+}
+
+#[test]
+fn a_rig_that_drops_out_is_reported_and_the_others_keep_training() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let ep = free_endpoint();
+    let mut cmd = Command::new(react_bin());
+    cmd.arg("run")
+        .arg(repo_root().join("scenarios/train-online.toml"))
+        .arg("--deploy")
+        .arg(repo_root().join("deploy/farm.toml"))
+        .arg("--endpoint")
+        .arg(&ep)
+        .arg("--out")
+        .arg(&out)
+        .args(["--set", "rigs=2", "--set", "episodes=5", "--set", "interaction_ticks=300", "--set", "baseline_seconds=1"])
+        .current_dir(dir.path())
+        .env("RUST_LOG", "info");
+    let mut p = Proc::spawn(&mut cmd);
+    let log = || std::fs::read_to_string(out.join("graph.log")).unwrap_or_default();
+    let t0 = std::time::Instant::now();
+    while !log().contains("episode recorded rig=sim1 episode=1 ") {
+        assert!(t0.elapsed() < Duration::from_secs(180) && p.running(), "sim1 never contributed\n{}", log());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let pids = node_pids("wake-sim-sim1", &ep);
+    assert_eq!(pids.len(), 1, "one simulator of rig sim1: {pids:?}");
+    nix::sys::signal::kill(nix::unistd::Pid::from_raw(pids[0]), nix::sys::signal::Signal::SIGKILL).unwrap();
+
+    let status = p.wait_exit(Duration::from_secs(300));
+    let log = log();
+    assert_eq!(status.code(), Some(1), "a rig stopped: the run fails at the end\n{}\n{log}", p.output());
+    assert!(p.output().contains("rig sim1 stopped"), "{}", p.output());
+    let read = |f: &str| -> serde_json::Value { serde_json::from_slice(&std::fs::read(out.join(f)).unwrap()).unwrap() };
+    let (sim0, sim1) = (read("phases.json"), read("phases-sim1.json"));
+    assert_eq!((sim0["complete"].as_bool(), sim1["complete"].as_bool()), (Some(true), Some(false)));
+    let versions: Vec<u64> = sim0["phases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|p| p["kind"] == "interaction")
+        .map(|p| p["policy_version"].as_u64().unwrap())
+        .collect();
+    assert_eq!(versions.len(), 5, "{sim0}");
+    assert!(versions.windows(2).all(|w| w[1] > w[0]), "the learner kept releasing to sim0: {versions:?}");
+    assert_eq!(log.matches("episode recorded rig=sim0 ").count(), 5, "{log}");
+    assert!(out.join("report.md").is_file(), "the first rig's report is written");
+}

@@ -198,3 +198,18 @@ pub fn node(bin: &str, name: &str, dir: &Path, ep: &str, config: &str) -> Proc {
         name,
     ]))
 }
+
+/// The pids of node `node` (its `REACT_NODE_NAME`) in the graph on `endpoint`, as
+/// `react up` started it.
+pub fn node_pids(node: &str, endpoint: &str) -> Vec<i32> {
+    let name = format!("REACT_NODE_NAME={node}\0");
+    let Ok(entries) = std::fs::read_dir("/proc") else { return Vec::new() };
+    entries
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<i32>().ok())
+        .filter(|pid| {
+            let env = std::fs::read(format!("/proc/{pid}/environ")).unwrap_or_default();
+            let env = String::from_utf8_lossy(&env);
+            env.contains(&name) && env.contains(endpoint)
+        })
+        .collect()
+}

@@ -25,10 +25,13 @@ pub const CONDUCTOR: &str = "conductor";
 #[derive(Debug, Clone)]
 pub struct Derived {
     pub text: String,
-    pub rig: String,
+    /// The rigs the run drives, each through the same phases at once (one loop of policy
+    /// server, actuator bridge and clock source per rig), in the manifest's order.
+    pub rigs: Vec<String>,
     /// The bus endpoint the conductor connects to.
     pub endpoint: String,
-    pub simulator: Option<String>,
+    /// Whether the rigs are simulated (the conductor sets their flow); tunnels otherwise.
+    pub simulated: bool,
     pub lockstep: bool,
     /// Nodes that must be alive before the run starts.
     pub wait_for: Vec<String>,
@@ -85,17 +88,16 @@ pub fn derive(
     endpoint: Option<&str>,
 ) -> anyhow::Result<Derived> {
     // Full validation first: the user's manifest errors name their file and field.
-    let mut checked = Manifest::load(deploy)?;
+    let mut checked = Manifest::load_with_rigs(deploy, scenario.rigs)?;
     if let Some(ep) = endpoint {
         checked.override_endpoint(ep)?;
     }
-    let mut raw = raw_manifest(deploy, &checked, endpoint)?;
+    let mut raw = raw_manifest(deploy, &checked, endpoint, scenario.rigs)?;
     let endpoint = checked.bus.connect.first().cloned().context("the manifest lists no bus endpoint")?;
     let nodes = raw.entry("node").or_insert_with(|| Value::Array(Vec::new()));
     let nodes = nodes.as_array_mut().context("`node` must be an array of tables")?;
     let roles = Roles::find(nodes, deploy, scenario)?;
-    let rig = rig_of(&nodes[roles.server]);
-    let lockstep = lockstep(scenario, nodes, roles.sim, deploy)?;
+    let lockstep = lockstep(scenario, nodes, roles.loops[0].sim, deploy)?;
     roles.check_phases(phases, deploy)?;
 
     let logger = logger_node(nodes);
@@ -103,32 +105,29 @@ pub fn derive(
         c.dir = absolute(run_dir.parent().unwrap_or(Path::new(".")));
         c.run = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     })?;
-    start_server_at_neutral(table(nodes, roles.server, "policy-server")?, deploy, run_dir)?;
-    if lockstep {
-        edit_config(table(nodes, roles.bridge, "actuator-bridge")?, deploy, bridge_for_lockstep)?;
+    let mut loop_nodes = vec![name_of(table(nodes, logger, "logger")?)];
+    for l in &roles.loops {
+        start_server_at_neutral(table(nodes, l.server, "policy-server")?, deploy, run_dir)?;
+        if lockstep {
+            edit_config(table(nodes, l.bridge, "actuator-bridge")?, deploy, bridge_for_lockstep)?;
+        }
+        let rig_nodes = [Some(l.server), Some(l.bridge), l.piv].into_iter().flatten();
+        loop_nodes.extend(rig_nodes.filter_map(|i| nodes[i].as_table().map(name_of)));
     }
-    let loop_nodes: Vec<String> = [Some(logger), Some(roles.server), Some(roles.bridge), roles.learner, roles.piv]
-        .into_iter()
-        .flatten()
-        .filter_map(|i| nodes[i].as_table().map(name_of))
-        .collect();
+    loop_nodes.extend(roles.learner.and_then(|i| nodes[i].as_table().map(name_of)));
     let mut wait_for = loop_nodes.clone();
-    let simulator = match roles.sim {
-        Some(i) => {
-            let t = table(nodes, i, "wake-sim")?;
-            edit_config(t, deploy, |c: &mut WakeSimConfig| {
-                simulator_for_run(c, scenario, phases, lockstep, &loop_nodes)
-            })?;
-            wait_for.push(name_of(t));
-            Some(name_of(t))
-        }
-        None => {
-            if scenario.simulator_model.is_some() {
-                eprintln!("react run: simulator_model is ignored: {} has no simulator node", deploy.display());
-            }
-            None
-        }
-    };
+    for (k, l) in roles.loops.iter().enumerate() {
+        let Some(i) = l.sim else { continue };
+        let t = table(nodes, i, "wake-sim")?;
+        edit_config(t, deploy, |c: &mut WakeSimConfig| {
+            simulator_for_run(c, scenario, phases, lockstep, &loop_nodes, k as u64)
+        })?;
+        wait_for.push(name_of(t));
+    }
+    let simulated = roles.loops[0].sim.is_some();
+    if !simulated && scenario.simulator_model.is_some() {
+        eprintln!("react run: simulator_model is ignored: {} has no simulator node", deploy.display());
+    }
     let text = format!(
         "# Derived by `react run` from {} for scenario {:?}: the manifest this run started.\n{}",
         deploy.display(),
@@ -136,14 +135,26 @@ pub fn derive(
         toml::to_string_pretty(&raw).context("writing the derived manifest")?
     );
     let access = checked.access_dir().map(|d| std::path::absolute(&d).unwrap_or(d));
-    Ok(Derived { text, rig, endpoint, simulator, lockstep, wait_for, grace_ms: checked.supervisor.grace_ms, access })
+    let rigs = roles.loops.into_iter().map(|l| l.rig).collect();
+    Ok(Derived { text, rigs, endpoint, simulated, lockstep, wait_for, grace_ms: checked.supervisor.grace_ms, access })
 }
+
+/// Seeds of rig k's phases are moved by k × this, so rigs never share turbulence (a plan
+/// uses far fewer seeds than this).
+pub const RIG_SEED_STRIDE: u64 = 1_000_000;
 
 /// The user's manifest as a table, with its base directory made explicit (the derived
 /// manifest lives elsewhere) and the bus endpoint overridden if asked.
-fn raw_manifest(deploy: &Path, checked: &Manifest, endpoint: Option<&str>) -> anyhow::Result<Table> {
+fn raw_manifest(
+    deploy: &Path,
+    checked: &Manifest,
+    endpoint: Option<&str>,
+    rigs: Option<usize>,
+) -> anyhow::Result<Table> {
     let text = std::fs::read_to_string(deploy).with_context(|| format!("reading {}", deploy.display()))?;
     let mut raw: Table = toml::from_str(&text).with_context(|| format!("parsing {}", deploy.display()))?;
+    // The run's manifest lists every rig's nodes ([rigs] expanded, as `checked` was).
+    react_graph::rigs::expand(&mut raw, rigs).map_err(|(f, p)| anyhow::anyhow!("{}: {f}: {p}", deploy.display()))?;
     let base = std::path::absolute(checked.dir.clone()).unwrap_or(checked.dir.clone());
     raw.insert("base_dir".into(), Value::String(base.to_string_lossy().into_owned()));
     if let Some(ep) = endpoint {
@@ -158,47 +169,73 @@ fn raw_manifest(deploy: &Path, checked: &Manifest, endpoint: Option<&str>) -> an
     Ok(raw)
 }
 
-/// Where the nodes a run drives are in the manifest's `node` array.
-struct Roles {
+/// One rig's loop: where its nodes are in the manifest's `node` array.
+struct RigLoop {
+    rig: String,
     sim: Option<usize>,
     server: usize,
     bridge: usize,
-    learner: Option<usize>,
     piv: Option<usize>,
 }
 
+/// Where the nodes a run drives are: a loop per rig (one per policy server), the learner.
+struct Roles {
+    loops: Vec<RigLoop>,
+    learner: Option<usize>,
+}
+
 impl Roles {
-    /// Finds them by binary and refuses a graph the scenario's protocol cannot run on.
+    /// Finds them by binary, each rig's by its `rig`, and refuses a graph the scenario's
+    /// protocol cannot run on.
     fn find(nodes: &[Value], deploy: &Path, scenario: &Scenario) -> anyhow::Result<Self> {
-        let find = |bin: &str| nodes.iter().position(|n| n.as_table().is_some_and(|t| bin_of(t) == bin));
-        let (sim, learner, piv) = (find("react-wake-sim"), find("react-learner"), find("react-piv-trigger"));
-        let Some(server) = find("react-policy-server") else {
+        let all = |bin: &str| -> Vec<usize> {
+            (0..nodes.len()).filter(|&i| nodes[i].as_table().is_some_and(|t| bin_of(t) == bin)).collect()
+        };
+        let on_rig = |bin: &str, rig: &str| all(bin).into_iter().find(|&i| rig_of(&nodes[i]) == rig);
+        let servers = all("react-policy-server");
+        if servers.is_empty() {
             bail!(
                 "{}: react run needs a policy-server node (bin = \"react-policy-server\") to switch controllers",
                 deploy.display()
             );
-        };
-        let Some(bridge) = find("react-actuator-bridge") else {
-            bail!(
-                "{}: no actuator-bridge node: the flaps are never driven without the safety envelope",
-                deploy.display()
-            );
-        };
+        }
+        let mut loops: Vec<RigLoop> = Vec::with_capacity(servers.len());
+        for server in servers {
+            let rig = rig_of(&nodes[server]);
+            if loops.iter().any(|l| l.rig == rig) {
+                bail!("{}: two policy servers for rig {rig}: a rig has one loop", deploy.display());
+            }
+            let Some(bridge) = on_rig("react-actuator-bridge", &rig) else {
+                bail!(
+                    "{}: no actuator-bridge node for rig {rig}: the flaps are never driven without the safety envelope",
+                    deploy.display()
+                );
+            };
+            let (sim, piv) = (on_rig("react-wake-sim", &rig), on_rig("react-piv-trigger", &rig));
+            loops.push(RigLoop { rig, sim, server, bridge, piv });
+        }
+        if loops.iter().any(|l| l.sim.is_some() != loops[0].sim.is_some()) {
+            bail!("{}: a run drives simulated rigs or tunnels, not both at once", deploy.display());
+        }
+        let learner = all("react-learner").first().copied();
         if scenario.protocol == Protocol::Episodes && learner.is_none() {
             bail!("{}: protocol \"episodes\" needs a learner node (bin = \"react-learner\")", deploy.display());
         }
-        if scenario.piv.is_some() && piv.is_none() {
-            bail!(
-                "{}: the scenario asks for PIV bursts ([piv]) but the deploy has no piv-trigger node",
-                deploy.display()
-            );
+        if scenario.piv.is_some() {
+            if let Some(l) = loops.iter().find(|l| l.piv.is_none()) {
+                bail!(
+                    "{}: the scenario asks for PIV bursts ([piv]) but rig {} has no piv-trigger node",
+                    deploy.display(),
+                    l.rig
+                );
+            }
         }
-        Ok(Self { sim, server, bridge, learner, piv })
+        Ok(Self { loops, learner })
     }
 
     /// Refuses phases this graph cannot run.
     fn check_phases(&self, phases: &[Phase], deploy: &Path) -> anyhow::Result<()> {
-        if self.sim.is_none() && phases.iter().any(|p| p.no_flaps) {
+        if self.loops[0].sim.is_none() && phases.iter().any(|p| p.no_flaps) {
             bail!(
                 "{}: no-flaps phases need the simulator (a tunnel cannot remove its flaps between phases)",
                 deploy.display()
@@ -215,9 +252,9 @@ fn table<'a>(nodes: &'a mut [Value], i: usize, what: &str) -> anyhow::Result<&'a
     nodes[i].as_table_mut().with_context(|| format!("{what} node is not a table"))
 }
 
-/// The rig every node of the loop is configured for: the policy server's.
-fn rig_of(server: &Value) -> String {
-    server.get("config").and_then(|c| c.get("rig")).and_then(Value::as_str).unwrap_or("sim0").to_string()
+/// The rig a node is configured for (the nodes' default, `sim0`, when it names none).
+fn rig_of(node: &Value) -> String {
+    node.get("config").and_then(|c| c.get("rig")).and_then(Value::as_str).unwrap_or("sim0").to_string()
 }
 
 /// Whether the run ticks in lockstep: the scenario's clock against what the graph can do.
@@ -283,14 +320,16 @@ fn bridge_for_lockstep(c: &mut ActuatorBridgeConfig) {
     c.envelope.neutral_within_ms = 0;
 }
 
-/// The simulator on the run's clock, model, first speed and seed, waiting for the loop's
-/// nodes and the conductor before its first tick.
+/// The simulator of the run's `k`-th rig on the run's clock, model, first speed and seed
+/// (moved by the rig's [`RIG_SEED_STRIDE`]), waiting for the loops' nodes and the
+/// conductor before its first tick.
 fn simulator_for_run(
     c: &mut WakeSimConfig,
     scenario: &Scenario,
     phases: &[Phase],
     lockstep: bool,
     loop_nodes: &[String],
+    k: u64,
 ) {
     c.clock = if lockstep { Clock::Lockstep } else { Clock::Realtime };
     if let Some(model) = scenario.simulator_model {
@@ -298,7 +337,7 @@ fn simulator_for_run(
     }
     if let Some(first) = phases.first() {
         c.u_inf_mps = first.u_inf_mps;
-        c.seed = first.reset_seed.unwrap_or(scenario.seed);
+        c.seed = first.reset_seed.unwrap_or(scenario.seed) + k * RIG_SEED_STRIDE;
     }
     for n in loop_nodes.iter().chain(std::iter::once(&CONDUCTOR.to_string())) {
         if !c.start_after.contains(n) {
@@ -374,6 +413,69 @@ mod tests {
         let e = derived(Some(&p), &["clock=lockstep".into()]).expect_err("unknown field");
         let msg = format!("{e:#}");
         assert!(msg.contains("node actuator-bridge") && msg.contains("deadline_msec"), "{msg}");
+    }
+
+    /// The manifest derived from deploy/farm.toml for train-online with `rigs` rigs.
+    fn farm(rigs: usize) -> (Derived, Table) {
+        let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let sets = [format!("rigs={rigs}")];
+        let scenario = Scenario::load(&root.join("scenarios/train-online.toml"), &sets).unwrap();
+        let phases = plan::expand(&scenario).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let d = derive(&root.join("deploy/farm.toml"), &scenario, &phases, dir.path(), None).unwrap();
+        let raw = toml::from_str(&d.text).unwrap();
+        (d, raw)
+    }
+
+    fn configs_of(raw: &Table, bin: &str) -> Vec<Table> {
+        let nodes = raw["node"].as_array().unwrap().iter().map(|n| n.as_table().unwrap());
+        nodes.filter(|n| bin_of(n) == bin).map(|n| n["config"].as_table().unwrap().clone()).collect()
+    }
+
+    #[test]
+    fn a_farm_runs_one_loop_per_rig_each_simulator_on_its_own_seeds_and_one_learner_for_all() {
+        let (d, raw) = farm(3);
+        assert_eq!(d.rigs, ["sim0", "sim1", "sim2"]);
+        assert!(d.simulated && d.lockstep);
+        let sims = configs_of(&raw, "react-wake-sim");
+        let seeds: Vec<i64> = sims.iter().map(|c| c["seed"].as_integer().unwrap()).collect();
+        let stride = RIG_SEED_STRIDE as i64;
+        assert_eq!(seeds, [seeds[0], seeds[0] + stride, seeds[0] + 2 * stride], "rig k's seeds moved by k strides");
+        for (k, c) in sims.iter().enumerate() {
+            assert_eq!(c["rig"].as_str(), Some(d.rigs[k].as_str()));
+            let after: Vec<&str> = c["start_after"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+            for n in ["policy-server-sim0", "actuator-bridge-sim2", "learner", "logger", CONDUCTOR] {
+                assert!(after.contains(&n), "{n} in {after:?}");
+            }
+        }
+        for c in configs_of(&raw, "react-policy-server") {
+            assert_eq!(c["controller"].as_str(), Some("neutral"), "every server starts at neutral");
+        }
+        for c in configs_of(&raw, "react-actuator-bridge") {
+            assert_eq!(c["max_frame_rate_hz"].as_integer(), Some(0), "every bridge on lockstep time");
+        }
+        let learner = &configs_of(&raw, "react-learner")[0];
+        assert_eq!(learner["rigs"].as_array().unwrap().len(), 3);
+        for n in ["wake-sim-sim1", "policy-server-sim2", "learner", "logger"] {
+            assert!(d.wait_for.iter().any(|w| w == n), "{n} in {:?}", d.wait_for);
+        }
+        assert_eq!(farm(1).0.rigs, ["sim0"], "--set rigs overrides the manifest's count");
+    }
+
+    #[test]
+    fn a_rig_without_its_own_actuator_bridge_is_refused_by_name() {
+        let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let text = std::fs::read_to_string(root.join("deploy/farm.toml")).unwrap();
+        let one_bridge = text.replacen("rigs = \"each\"\n\n[node.config]\nbackend", "\n[node.config]\nrig = \"sim0\"\nbackend", 1);
+        assert_ne!(one_bridge, text);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("farm.toml");
+        std::fs::write(&p, one_bridge.replace("\"zenoh-local.json5\"", &format!("{:?}", root.join("deploy/zenoh-local.json5"))))
+            .unwrap();
+        let scenario = Scenario::load(&root.join("scenarios/train-online.toml"), &[]).unwrap();
+        let phases = plan::expand(&scenario).unwrap();
+        let e = derive(&p, &scenario, &phases, dir.path(), None).expect_err("sim1 has no bridge");
+        assert!(format!("{e:#}").contains("no actuator-bridge node for rig sim1"), "{e:#}");
     }
 
     #[test]

@@ -182,6 +182,10 @@ pub struct Scenario {
     pub simulator_model: Option<react_wake_sim::ModelVersion>,
     #[serde(default)]
     pub piv: Option<PivPlan>,
+    /// How many rigs of a deploy manifest with a `[rigs]` section run (each through every
+    /// phase, at once); unset: the manifest's count.
+    #[serde(default)]
+    pub rigs: Option<usize>,
     /// `episodes`: number of episodes.
     #[serde(default)]
     pub episodes: Option<u32>,
@@ -347,6 +351,9 @@ impl Scenario {
         }
         if self.repeats == 0 || self.repeats > 1000 {
             return Err(self.err("repeats", format!("expected 1 to 1000, got {}", self.repeats)));
+        }
+        if let Some(n) = self.rigs.filter(|n| !(1..=64).contains(n)) {
+            return Err(self.err("rigs", format!("expected 1 to 64 rigs, got {n}")));
         }
         self.needs("speeds", !self.speeds.is_empty(), "list at least one speed, m/s")?;
         for (i, u) in self.speeds.iter().enumerate() {

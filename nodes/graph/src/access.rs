@@ -8,7 +8,8 @@
 //! bridge publishes `setpoint`, only a policy server `cmd`, only a clock source `sensors`,
 //! only the learner releases and checkpoints; everyone authenticated may engage the e-stop.
 //! A node's keys are those of the rig its config names (`rig`, which every node with a
-//! rig's rights must set on an authenticated bus), so one rig's policy server cannot
+//! rig's rights must set on an authenticated bus; a node serving several rigs, the learner,
+//! names them in `rigs`), so one rig's policy server cannot
 //! command another rig; the conductor and operators act on every rig of the graph, and
 //! anyone may engage any rig's e-stop. The router `react up` serves checks all of it;
 //! every node is its client. Identities prove themselves by password on `tcp/` endpoints
@@ -120,8 +121,9 @@ fn add_role(r: &mut Rights, role: Role, rigs: &[RigName]) {
     r.query.extend(query);
 }
 
-/// The rig a node's config names (inline or in its `config_file`), if any.
-fn configured_rig(m: &Manifest, n: &NodeSpec) -> anyhow::Result<Option<RigName>> {
+/// The rigs a node's config names (inline or in its `config_file`): its `rig`, or the
+/// `rigs` list of a node serving several (the learner); empty for neither.
+fn configured_rigs(m: &Manifest, n: &NodeSpec) -> anyhow::Result<Vec<RigName>> {
     let from_file;
     let table = match (&n.config, &n.config_file) {
         (Some(t), _) => Some(t),
@@ -135,9 +137,21 @@ fn configured_rig(m: &Manifest, n: &NodeSpec) -> anyhow::Result<Option<RigName>>
         }
         (None, None) => None,
     };
-    let Some(rig) = table.and_then(|t| t.get("rig")) else { return Ok(None) };
-    let rig = rig.as_str().with_context(|| format!("node {}: rig must be a string", n.name))?;
-    Ok(Some(RigName::new(rig).with_context(|| format!("node {}: rig", n.name))?))
+    let rig_name = |v: &toml::Value, field: &str| -> anyhow::Result<RigName> {
+        let s = v.as_str().with_context(|| format!("node {}: {field} must be a string", n.name))?;
+        RigName::new(s).with_context(|| format!("node {}: {field}", n.name))
+    };
+    let mut rigs = Vec::new();
+    if let Some(rig) = table.and_then(|t| t.get("rig")) {
+        rigs.push(rig_name(rig, "rig")?);
+    }
+    if let Some(list) = table.and_then(|t| t.get("rigs")) {
+        let list = list.as_array().with_context(|| format!("node {}: rigs must be a list of rig names", n.name))?;
+        for (i, r) in list.iter().enumerate() {
+            rigs.push(rig_name(r, &format!("rigs[{i}]"))?);
+        }
+    }
+    Ok(rigs)
 }
 
 /// Every identity of the graph with its rights. A node that sends on a rig's keys must
@@ -145,17 +159,17 @@ fn configured_rig(m: &Manifest, n: &NodeSpec) -> anyhow::Result<Option<RigName>>
 pub fn identities(m: &Manifest) -> anyhow::Result<Vec<Rights>> {
     let mut node_rigs = Vec::new();
     for n in &m.nodes {
-        let rig = configured_rig(m, n)?;
+        let rigs = configured_rigs(m, n)?;
         let role = role_of(n);
-        if rig.is_none() && !matches!(role, Role::Reader | Role::Logger | Role::Conductor) {
+        if rigs.is_empty() && !matches!(role, Role::Reader | Role::Logger | Role::Conductor) {
             bail!(
                 "bus.access: node {}: set [node.config] rig = \"...\": on an authenticated bus its rights are for its rig",
                 n.name
             );
         }
-        node_rigs.push((n, role, rig));
+        node_rigs.push((n, role, rigs));
     }
-    let mut graph_rigs: Vec<RigName> = node_rigs.iter().filter_map(|(_, _, r)| r.clone()).collect();
+    let mut graph_rigs: Vec<RigName> = node_rigs.iter().flat_map(|(_, _, r)| r.iter().cloned()).collect();
     graph_rigs.sort_by(|a, b| a.as_str().cmp(b.as_str()));
     graph_rigs.dedup();
     let mut out = Vec::new();
@@ -163,9 +177,9 @@ pub fn identities(m: &Manifest) -> anyhow::Result<Vec<Rights>> {
     add_role(&mut conductor, Role::Conductor, &graph_rigs);
     out.push(conductor);
     out.push(base_rights(OBSERVER));
-    for (n, role, rig) in node_rigs {
+    for (n, role, rigs) in node_rigs {
         let mut r = base_rights(&n.name);
-        add_role(&mut r, role, rig.as_ref().map_or(&graph_rigs[..], std::slice::from_ref));
+        add_role(&mut r, role, if rigs.is_empty() { &graph_rigs } else { &rigs });
         out.push(r);
     }
     for op in m.bus.access.iter().flat_map(|a| &a.operators) {
@@ -387,6 +401,23 @@ args = ["tap", "react/**"]
         }
         assert!(has("alice", "react/sim0/estop/reset") && has("alice", "react/sim1/estop/reset"));
         assert!(has("conductor", "react/sim0/mode") && has("conductor", "react/sim1/mode"));
+    }
+
+    #[test]
+    fn a_learner_of_several_rigs_gets_each_rigs_episode_topic_and_no_other() {
+        let text = format!(
+            "{GRAPH}[[node]]\nname = \"learner\"\nbin = \"react-learner\"\nconfig = {{ rigs = [\"sim0\", \"sim1\"] }}\n\
+             [[node]]\nname = \"policy2\"\nbin = \"react-policy-server\"\nconfig = {{ rig = \"sim2\" }}\n"
+        );
+        let all = identities(&manifest("learner-rigs", &text)).unwrap();
+        let learner = &rights_of(&all, "learner").publish;
+        for key in ["react/sim0/episode", "react/sim1/episode", "react/learner/policy"] {
+            assert!(learner.contains(&key.to_string()), "{key}: {learner:?}");
+        }
+        assert!(!learner.contains(&"react/sim2/episode".to_string()), "a rig it does not learn from: {learner:?}");
+        let bad = text.replace("rigs = [\"sim0\", \"sim1\"]", "rigs = [\"sim0\", 3]");
+        let e = identities(&manifest("learner-bad", &bad)).expect_err("not a name");
+        assert!(format!("{e:#}").contains("node learner: rigs[1] must be a string"), "{e:#}");
     }
 
     #[test]

@@ -2,9 +2,11 @@
 //!
 //! - [`manifest`]: the manifest file (hosts, nodes, bus, supervision), checked field by
 //!   field before anything starts;
+//! - [`rigs`]: a `[rigs]` section's nodes repeated per rig;
 //! - [`access`]: the authenticated bus's identities and rights, derived from the graph;
 //! - [`supervisor`]: `react up`, this host's nodes as supervised child processes.
 
 pub mod access;
 pub mod manifest;
+pub mod rigs;
 pub mod supervisor;

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
-use react_messages::NodeName;
+use react_messages::{NodeName, RigName};
 use react_runtime::{validate_endpoint, DEFAULT_ENDPOINT};
 use serde::Deserialize;
 
@@ -42,6 +42,10 @@ pub struct Manifest {
     pub dir: PathBuf,
     #[serde(skip)]
     pub file: PathBuf,
+    /// The rigs of a `[rigs]` section, its nodes already expanded ([`crate::rigs`]);
+    /// empty for a manifest without one.
+    #[serde(skip)]
+    pub rigs: Vec<RigName>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -194,13 +198,26 @@ pub struct LaunchSpec {
 impl Manifest {
     /// Reads and validates a manifest (everything but binaries, see [`Manifest::plan`]).
     pub fn load(path: &Path) -> Result<Manifest, ManifestError> {
+        Self::load_with_rigs(path, None)
+    }
+
+    /// [`Manifest::load`] with the `[rigs]` count replaced by `rigs` when given.
+    pub fn load_with_rigs(path: &Path, rigs: Option<usize>) -> Result<Manifest, ManifestError> {
         let err =
             |field: &str, problem: String| ManifestError { file: path.to_path_buf(), field: field.into(), problem };
         let text = std::fs::read_to_string(path).map_err(|e| err("(file)", format!("cannot read: {e}")))?;
-        let mut m: Manifest = toml::from_str(&text).map_err(|e| {
-            // toml's message carries line, column and the offending key.
-            err("(syntax)", e.to_string().trim_end().to_string())
-        })?;
+        // toml's message carries line, column and the offending key.
+        let syntax = |e: toml::de::Error| err("(syntax)", e.to_string().trim_end().to_string());
+        let mut raw: toml::Table = toml::from_str(&text).map_err(syntax)?;
+        let (mut m, rigs): (Manifest, _) = if raw.contains_key("rigs") || rigs.is_some() {
+            let rigs = crate::rigs::expand(&mut raw, rigs).map_err(|(f, p)| err(&f, p))?;
+            let m = toml::Value::Table(raw).try_into().map_err(|e: toml::de::Error| err("(fields)", e.to_string()))?;
+            (m, rigs)
+        } else {
+            // Parsed from the text again, so a field's error keeps its line.
+            (toml::from_str(&text).map_err(syntax)?, Vec::new())
+        };
+        m.rigs = rigs;
         m.file = path.to_path_buf();
         m.dir = path.parent().map(Path::to_path_buf).unwrap_or_default();
         if let Some(b) = &m.base_dir {
@@ -523,6 +540,27 @@ mod tests {
             assert!(e.contains(want), "{text:?}: {e}");
             assert!(e.contains("m.toml"), "names the file: {e}");
         }
+    }
+
+    #[test]
+    fn a_rigs_section_expands_before_validation_and_its_count_can_be_overridden() {
+        let farm = "[rigs]\ncount = 2\n[[node]]\nname = \"sim\"\ncommand = [\"sh\"]\nrigs = \"each\"\n\
+                    [[node]]\nname = \"learner\"\ncommand = [\"sh\"]\nrigs = \"all\"\n";
+        let m = load_str(farm).expect("valid");
+        let rigs: Vec<&str> = m.rigs.iter().map(RigName::as_str).collect();
+        assert_eq!(rigs, ["sim0", "sim1"]);
+        let names: Vec<&str> = m.nodes.iter().map(|n| n.name.as_str()).collect();
+        assert_eq!(names, ["sim-sim0", "sim-sim1", "learner"]);
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = dir.path().join("m.toml");
+        std::fs::write(&p, farm).expect("write");
+        assert_eq!(Manifest::load_with_rigs(&p, Some(4)).expect("valid").nodes.len(), 5);
+        let e = load_str(&farm.replace("count = 2", "count = 0")).expect_err("no rigs").to_string();
+        assert!(e.contains("m.toml: rigs.count"), "{e}");
+        // Fields of the expanded nodes are still checked.
+        let e = load_str(&farm.replace("rigs = \"all\"", "rigs = \"all\"\nrestat = 1")).expect_err("typo").to_string();
+        assert!(e.contains("restat"), "{e}");
+        assert!(load_str("[[node]]\nname = \"a\"\ncommand = [\"sh\"]\n").expect("valid").rigs.is_empty());
     }
 
     #[test]

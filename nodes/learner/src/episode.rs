@@ -28,6 +28,9 @@ pub struct RecordedEpisode {
     /// Mean drag over the interaction relative to the baseline's, %.
     pub drag_change_pct: f64,
     pub first_seq: u64,
+    /// Where it was recorded (`rig sim1`; empty when the reader does not say), kept in the
+    /// replay buffer's episode metadata.
+    pub source: String,
 }
 
 impl RecordedEpisode {
@@ -231,6 +234,7 @@ impl Assembler {
             u_inf_mps: u,
             drag_change_pct: 100.0 * (drag_sum / ticks as f64 / baseline_drag - 1.0),
             first_seq: c.start,
+            source: String::new(),
         })
     }
 

@@ -417,6 +417,7 @@ mod tests {
             u_inf_mps: 15.0,
             drag_change_pct: 0.0,
             first_seq: 0,
+            source: String::new(),
         }
     }
 

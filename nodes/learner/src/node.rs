@@ -1,7 +1,15 @@
 //! The learner node, online on the bus: episodes assembled from `sensors`, `cmd` and
-//! `episode`; training in the update phase the conductor announces; each new policy
-//! version published on `react/learner/policy` and served by the checkpoint queryable;
-//! `Ready` reported on `episode` when the update is done.
+//! `episode` of each rig it learns from; training in the update phase the conductor
+//! announces; each new policy version published on `react/learner/policy` (every rig's
+//! policy server follows it) and served by the checkpoint queryable; `Ready` reported on
+//! the rig's `episode` when the update with its episode is done.
+//!
+//! Several rigs: each rig's episodes are assembled apart (their ticks and episode numbers
+//! are their own). An update phase that starts while the trainer is away waits; when it
+//! is back, one update of `updates_per_episode` × (waiting rigs) covers every waiting rig,
+//! so the ratio of updates to data stays that of one rig, and each of them gets `Ready`
+//! with the version that update released. A rig that stops sending simply stops
+//! contributing; one that starts later is learned from from its first whole episode.
 
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -25,7 +33,8 @@ use crate::trainer::{Trainer, TrainerConfig};
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
-    pub rig: String,
+    /// The rigs whose episodes it learns from (a manifest's `rigs = "all"` lists them).
+    pub rigs: Vec<String>,
     /// Networks, SAC and replay settings (`preset = "small" | "paper"` plus overrides).
     pub trainer: TrainerConfig,
     /// SAC updates after each episode (paper: 40).
@@ -46,7 +55,7 @@ pub struct LearnerConfig {
 impl Default for LearnerConfig {
     fn default() -> Self {
         Self {
-            rig: "sim0".into(),
+            rigs: vec!["sim0".into()],
             trainer: TrainerConfig::default(),
             updates_per_episode: 40,
             checkpoint_dir: PathBuf::from("checkpoints"),
@@ -61,7 +70,7 @@ impl Default for LearnerConfig {
 
 impl NodeConfig for LearnerConfig {
     fn validate(&self) -> Result<(), FieldError> {
-        RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
+        self.rig_names()?;
         self.trainer.validate().map_err(|e| FieldError::new(format!("trainer.{}", e.field), e.problem))?;
         if !(1..=100_000).contains(&self.updates_per_episode) {
             return Err(FieldError::new(
@@ -83,6 +92,24 @@ impl NodeConfig for LearnerConfig {
         }
         self.geometry.clone().validated().map_err(|e| FieldError::new(format!("geometry.{}", e.field), e.problem))?;
         Ok(())
+    }
+}
+
+impl LearnerConfig {
+    /// `rigs` as names: at least one, each a key chunk, none twice.
+    pub fn rig_names(&self) -> Result<Vec<RigName>, FieldError> {
+        if self.rigs.is_empty() {
+            return Err(FieldError::new("rigs", "expected at least one rig, e.g. [\"sim0\"]"));
+        }
+        let mut names: Vec<RigName> = Vec::with_capacity(self.rigs.len());
+        for (i, r) in self.rigs.iter().enumerate() {
+            let rig = RigName::new(r.clone()).map_err(|e| FieldError::new(format!("rigs[{i}]"), e.to_string()))?;
+            if names.contains(&rig) {
+                return Err(FieldError::new(format!("rigs[{i}]"), format!("{r:?} is listed twice")));
+            }
+            names.push(rig);
+        }
+        Ok(names)
     }
 }
 
@@ -110,7 +137,7 @@ async fn release(
         source: "online".into(),
         episodes: episode,
         updates: trainer.updates_done(),
-        data: vec![format!("rig {}", cfg.rig)],
+        data: cfg.rigs.iter().map(|r| format!("rig {r}")).collect(),
         software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
     };
     let ck = trainer.policy_checkpoint(version, provenance)?;
@@ -139,19 +166,26 @@ async fn release(
 
 /// Runs the learner until shutdown, then finishes the update in progress and saves.
 pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
-    let rig = RigName::new(config.rig.clone()).map_err(|e| anyhow::anyhow!("rig: {e}"))?;
+    let rig_names = config.rig_names().map_err(|e| anyhow::anyhow!("{}: {}", e.field, e.problem))?;
     let trainer = load_trainer(&config).await?;
-    info!(device = %trainer.device_name(), config = %trainer.describe(), "learner ready");
+    info!(device = %trainer.device_name(), config = %trainer.describe(), rigs = ?config.rigs, "learner ready");
     let assembly = AssemblyConfig {
         reward: config.trainer.reward,
         max_gap_fraction: config.max_gap_fraction,
         area_m2: config.geometry.frontal_area_m2(),
         include_evaluation: false,
     };
-    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
-    let mut cmds = bus.subscribe::<FlapCommand>(&topics::cmd(&rig)).await?;
-    let mut events = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
-    let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    // One subscription per topic for every rig; samples are routed by their key's rig.
+    let every = RigName::every();
+    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&every)).await?;
+    let mut cmds = bus.subscribe::<FlapCommand>(&topics::cmd(&every)).await?;
+    let mut events = bus.subscribe::<EpisodeEvent>(&topics::episode(&every)).await?;
+    let mut rigs = Vec::with_capacity(rig_names.len());
+    for rig in rig_names {
+        let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
+        let assembler = Assembler::new(react_rl::obs::ObservationSpec::default(), assembly);
+        rigs.push(RigFeed { rig, assembler, ready, latest_seq: 0, pending_update: None });
+    }
     let mut queries = bus.queryable(&topics::learner_checkpoint_all()).await?;
     let publisher = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await?;
     let mut releases = Releases { keep: config.keep_versions, served: VecDeque::new() };
@@ -164,16 +198,13 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
     announce.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut l = Learner {
         config: &config,
-        assembler: Assembler::new(react_rl::obs::ObservationSpec::default(), assembly),
+        rigs,
         publisher,
-        ready,
         releases,
         latest,
         version,
-        latest_seq: 0,
         last_saved: trainer.updates_done(),
         idle: Some(trainer),
-        pending_update: None,
         waiting: Vec::new(),
     };
     // The trainer is away (on a blocking thread) while it trains; the loop keeps draining
@@ -189,11 +220,17 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
             }
             _ = announce.tick() => l.reannounce().await,
             Some(q) = queries.recv() => l.serve(q).await,
-            Some(e) = events.recv() => l.event(&e.msg),
-            Some(c) = cmds.recv() => l.assembler.on_command(&c.msg),
+            Some(e) = events.recv() => l.event(&e.key, &e.msg),
+            Some(c) = cmds.recv() => {
+                if let Some(r) = l.feed(&c.key) {
+                    r.assembler.on_command(&c.msg);
+                }
+            }
             Some(f) = frames.recv() => {
-                l.latest_seq = l.latest_seq.max(f.msg.seq);
-                l.assembler.on_frame(&f.msg);
+                if let Some(r) = l.feed(&f.key) {
+                    r.latest_seq = r.latest_seq.max(f.msg.seq);
+                    r.assembler.on_frame(&f.msg);
+                }
             }
             else => break,
         }
@@ -228,34 +265,43 @@ async fn load_trainer(config: &LearnerConfig) -> anyhow::Result<Trainer> {
     .await?
 }
 
+/// One rig's stream: its episodes, its newest tick, its update phase waiting.
+struct RigFeed {
+    rig: RigName,
+    assembler: Assembler,
+    /// Where `Ready` goes.
+    ready: Publisher<EpisodeEvent>,
+    latest_seq: u64,
+    /// The episode whose update phase started and has not been trained on yet.
+    pending_update: Option<u64>,
+}
+
 /// The learner's state between bus messages.
 struct Learner<'c> {
     config: &'c LearnerConfig,
-    assembler: Assembler,
+    rigs: Vec<RigFeed>,
     publisher: Publisher<PolicyRelease>,
-    ready: Publisher<EpisodeEvent>,
     releases: Releases,
     /// The newest release, re-announced every second.
     latest: PolicyRelease,
     version: u64,
-    latest_seq: u64,
     /// Updates done at the last save.
     last_saved: u64,
     /// The trainer, when it is not training.
     idle: Option<Trainer>,
-    /// The episode whose update phase started and has not been trained on yet.
-    pending_update: Option<u64>,
     /// Episodes recorded while the trainer was away.
     waiting: Vec<RecordedEpisode>,
 }
 
 impl Learner<'_> {
     /// An update done: save when due, release the next version, add the episodes that
-    /// waited, report Ready.
-    async fn trained(&mut self, (mut t, summary, episode, t0): TrainOutcome) -> anyhow::Result<()> {
+    /// waited, report Ready to each rig the update was for.
+    async fn trained(&mut self, (mut t, summary, batch, t0): TrainOutcome) -> anyhow::Result<()> {
+        let episode = batch.iter().map(|(_, e)| *e).max().unwrap_or(0);
         match summary {
             Ok(s) => info!(
                 episode,
+                rigs = batch.len(),
                 updates = s.updates,
                 critic_loss = format!("{:.4}", s.critic_loss),
                 actor_loss = format!("{:.4}", s.actor_loss),
@@ -277,16 +323,19 @@ impl Learner<'_> {
             add(&mut t, &ep);
         }
         self.idle = Some(t);
-        let msg = EpisodeEvent {
-            t_ns: now_ns(),
-            seq: self.latest_seq,
-            episode,
-            phase: EpisodePhase::Update,
-            event: PhaseEvent::Ready,
-            phase_ticks: 0,
-            label: format!("v{}", self.version),
-        };
-        self.ready.put(&msg).await?;
+        for (i, episode) in batch {
+            let r = &self.rigs[i];
+            let msg = EpisodeEvent {
+                t_ns: now_ns(),
+                seq: r.latest_seq,
+                episode,
+                phase: EpisodePhase::Update,
+                event: PhaseEvent::Ready,
+                phase_ticks: 0,
+                label: format!("v{}", self.version),
+            };
+            r.ready.put(&msg).await?;
+        }
         Ok(())
     }
 
@@ -309,47 +358,67 @@ impl Learner<'_> {
         }
     }
 
-    fn event(&mut self, e: &EpisodeEvent) {
-        self.assembler.on_event(e);
+    /// The rig a sample's key belongs to, if the learner learns from it.
+    fn feed(&mut self, key: &str) -> Option<&mut RigFeed> {
+        let rig = topics::rig_of_key(key)?;
+        self.rigs.iter_mut().find(|r| r.rig == rig)
+    }
+
+    fn event(&mut self, key: &str, e: &EpisodeEvent) {
+        // Our own Ready comes back on the same topic; the assembler ignores it.
+        let Some(r) = self.feed(key) else { return };
+        r.assembler.on_event(e);
         if e.phase == EpisodePhase::Update && e.event == PhaseEvent::Start {
-            self.pending_update = Some(e.episode);
+            r.pending_update = Some(e.episode);
         }
     }
 
-    /// A finished episode into the replay (or the queue while training). An update
+    /// Finished episodes into the replay (or the queue while training). An update
     /// starting before the settle ticks passed takes what arrived (a missing last frame
     /// or command counts as a gap).
     fn collect(&mut self) {
-        let Some(r) = self.assembler.take_ready(self.latest_seq, self.pending_update.is_some()) else { return };
-        match r {
-            Ok(ep) => {
-                info!(
-                    episode = ep.episode,
-                    ticks = ep.len(),
-                    gaps = ep.gaps,
-                    ret = format!("{:.3}", ep.episode_return()),
-                    drag_change_pct = format!("{:+.2}", ep.drag_change_pct),
-                    "episode recorded"
-                );
-                match &mut self.idle {
-                    Some(t) => add(t, &ep),
-                    None => self.waiting.push(ep),
+        for r in &mut self.rigs {
+            let Some(got) = r.assembler.take_ready(r.latest_seq, r.pending_update.is_some()) else { continue };
+            match got {
+                Ok(mut ep) => {
+                    ep.source = format!("rig {}", r.rig);
+                    info!(
+                        rig = %r.rig,
+                        episode = ep.episode,
+                        ticks = ep.len(),
+                        gaps = ep.gaps,
+                        u_inf_mps = ep.u_inf_mps,
+                        ret = format!("{:.3}", ep.episode_return()),
+                        drag_change_pct = format!("{:+.2}", ep.drag_change_pct),
+                        "episode recorded"
+                    );
+                    match &mut self.idle {
+                        Some(t) => add(t, &ep),
+                        None => self.waiting.push(ep),
+                    }
                 }
+                Err(e) => warn!(rig = %r.rig, "episode dropped: {e}"),
             }
-            Err(e) => warn!("episode dropped: {e}"),
         }
     }
 
-    /// The pending update on a blocking thread, when there is one and the trainer is idle.
+    /// One update for every rig whose update phase waits, on a blocking thread, when the
+    /// trainer is idle.
     fn start_update(&mut self) -> Option<tokio::task::JoinHandle<TrainOutcome>> {
-        let episode = self.pending_update?;
+        if self.idle.is_none() {
+            return None;
+        }
+        let batch: Vec<(usize, u64)> =
+            self.rigs.iter_mut().enumerate().filter_map(|(i, r)| Some((i, r.pending_update.take()?))).collect();
+        if batch.is_empty() {
+            return None;
+        }
         let mut t = self.idle.take()?;
-        self.pending_update = None;
-        let updates = self.config.updates_per_episode;
+        let updates = self.config.updates_per_episode * batch.len();
         Some(tokio::task::spawn_blocking(move || {
             let t0 = Instant::now();
             let s = t.train(updates);
-            (t, s, episode, t0)
+            (t, s, batch, t0)
         }))
     }
 
@@ -367,7 +436,8 @@ impl Learner<'_> {
     }
 }
 
-type TrainOutcome = (Trainer, anyhow::Result<crate::trainer::TrainSummary>, u64, Instant);
+/// A finished update: the trainer back, its summary, (rig index, episode) it was for, its start.
+type TrainOutcome = (Trainer, anyhow::Result<crate::trainer::TrainSummary>, Vec<(usize, u64)>, Instant);
 
 fn add(t: &mut Trainer, ep: &RecordedEpisode) {
     if let Err(e) = t.add(ep) {

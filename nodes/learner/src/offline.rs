@@ -4,11 +4,13 @@
 //! speed, becomes an episode through the same assembly and observation code as online;
 //! then the offline SAC update (behaviour cloning term, fixed α) runs.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use react_messages::rig::RigGeometry;
-use react_messages::topics::MessageKind;
+use react_messages::topics::{self, MessageKind};
+use react_messages::RigName;
 use react_messages::{EpisodeEvent, FlapCommand, SensorFrame};
 use react_rl::checkpoint::Provenance;
 use react_rl::obs::ObservationSpec;
@@ -27,28 +29,33 @@ pub struct OfflineOptions {
     pub max_gap_fraction: f64,
 }
 
-/// The episodes of one recording (file or run folder), in recording order.
+/// The episodes of one recording (file or run folder), in recording order. Each rig's
+/// topics are assembled apart (a farm's recording holds several rigs' ticks and episode
+/// numbers side by side); each episode names its rig in `source`.
 pub fn episodes_of(run: &Path, config: AssemblyConfig) -> anyhow::Result<Vec<RecordedEpisode>> {
     let contents = react_recording::read_run(run)?;
     for w in &contents.warnings {
         warn!(run = %run.display(), "{w}");
     }
-    let mut a = Assembler::new(ObservationSpec::default(), config);
+    let mut rigs: BTreeMap<RigName, (Assembler, u64)> = BTreeMap::new();
     let mut out = Vec::new();
-    let mut latest = 0u64;
-    let take = |a: &mut Assembler, latest: u64, force: bool, out: &mut Vec<RecordedEpisode>| {
-        if let Some(r) = a.take_ready(latest, force) {
-            match r {
-                Ok(e) => out.push(e),
-                Err(e) => warn!(run = %run.display(), "episode dropped: {e}"),
+    let take = |rig: &RigName, a: &mut Assembler, latest: u64, force: bool, out: &mut Vec<RecordedEpisode>| {
+        match a.take_ready(latest, force) {
+            Some(Ok(mut e)) => {
+                e.source = format!("rig {rig} of {}", run.display());
+                out.push(e);
             }
+            Some(Err(e)) => warn!(run = %run.display(), rig = %rig, "episode dropped: {e}"),
+            None => {}
         }
     };
     for m in &contents.messages {
+        let Some(rig) = topics::rig_of_key(&m.topic) else { continue };
+        let (a, latest) = rigs.entry(rig.clone()).or_insert_with(|| (Assembler::new(ObservationSpec::default(), config), 0));
         match MessageKind::of_key(&m.topic) {
             Some(MessageKind::SensorFrame) => {
                 if let Ok(f) = m.decode::<SensorFrame>() {
-                    latest = latest.max(f.seq);
+                    *latest = (*latest).max(f.seq);
                     a.on_frame(&f);
                 }
             }
@@ -62,11 +69,13 @@ pub fn episodes_of(run: &Path, config: AssemblyConfig) -> anyhow::Result<Vec<Rec
                     a.on_event(&e);
                 }
             }
-            _ => {}
+            _ => continue,
         }
-        take(&mut a, latest, false, &mut out);
+        take(&rig, a, *latest, false, &mut out);
     }
-    take(&mut a, latest, true, &mut out);
+    for (rig, (a, latest)) in &mut rigs {
+        take(rig, a, *latest, true, &mut out);
+    }
     Ok(out)
 }
 

@@ -480,7 +480,7 @@ impl Trainer {
             id: e.episode,
             speed_mps: e.u_inf_mps,
             policy_version: self.policy_version,
-            source: String::new(),
+            source: e.source.clone(),
             terminal: false,
         };
         let ep = Episode::new(&obs, &act, &e.rewards, (OBS_DIM, 2), meta)?;
