@@ -3,7 +3,9 @@
 //! callback; latency is callback time minus the publisher's `t_ns` (same machine clock).
 //! Besides peer to peer (an open bus), the hop through a router (client → router →
 //! client), the only topology of an authenticated bus, open, with passwords and with
-//! mutual TLS, so that the cost of authentication is measured in the same run.
+//! mutual TLS, so that the cost of authentication is measured in the same run; and the
+//! hop inside one process on one session (a process group's members, `react-process`),
+//! where zenoh hands the sample to the local subscriber without a socket.
 
 use std::path::Path;
 use std::process::Stdio;
@@ -41,6 +43,8 @@ pub enum Topology {
     Peer,
     /// Both clients of a router in the benchmarking process; `None`: an open router.
     Routed(Option<Proof>),
+    /// Publisher and subscriber on one session in this process (a process group).
+    InProcess,
 }
 
 impl Topology {
@@ -50,6 +54,7 @@ impl Topology {
             Self::Routed(None) => "client -> router -> client, open",
             Self::Routed(Some(Proof::Password)) => "client -> router -> client, passwords and access control",
             Self::Routed(Some(Proof::Certificate)) => "client -> router -> client, mutual TLS and access control",
+            Self::InProcess => "one session, local delivery (a process group)",
         }
     }
 }
@@ -103,21 +108,31 @@ pub async fn bench_bus(opts: BenchBusOptions, reference: Option<HopLatency>) -> 
     let access_dir = access.as_ref().map(|d| d.path().to_path_buf());
     let (bus, _router) = open_publisher_side(&opts, &endpoint, access_dir.as_deref()).await?;
     let publisher = bus.publisher::<SensorFrame>(&topics::sensors(&rig)).await?;
-    let mut child = spawn_sink(&opts, &rig, &endpoint, access_dir.as_deref())?;
-    // The sink declares its subscriber before its liveliness token, on the same link:
-    // once the token is visible, the subscription is too.
-    bus.wait_for_node(&format!("{SINK}-{rig}"), Duration::from_secs(20)).await?;
-    let sent = publish_frames(&publisher, &opts).await?;
-
-    let mut out = String::new();
-    let mut stdout = child.stdout.take().context("sink stdout")?;
-    tokio::time::timeout(Duration::from_secs(60), stdout.read_to_string(&mut out))
-        .await
-        .context("the sink did not report within 60 s")??;
-    let _ = child.wait().await;
+    let sink = if opts.topology == Topology::InProcess {
+        let (local, sink_rig) = (bus.clone(), rig.clone());
+        let task = tokio::spawn(async move { sink_report(&local, &sink_rig).await });
+        bus.wait_for_node(&format!("{SINK}-{rig}"), Duration::from_secs(20)).await?;
+        let sent = publish_frames(&publisher, &opts).await?;
+        let report = tokio::time::timeout(Duration::from_secs(60), task)
+            .await
+            .context("the sink did not report within 60 s")???;
+        (report, sent)
+    } else {
+        let mut child = spawn_sink(&opts, &rig, &endpoint, access_dir.as_deref())?;
+        // The sink declares its subscriber before its liveliness token, on the same link:
+        // once the token is visible, the subscription is too.
+        bus.wait_for_node(&format!("{SINK}-{rig}"), Duration::from_secs(20)).await?;
+        let sent = publish_frames(&publisher, &opts).await?;
+        let mut out = String::new();
+        let mut stdout = child.stdout.take().context("sink stdout")?;
+        tokio::time::timeout(Duration::from_secs(60), stdout.read_to_string(&mut out))
+            .await
+            .context("the sink did not report within 60 s")??;
+        let _ = child.wait().await;
+        (serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?, sent)
+    };
     bus.close(Duration::from_secs(2)).await.ok();
-    let sink: serde_json::Value = serde_json::from_str(out.trim()).with_context(|| format!("sink report: {out:?}"))?;
-    print_results(&opts, &endpoint, &sink, sent, reference)
+    print_results(&opts, &endpoint, &sink.0, sink.1, reference)
 }
 
 /// The publishing process's bus: a peer listening on `endpoint`, or a client of a router
@@ -129,7 +144,7 @@ async fn open_publisher_side(
 ) -> anyhow::Result<(Bus, Option<Bus>)> {
     let access = access_dir.map(Path::to_path_buf);
     Ok(match opts.topology {
-        Topology::Peer => {
+        Topology::Peer | Topology::InProcess => {
             let args = BusArgs {
                 mode: Some(Mode::Peer),
                 listen: vec![endpoint.to_string()],
@@ -247,11 +262,14 @@ fn print_results(
         "{}",
         json!({
             "bench": "bus_hop_latency",
-            "transport": format!(
-                "zenoh 1.10 {} loopback, two processes, {}",
-                endpoint.split_once('/').map_or("", |(scheme, _)| scheme),
-                opts.topology.describe()
-            ),
+            "transport": match opts.topology {
+                Topology::InProcess => format!("zenoh 1.10, {}, no socket", opts.topology.describe()),
+                t => format!(
+                    "zenoh 1.10 {} loopback, two processes, {}",
+                    endpoint.split_once('/').map_or("", |(scheme, _)| scheme),
+                    t.describe()
+                ),
+            },
             "p50_over_peer": reference.map(|r| hop.0 / r.0), "p99_over_peer": reference.map(|r| hop.1 / r.1),
             "zenoh_transport": if opts.low_latency { "lowlatency" } else { "default (express, QoS)" },
             "message": "SensorFrame", "bytes": size,
@@ -282,6 +300,14 @@ fn print_results(
 pub async fn bench_sink(rig: &str, args: &BusArgs) -> anyhow::Result<()> {
     let rig = RigName::new(rig)?;
     let bus = Bus::open(args).await?;
+    let report = sink_report(&bus, &rig).await?;
+    println!("{report}");
+    bus.close(Duration::from_secs(2)).await.ok();
+    Ok(())
+}
+
+/// Receives until the end marker: the latency histogram and the throughput, as JSON.
+async fn sink_report(bus: &Bus, rig: &RigName) -> anyhow::Result<serde_json::Value> {
     let mut sub = bus.subscribe_raw(&topics::sensors(&rig), SubscribeOptions { capacity: 1 << 20 }).await?;
     let _token = bus.declare_alive(&NodeName::new(format!("{SINK}-{rig}"))?).await?;
     let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
@@ -306,13 +332,10 @@ pub async fn bench_sink(rig: &str, args: &BusArgs) -> anyhow::Result<()> {
     }
     let us = |q: f64| hist.value_at_quantile(q) as f64 / 1000.0;
     let secs = (last.saturating_sub(first)) as f64 / 1e9;
-    let report = json!({
+    Ok(json!({
         "latency": {"count": hist.len(), "p50_us": us(0.5), "p90_us": us(0.9), "p99_us": us(0.99), "max_us": hist.max() as f64 / 1000.0},
         "throughput": {"count": n_thr, "msgs_per_s": if secs > 0.0 { (n_thr.saturating_sub(1)) as f64 / secs } else { 0.0 }},
-    });
-    println!("{report}");
-    bus.close(Duration::from_secs(2)).await.ok();
-    Ok(())
+    }))
 }
 
 /// The floor under the bus hop: the same bytes, the same pacing and the same clocks over

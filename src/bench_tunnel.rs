@@ -1,7 +1,9 @@
 //! `react bench tunnel`: the tunnel path's latency, PXI-datagram-in to action-datagram-out,
 //! on loopback. This process plays the PXI (an observation every period, then it waits for
 //! the action) and starts the real graph: sensor bridge, policy server (neutral or a
-//! baseline), actuator bridge on the pxi-udp backend, all over zenoh.
+//! baseline), actuator bridge on the pxi-udp backend, all over zenoh: as three processes
+//! (`react up`'s default) and as one process group (`process = "loop"`, one
+//! `react-process`), one after the other in the same run, with the ratio.
 
 use std::path::{Path, PathBuf};
 use std::process::Stdio;
@@ -20,6 +22,33 @@ pub struct BenchTunnelOptions {
     /// The PXI's rate, Hz (0: as fast as the loop answers).
     pub rate_hz: f64,
     pub controller: String,
+    /// Processes and group measured alternately this many times each.
+    pub rounds: u32,
+}
+
+/// How the loop's three nodes run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Layout {
+    /// One process each, as `react up` starts them by default.
+    Processes,
+    /// One `react-process` holding all three on one session.
+    Group,
+}
+
+impl Layout {
+    fn name(self) -> &'static str {
+        match self {
+            Layout::Processes => "processes",
+            Layout::Group => "group",
+        }
+    }
+}
+
+/// One of the loop's nodes: its name, binary and config.
+struct LoopNode {
+    name: &'static str,
+    bin: &'static str,
+    config: String,
 }
 
 fn bin(name: &str) -> anyhow::Result<PathBuf> {
@@ -63,39 +92,93 @@ pub(crate) fn observation(k: u64) -> [u8; OBS_BYTES] {
 }
 
 pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
-    if opts.ticks == 0 || !(opts.rate_hz >= 0.0 && opts.rate_hz.is_finite()) {
-        bail!("--ticks must be > 0 and --rate ≥ 0");
+    if opts.ticks == 0 || !(opts.rate_hz >= 0.0 && opts.rate_hz.is_finite()) || opts.rounds == 0 {
+        bail!("--ticks and --rounds must be > 0 and --rate ≥ 0");
     }
+    let mut p50 = [Vec::new(), Vec::new()];
+    let mut p99 = [Vec::new(), Vec::new()];
+    for round in 0..opts.rounds {
+        for (i, layout) in [Layout::Processes, Layout::Group].into_iter().enumerate() {
+            let (a, b) = run_layout(&opts, layout, round).await?;
+            p50[i].push(a);
+            p99[i].push(b);
+        }
+    }
+    let median = |v: &[f64]| {
+        let mut v = v.to_vec();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let range = |v: &[f64]| [v.iter().copied().fold(f64::INFINITY, f64::min), v.iter().copied().fold(0.0, f64::max)];
+    println!(
+        "{}",
+        json!({
+            "bench": "tunnel_loop_group_vs_processes", "rounds": opts.rounds, "controller": opts.controller,
+            "p50_us_processes": range(&p50[0]), "p50_us_group": range(&p50[1]),
+            "p99_us_processes": range(&p99[0]), "p99_us_group": range(&p99[1]),
+            "p50_group_over_processes": median(&p50[1]) / median(&p50[0]),
+            "p99_group_over_processes": median(&p99[1]) / median(&p99[0]),
+        })
+    );
+    Ok(())
+}
+
+/// The three nodes' configs for one run: their own rig name and ports.
+fn loop_nodes(rig: &str, controller: &str, pxi_addr: std::net::SocketAddr, obs_port: u16) -> [LoopNode; 3] {
+    [
+        LoopNode {
+            name: "policy-server",
+            bin: "react-policy-server",
+            config: format!("rig = \"{rig}\"\ncontroller = \"{controller}\"\n"),
+        },
+        LoopNode {
+            name: "actuator-bridge",
+            bin: "react-actuator-bridge",
+            config: format!("rig = \"{rig}\"\nbackend = \"pxi-udp\"\nsource_timeout_ms = 600000\n[pxi]\npxi_addr = \"{pxi_addr}\"\nbind_addr = \"127.0.0.1:0\"\n"),
+        },
+        LoopNode {
+            name: "sensor-bridge",
+            bin: "react-sensor-bridge",
+            config: format!("rig = \"{rig}\"\nbind_addr = \"127.0.0.1:{obs_port}\"\n"),
+        },
+    ]
+}
+
+/// Starts the loop in `layout`: three processes, or one `react-process` with the three
+/// as members.
+fn start(layout: Layout, nodes: &[LoopNode], dir: &Path, ep: &str) -> anyhow::Result<Vec<tokio::process::Child>> {
+    match layout {
+        Layout::Processes => nodes.iter().map(|n| spawn(n.name, n.bin, dir, ep, &n.config)).collect(),
+        Layout::Group => {
+            let mut members = Vec::new();
+            for n in nodes {
+                let config: toml::Table = toml::from_str(&n.config)?;
+                let m = toml::Table::from_iter([
+                    ("name".to_string(), toml::Value::from(n.name)),
+                    ("bin".to_string(), n.bin.into()),
+                    ("config".to_string(), config.into()),
+                ]);
+                members.push(toml::Value::Table(m));
+            }
+            let text = toml::to_string(&toml::Table::from_iter([("member".to_string(), toml::Value::Array(members))]))?;
+            Ok(vec![spawn("loop", "react-process", dir, ep, &text)?])
+        }
+    }
+}
+
+/// One layout's run: its JSON line; returns its p50 and p99, µs.
+async fn run_layout(opts: &BenchTunnelOptions, layout: Layout, round: u32) -> anyhow::Result<(f64, f64)> {
     let ep = react_runtime::free_loopback_endpoint()?;
     let bus = Bus::open(&BusArgs { mode: Some(Mode::Router), listen: vec![ep.clone()], ..BusArgs::default() }).await?;
     let dir = tempfile::tempdir()?;
     let pxi = UdpSocket::bind("127.0.0.1:0").await?;
     let pxi_addr = pxi.local_addr()?;
     let obs_port = std::net::UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port();
-    let rig = format!("bench{}", std::process::id());
-    let _server = spawn(
-        "policy-server",
-        "react-policy-server",
-        dir.path(),
-        &ep,
-        &format!("rig = \"{rig}\"\ncontroller = \"{}\"\n", opts.controller),
-    )?;
-    let _bridge = spawn(
-        "actuator-bridge",
-        "react-actuator-bridge",
-        dir.path(),
-        &ep,
-        &format!("rig = \"{rig}\"\nbackend = \"pxi-udp\"\nsource_timeout_ms = 600000\n[pxi]\npxi_addr = \"{pxi_addr}\"\nbind_addr = \"127.0.0.1:0\"\n"),
-    )?;
-    let _sensor = spawn(
-        "sensor-bridge",
-        "react-sensor-bridge",
-        dir.path(),
-        &ep,
-        &format!("rig = \"{rig}\"\nbind_addr = \"127.0.0.1:{obs_port}\"\n"),
-    )?;
-    for n in ["policy-server", "actuator-bridge", "sensor-bridge"] {
-        bus.wait_for_node(n, Duration::from_secs(60)).await.with_context(|| format!("waiting for {n}"))?;
+    let rig = format!("bench{}r{round}{}", std::process::id(), layout.name());
+    let nodes = loop_nodes(&rig, &opts.controller, pxi_addr, obs_port);
+    let _children = start(layout, &nodes, dir.path(), &ep)?;
+    for n in &nodes {
+        bus.wait_for_node(n.name, Duration::from_secs(60)).await.with_context(|| format!("waiting for {}", n.name))?;
     }
     tokio::time::sleep(Duration::from_millis(500)).await;
     let mut buf = [0u8; 64];
@@ -104,19 +187,20 @@ pub async fn bench_tunnel(opts: BenchTunnelOptions) -> anyhow::Result<()> {
     let drained_by = tokio::time::Instant::now() + Duration::from_millis(300);
     while tokio::time::timeout_at(drained_by, pxi.recv(&mut buf)).await.is_ok() {}
 
-    let Loop { h, late, lost, extra } = time_ticks(&pxi, &format!("127.0.0.1:{obs_port}"), &opts).await?;
+    let Loop { h, late, lost, extra } = time_ticks(&pxi, &format!("127.0.0.1:{obs_port}"), opts).await?;
     let us = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
     println!(
         "{}",
         json!({
             "bench": "tunnel_loop", "path": "PXI datagram → sensor-bridge → policy-server → actuator-bridge → PXI datagram",
+            "layout": layout.name(), "round": round,
             "controller": opts.controller, "ticks": opts.ticks, "rate_hz": opts.rate_hz,
             "p50_us": us(0.5), "p99_us": us(0.99), "max_us": h.max() as f64 / 1e3,
             "answers_missing_within_tick": lost, "late_ticks": late, "extra_datagrams": extra,
         })
     );
     bus.close(Duration::from_secs(2)).await.ok();
-    Ok(())
+    Ok((us(0.5), us(0.99)))
 }
 
 /// What the timed ticks measured: answer latencies, late ticks, missing answers and

@@ -377,7 +377,8 @@ pub enum AccessCmd {
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCmd {
-    /// Bus hop between two processes on loopback: latency percentiles and throughput.
+    /// Bus hop between two processes on loopback, and inside one process on one session:
+    /// latency percentiles and throughput.
     Bus {
         /// Frames in the latency phase.
         #[arg(long, default_value_t = 5_000)]
@@ -403,6 +404,10 @@ pub enum BenchCmd {
         rate: f64,
         #[arg(long, default_value = "neutral")]
         controller: String,
+        /// Each layout (three processes, one process group) measured this many times,
+        /// alternately.
+        #[arg(long, default_value_t = 3)]
+        rounds: u32,
     },
     /// (internal) the receiving process of the TCP floor of `bench bus`.
     #[command(hide = true)]

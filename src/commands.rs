@@ -168,7 +168,7 @@ pub(crate) async fn bench_cmd(which: BenchCmd) -> anyhow::Result<()> {
         BenchCmd::Bus { count, rate, throughput_count, default_only } => {
             use bench_bus::Topology;
             use react_runtime::Proof;
-            let mut runs = vec![(false, Topology::Peer)];
+            let mut runs = vec![(false, Topology::Peer), (false, Topology::InProcess)];
             if !default_only {
                 runs.push((true, Topology::Peer));
             }
@@ -182,8 +182,9 @@ pub(crate) async fn bench_cmd(which: BenchCmd) -> anyhow::Result<()> {
                 reference = reference.or(Some(hop));
             }
         }
-        BenchCmd::Tunnel { ticks, rate, controller } => {
-            bench_tunnel::bench_tunnel(bench_tunnel::BenchTunnelOptions { ticks, rate_hz: rate, controller }).await?;
+        BenchCmd::Tunnel { ticks, rate, controller, rounds } => {
+            let opts = bench_tunnel::BenchTunnelOptions { ticks, rate_hz: rate, controller, rounds };
+            bench_tunnel::bench_tunnel(opts).await?;
         }
         BenchCmd::TcpSink { port, bytes, count } => bench_bus::tcp_sink(port, bytes, count)?,
         BenchCmd::BusSink { rig, connect, low_latency, client, bus_access, bus_user } => {

@@ -77,7 +77,7 @@ fn drag_from(run: &std::path::Path, rig: &str, from: u64, n: usize) -> Vec<f32> 
     let mut frames: Vec<(u64, f32)> = contents
         .messages
         .iter()
-        .filter(|m| &*m.topic == key)
+        .filter(|m| *m.topic == key)
         .filter_map(|m| m.decode::<react_messages::SensorFrame>().ok())
         .filter(|f| f.seq >= from)
         .map(|f| (f.seq, f.drag_n))

@@ -324,10 +324,17 @@ async fn check_rig_passes_on_the_simulated_tunnel() {
 async fn the_tunnel_bench_ends_and_times_its_answers() {
     let _turn = ONE_GRAPH_AT_A_TIME.lock().await;
     let _ = workspace_bin("react-actuator-bridge");
-    let mut bench = Proc::spawn(Command::new(react_bin()).args(["bench", "tunnel", "--ticks", "200"]));
-    let line = bench.wait_for_line("\"bench\":\"tunnel_loop\"", Duration::from_secs(120));
+    let _ = workspace_bin("react-process");
+    let mut bench = Proc::spawn(Command::new(react_bin()).args(["bench", "tunnel", "--ticks", "200", "--rounds", "1"]));
+    // Three processes, then the same nodes as one process group.
+    for layout in ["processes", "group"] {
+        let line = bench.wait_for_line(&format!("\"layout\":\"{layout}\""), Duration::from_secs(120));
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap();
+        let missing = v["answers_missing_within_tick"].as_u64().unwrap();
+        assert!(missing < 200 && v["p50_us"].as_f64().unwrap() > 0.0, "{line}");
+    }
+    let line = bench.wait_for_line("tunnel_loop_group_vs_processes", Duration::from_secs(30));
     assert!(bench.wait_exit(Duration::from_secs(30)).success(), "{}", bench.output());
     let v: serde_json::Value = serde_json::from_str(&line).unwrap();
-    let missing = v["answers_missing_within_tick"].as_u64().unwrap();
-    assert!(missing < 200 && v["p50_us"].as_f64().unwrap() > 0.0, "{line}");
+    assert!(v["p50_group_over_processes"].as_f64().is_some_and(|r| r.is_finite() && r > 0.0), "{line}");
 }

@@ -465,13 +465,18 @@ mod tests {
     #[test]
     fn a_rig_without_its_own_actuator_bridge_is_refused_by_name() {
         let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        let text = std::fs::read_to_string(root.join("deploy/farm.toml")).unwrap();
-        let one_bridge = text.replacen("rigs = \"each\"\n\n[node.config]\nbackend", "\n[node.config]\nrig = \"sim0\"\nbackend", 1);
-        assert_ne!(one_bridge, text);
+        let mut farm: toml::Table = toml::from_str(&std::fs::read_to_string(root.join("deploy/farm.toml")).unwrap()).unwrap();
+        let zenoh = root.join("deploy/zenoh-local.json5").display().to_string();
+        farm["bus"].as_table_mut().unwrap().insert("zenoh_config".into(), zenoh.into());
+        // The farm's bridge as one node of rig sim0 instead of one per rig.
+        let nodes = farm["node"].as_array_mut().unwrap();
+        let bridge = nodes.iter_mut().find(|n| n["bin"].as_str() == Some("react-actuator-bridge")).unwrap();
+        let bridge = bridge.as_table_mut().unwrap();
+        assert_eq!(bridge.remove("rigs").and_then(|v| v.as_str().map(String::from)).as_deref(), Some("each"));
+        bridge["config"].as_table_mut().unwrap().insert("rig".into(), "sim0".into());
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("farm.toml");
-        std::fs::write(&p, one_bridge.replace("\"zenoh-local.json5\"", &format!("{:?}", root.join("deploy/zenoh-local.json5"))))
-            .unwrap();
+        std::fs::write(&p, toml::to_string(&farm).unwrap()).unwrap();
         let scenario = Scenario::load(&root.join("scenarios/train-online.toml"), &[]).unwrap();
         let phases = plan::expand(&scenario).unwrap();
         let e = derive(&p, &scenario, &phases, dir.path(), None).expect_err("sim1 has no bridge");

@@ -15,6 +15,7 @@
 //! every node is its client. Identities prove themselves by password on `tcp/` endpoints
 //! and by their own certificate on `tls/` endpoints (`react access init` makes both).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
@@ -177,11 +178,17 @@ pub fn identities(m: &Manifest) -> anyhow::Result<Vec<Rights>> {
     add_role(&mut conductor, Role::Conductor, &graph_rigs);
     out.push(conductor);
     out.push(base_rights(OBSERVER));
+    // A process group joins as one identity, named after it, with its members' rights.
+    let mut groups: BTreeMap<&str, Rights> = BTreeMap::new();
     for (n, role, rigs) in node_rigs {
         let mut r = base_rights(&n.name);
         add_role(&mut r, role, if rigs.is_empty() { &graph_rigs } else { &rigs });
-        out.push(r);
+        match &n.process {
+            None => out.push(r),
+            Some(g) => merge(groups.entry(g).or_insert_with(|| Rights { user: g.clone(), ..Rights::default() }), r),
+        }
     }
+    out.extend(groups.into_values());
     for op in m.bus.access.iter().flat_map(|a| &a.operators) {
         let mut r = base_rights(op);
         add_role(&mut r, Role::Conductor, &graph_rigs);
@@ -189,6 +196,22 @@ pub fn identities(m: &Manifest) -> anyhow::Result<Vec<Rights>> {
         out.push(r);
     }
     Ok(out)
+}
+
+/// Adds `more`'s keys to `into`'s (each once).
+fn merge(into: &mut Rights, more: Rights) {
+    for (to, from) in [
+        (&mut into.publish, more.publish),
+        (&mut into.serve, more.serve),
+        (&mut into.query, more.query),
+        (&mut into.alive, more.alive),
+    ] {
+        for k in from {
+            if !to.contains(&k) {
+                to.push(k);
+            }
+        }
+    }
 }
 
 fn users(rights: &[Rights]) -> Vec<String> {
@@ -401,6 +424,22 @@ args = ["tap", "react/**"]
         }
         assert!(has("alice", "react/sim0/estop/reset") && has("alice", "react/sim1/estop/reset"));
         assert!(has("conductor", "react/sim0/mode") && has("conductor", "react/sim1/mode"));
+    }
+
+    #[test]
+    fn a_process_group_joins_as_one_identity_with_its_members_rights_and_no_more() {
+        let grouped = GRAPH.replace("config = { rig = \"sim0\" }", "config = { rig = \"sim0\" }\nprocess = \"loop\"");
+        let all = identities(&manifest("group", &grouped)).unwrap();
+        assert_eq!(users(&all), ["conductor", "observer", "policy1", "watch", "loop", "alice"]);
+        let group = rights_of(&all, "loop");
+        for key in ["react/sim0/setpoint", "react/sim0/cmd", "react/stats/bridge", "react/stats/policy"] {
+            assert!(group.publish.contains(&key.to_string()), "{key}: {group:?}");
+        }
+        assert!(group.serve.contains(&"react/sim0/actuator/status".to_string()));
+        assert!(group.alive.contains(&"react/@alive/bridge".to_string()) && group.alive.contains(&"react/@alive/policy".to_string()));
+        assert!(!group.publish.iter().any(|k| k.contains("sim1") || k.ends_with("estop/reset")), "{group:?}");
+        let once = group.publish.iter().filter(|k| k.as_str() == "react/*/estop").count();
+        assert_eq!(once, 1, "each key once: {:?}", group.publish);
     }
 
     #[test]

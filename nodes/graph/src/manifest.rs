@@ -133,6 +133,16 @@ pub enum RestartPolicy {
     OnFailure,
 }
 
+impl RestartPolicy {
+    /// As the manifest spells it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RestartPolicy::Never => "never",
+            RestartPolicy::OnFailure => "on-failure",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NodeSpec {
@@ -170,6 +180,13 @@ pub struct NodeSpec {
     /// Or a config file, relative to the manifest.
     #[serde(default)]
     pub config_file: Option<PathBuf>,
+    /// Run as a task of the process group of this name instead of a process of its own
+    /// ([`crate::groups`]): one `react-process` per group on one bus session.
+    #[serde(default)]
+    pub process: Option<String>,
+    /// A member's fault drill (process groups only).
+    #[serde(default)]
+    pub drill: Option<crate::groups::Drill>,
 }
 
 fn default_restart() -> RestartPolicy {
@@ -272,7 +289,7 @@ impl Manifest {
             }
             self.validate_node(i, n)?;
         }
-        Ok(())
+        crate::groups::validate(self).map_err(|(f, p)| self.err(f, p))
     }
 
     /// One node's fields but its name (checked, and for uniqueness, by the caller).
@@ -433,7 +450,7 @@ impl Manifest {
                 config_file: n.config_file.as_ref().map(|f| self.dir.join(f)),
             });
         }
-        Ok(out)
+        crate::groups::fold(self, out, react_dir)
     }
 
     /// The zenoh config file for nodes, resolved.
@@ -481,7 +498,7 @@ fn is_executable(p: &Path) -> bool {
 }
 
 /// A path (relative to the manifest), else next to `react`, else on PATH.
-fn resolve_bin(name: &str, manifest_dir: &Path, react_dir: &Path) -> Option<PathBuf> {
+pub(crate) fn resolve_bin(name: &str, manifest_dir: &Path, react_dir: &Path) -> Option<PathBuf> {
     if name.contains('/') {
         let p = manifest_dir.join(name);
         return is_executable(&p).then_some(p);

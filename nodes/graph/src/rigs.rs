@@ -127,6 +127,10 @@ fn for_rig(node: &Table, i: usize, k: usize, rig: &RigName) -> Result<Table, (St
     let name = format!("{name}-{}", rig.as_str());
     NodeName::new(name.clone()).map_err(|e| (format!("node[{i}].name"), format!("for rig {}: {e}", rig.as_str())))?;
     copy.insert("name".into(), Value::String(name));
+    // Each rig's loop is its own process group: a crash takes one rig, not the farm.
+    if let Some(Value::String(group)) = copy.get_mut("process") {
+        *group = format!("{group}-{}", rig.as_str());
+    }
     let config = config_of(&mut copy, i)?;
     if config.contains_key("rig") {
         return Err((format!("node[{i}].config.rig"), "a node with rigs = \"each\" gets its rig from [rigs]".into()));
@@ -203,6 +207,9 @@ bin = "react-logger"
         assert_eq!(learner.iter().map(|v| v.as_str().unwrap()).collect::<Vec<_>>(), ["sim0", "sim1", "sim2"]);
         assert!(!node(&t, "logger").contains_key("config"), "a node without `rigs` is left alone");
         assert!(!t.contains_key("rigs"));
+        // A grouped template is one group per rig.
+        let (_, t) = expanded(&FARM.replace("rigs = \"each\"", "rigs = \"each\"\nprocess = \"loop\""), None).unwrap();
+        assert_eq!(node(&t, "sim-sim2")["process"].as_str(), Some("loop-sim2"));
     }
 
     #[test]

@@ -274,6 +274,9 @@ fn print_plan(m: &Manifest, host: Option<&str>, plan: &[LaunchSpec], router: boo
             policy,
             l.spec.required
         );
+        if let Some(members) = crate::groups::member_names(&l.spec) {
+            println!("  one process for: {}", members.join(", "));
+        }
     }
 }
 

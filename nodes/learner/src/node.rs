@@ -405,9 +405,7 @@ impl Learner<'_> {
     /// One update for every rig whose update phase waits, on a blocking thread, when the
     /// trainer is idle.
     fn start_update(&mut self) -> Option<tokio::task::JoinHandle<TrainOutcome>> {
-        if self.idle.is_none() {
-            return None;
-        }
+        self.idle.as_ref()?;
         let batch: Vec<(usize, u64)> =
             self.rigs.iter_mut().enumerate().filter_map(|(i, r)| Some((i, r.pending_update.take()?))).collect();
         if batch.is_empty() {

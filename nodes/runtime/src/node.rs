@@ -74,10 +74,18 @@ impl Node {
     /// Stops the stats publisher (after a final report), undeclares liveliness and closes
     /// the session, all within `drain`.
     pub async fn finish(self, drain: Duration) -> Result<()> {
+        let bus = self.leave(drain).await;
+        bus.close(drain / 2).await
+    }
+
+    /// Stops the stats publisher (after a final report) and undeclares liveliness within
+    /// ¾ of `drain`, leaving the session open: a node of a process group leaves a session the
+    /// others still use. Returns the bus handle.
+    pub async fn leave(self, drain: Duration) -> Bus {
         self.stats_stop.cancel();
         let _ = tokio::time::timeout(drain / 2, self.stats_task).await;
         let _ = tokio::time::timeout(drain / 4, self.token.undeclare()).await;
-        self.bus.close(drain / 2).await
+        self.bus
     }
 }
 

@@ -1,0 +1,90 @@
+//! A process group: several nodes of one host as tasks of one process, as ROS 2's
+//! component containers run components. A manifest puts nodes in a group with
+//! `process = "<name>"`; `react up` then starts one `react-process` named after the group
+//! with the members' specs, instead of one process per node.
+//!
+//! All members share one bus session, so zenoh hands a message from one member to another
+//! inside the process (no socket, no serialisation round trip through the router) while
+//! every other subscriber (taps, the logger, other hosts) still receives it as before:
+//! topics, liveliness tokens (`react/@alive/<member>`) and stats are each member's own.
+//! A member that fails or panics leaves the bus as a dead process would (its token is
+//! undeclared, so the loop's safety functions see it gone), is restarted by its own
+//! `restart` policy, and does not stop the others unless it is required and fails for
+//! good. A crash of the process itself (a segfault in native code, SIGKILL) takes every
+//! member with it: group only nodes that are lost together anyway, such as one rig's loop.
+//!
+//! Which nodes can be members: [`Kind`] (the loop's nodes). On an authenticated bus the
+//! group joins as one identity named after it, with the union of its members' rights.
+//!
+//! Depends on: react-runtime, react-graph (restart policy), and the member node crates.
+
+pub mod config;
+pub mod group;
+
+use std::process::ExitCode;
+
+use react_runtime::{load_config, Bus, NodeArgs, Shutdown};
+use tracing::error;
+
+pub use config::{Kind, Member, MemberSpec, ProcessConfig};
+
+/// The `react-process` binary: config, signals, one bus session, the members, drain.
+/// Exit codes as a node's: 0 clean, 1 a required member failed, 2 bad config.
+pub fn main(args: NodeArgs) -> ExitCode {
+    let name = args.node_name.clone().unwrap_or_else(|| "process".into());
+    react_runtime::init_tracing(&name);
+    let config: ProcessConfig = match load_config(args.node_config.as_deref()) {
+        Ok(c) => c,
+        Err(e) => {
+            error!("{e}");
+            if args.check_config {
+                println!("{name}: {e}");
+            }
+            return ExitCode::from(2);
+        }
+    };
+    if args.check_config {
+        println!("{name}: config ok ({} members)", config.members.len());
+        return ExitCode::SUCCESS;
+    }
+    let members = match config.members() {
+        Ok(m) => m,
+        Err(e) => {
+            error!("{e}");
+            return ExitCode::from(2);
+        }
+    };
+    let runtime = match react_runtime::build_runtime() {
+        Ok(r) => r,
+        Err(e) => {
+            error!("cannot start the async runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    runtime.block_on(run(members, &args))
+}
+
+async fn run(members: Vec<Member>, args: &NodeArgs) -> ExitCode {
+    let shutdown = Shutdown::new();
+    if let Err(e) = shutdown.listen_for_signals() {
+        error!("cannot install signal handlers: {e}");
+        return ExitCode::from(1);
+    }
+    let bus = match Bus::open(&args.bus).await {
+        Ok(b) => b,
+        Err(e) => {
+            error!("{e}");
+            return ExitCode::from(if matches!(e, react_runtime::RuntimeError::Config { .. }) { 2 } else { 1 });
+        }
+    };
+    let failed = group::run_members(members, bus.clone(), shutdown).await;
+    if let Err(e) = bus.close(react_runtime::DEFAULT_DRAIN).await {
+        tracing::warn!("{e}");
+    }
+    if failed.is_empty() {
+        ExitCode::SUCCESS
+    } else {
+        error!("required members failed: {}", failed.join(", "));
+        ExitCode::from(1)
+    }
+}
