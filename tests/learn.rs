@@ -198,3 +198,79 @@ fn a_rig_that_drops_out_is_reported_and_the_others_keep_training() {
     assert_eq!(log.matches("episode recorded rig=sim0 ").count(), 5, "{log}");
     assert!(out.join("report.md").is_file(), "the first rig's report is written");
 }
+
+/// A learner service (`rigs = ["*"]`, its own graph: the GPU host's) and two rigs' runs
+/// in graphs of their own on its bus: rig sim1 joins after sim0's first episode and leaves
+/// before sim0 is done; the learner learns from both and releases to both.
+#[test]
+fn rigs_join_and_leave_a_learner_service_in_another_graph() {
+    let dir = tempfile::tempdir().unwrap();
+    let ep = free_endpoint();
+    let service = write_manifest(
+        dir.path(),
+        "name = \"learner-service\"\n[bus]\nrouter = { host = \"local\" }\n[hosts.local]\n\
+         [[node]]\nname = \"learner\"\nbin = \"react-learner\"\n[node.config]\nrigs = [\"*\"]\nupdates_per_episode = 4\n\
+         checkpoint_dir = \"service\"\n[node.config.trainer]\npreset = \"small\"\nseed = 1\n",
+    );
+    let mut learner =
+        Proc::spawn(Command::new(react_bin()).arg("up").arg(&service).arg("--endpoint").arg(&ep).current_dir(dir.path()));
+    learner.wait_for_line("learner ready", Duration::from_secs(120));
+    // One rig's loop, no learner of its own: the farm's nodes for one named rig.
+    let farm = std::fs::read_to_string(repo_root().join("deploy/farm.toml")).unwrap();
+    let rig_manifest = |rig: &str| {
+        let mut t: toml::Table = toml::from_str(&farm).unwrap();
+        t.insert("rigs".into(), toml::Table::from_iter([("names".to_string(), toml::Value::from(vec![rig]))]).into());
+        let bus = t["bus"].as_table_mut().unwrap();
+        bus.remove("router");
+        bus.insert("zenoh_config".into(), repo_root().join("deploy/zenoh-local.json5").display().to_string().into());
+        let nodes = t["node"].as_array_mut().unwrap();
+        nodes.retain(|n| n["bin"].as_str() != Some("react-learner"));
+        let p = dir.path().join(format!("{rig}.toml"));
+        std::fs::write(&p, toml::to_string(&t).unwrap()).unwrap();
+        p
+    };
+    let run = |rig: &str, episodes: u32| {
+        let mut cmd = Command::new(react_bin());
+        cmd.arg("run")
+            .arg(repo_root().join("scenarios/train-online.toml"))
+            .arg("--deploy")
+            .arg(rig_manifest(rig))
+            .arg("--endpoint")
+            .arg(&ep)
+            .arg("--out")
+            .arg(dir.path().join(rig))
+            .args(["--set", "learner=learner", "--set", &format!("episodes={episodes}")])
+            .args(["--set", "interaction_ticks=300", "--set", "baseline_seconds=1", "--set", "update_timeout_s=120"])
+            .current_dir(dir.path());
+        Proc::spawn(&mut cmd)
+    };
+    let mut a = run("sim0", 6);
+    learner.wait_for_line("episode recorded rig=sim0 episode=1 ", Duration::from_secs(180));
+    let mut b = run("sim1", 3);
+    let (sb, sa) = (b.wait_exit(Duration::from_secs(300)), a.wait_exit(Duration::from_secs(300)));
+    assert!(sa.success() && sb.success(), "{sa} {sb}\n{}\n{}", a.output(), b.output());
+    let versions = |rig: &str| -> Vec<u64> {
+        let phases: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(rig).join("phases.json")).unwrap()).unwrap();
+        assert_eq!(phases["complete"], true, "{phases}");
+        let v = phases["phases"].as_array().unwrap().iter().filter(|p| p["kind"] == "interaction");
+        v.map(|p| p["policy_version"].as_u64().unwrap()).collect()
+    };
+    let (va, vb) = (versions("sim0"), versions("sim1"));
+    assert_eq!((va.len(), vb.len()), (6, 3));
+    assert!(vb[0] >= 1, "sim1 joined a learner that had trained already: {vb:?}");
+    assert!(va.windows(2).all(|w| w[1] > w[0]) && vb.windows(2).all(|w| w[1] > w[0]), "{va:?} {vb:?}");
+    assert!(va[5] > vb[2], "the learner went on for sim0 after sim1 left: {va:?} {vb:?}");
+    learner.signal(nix::sys::signal::Signal::SIGINT);
+    assert!(learner.wait_exit(Duration::from_secs(60)).success(), "{}", learner.output());
+    let log = learner.output();
+    assert_eq!(log.matches("a new rig on the bus").count(), 2, "{log}");
+    // Every episode of both rigs reached the learner (one with too many gaps on a loaded
+    // machine is dropped by name; each rig's first is recorded).
+    let heard = |rig: &str| {
+        let of_rig = |l: &&str| l.contains(&format!("rig={rig}"));
+        log.lines().filter(of_rig).filter(|l| l.contains("episode recorded") || l.contains("episode dropped")).count()
+    };
+    assert_eq!((heard("sim0"), heard("sim1")), (6, 3), "{log}");
+    assert!(log.contains("episode recorded rig=sim1 episode=1 "), "{log}");
+}

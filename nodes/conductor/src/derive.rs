@@ -115,6 +115,8 @@ pub fn derive(
         loop_nodes.extend(rig_nodes.filter_map(|i| nodes[i].as_table().map(name_of)));
     }
     loop_nodes.extend(roles.learner.and_then(|i| nodes[i].as_table().map(name_of)));
+    // A learner elsewhere: waited for like the run's own (the simulator starts after it).
+    loop_nodes.extend(scenario.learner.clone());
     let mut wait_for = loop_nodes.clone();
     for (k, l) in roles.loops.iter().enumerate() {
         let Some(i) = l.sim else { continue };
@@ -182,6 +184,8 @@ struct RigLoop {
 struct Roles {
     loops: Vec<RigLoop>,
     learner: Option<usize>,
+    /// The scenario's learner runs in another graph.
+    learner_elsewhere: bool,
 }
 
 impl Roles {
@@ -218,8 +222,17 @@ impl Roles {
             bail!("{}: a run drives simulated rigs or tunnels, not both at once", deploy.display());
         }
         let learner = all("react-learner").first().copied();
-        if scenario.protocol == Protocol::Episodes && learner.is_none() {
-            bail!("{}: protocol \"episodes\" needs a learner node (bin = \"react-learner\")", deploy.display());
+        match (&scenario.learner, learner) {
+            (Some(_), Some(_)) => bail!(
+                "{}: the scenario names a learner in another graph (learner = ...) and the manifest has one too",
+                deploy.display()
+            ),
+            (None, None) if scenario.protocol == Protocol::Episodes => bail!(
+                "{}: protocol \"episodes\" needs a learner node (bin = \"react-learner\") or the name of one \
+                 running elsewhere on the bus (learner = \"...\")",
+                deploy.display()
+            ),
+            _ => {}
         }
         if scenario.piv.is_some() {
             if let Some(l) = loops.iter().find(|l| l.piv.is_none()) {
@@ -230,7 +243,7 @@ impl Roles {
                 );
             }
         }
-        Ok(Self { loops, learner })
+        Ok(Self { loops, learner, learner_elsewhere: scenario.learner.is_some() })
     }
 
     /// Refuses phases this graph cannot run.
@@ -241,7 +254,7 @@ impl Roles {
                 deploy.display()
             );
         }
-        if phases.iter().any(|p| p.kind == PhaseKind::Update) && self.learner.is_none() {
+        if phases.iter().any(|p| p.kind == PhaseKind::Update) && self.learner.is_none() && !self.learner_elsewhere {
             bail!("update phases need a learner node");
         }
         Ok(())

@@ -186,6 +186,11 @@ pub struct Scenario {
     /// phase, at once); unset: the manifest's count.
     #[serde(default)]
     pub rigs: Option<usize>,
+    /// `episodes`: the learner's node name when it runs in another graph on the same bus (a
+    /// learner service, e.g. on a GPU host, that several rigs' runs join and leave); the run
+    /// waits for it instead of starting one. Unset: the deploy manifest's learner node.
+    #[serde(default)]
+    pub learner: Option<String>,
     /// `episodes`: number of episodes.
     #[serde(default)]
     pub episodes: Option<u32>,
@@ -351,6 +356,9 @@ impl Scenario {
         }
         if self.repeats == 0 || self.repeats > 1000 {
             return Err(self.err("repeats", format!("expected 1 to 1000, got {}", self.repeats)));
+        }
+        if let Some(l) = &self.learner {
+            react_messages::NodeName::new(l.clone()).map_err(|e| self.err("learner", e.to_string()))?;
         }
         if let Some(n) = self.rigs.filter(|n| !(1..=64).contains(n)) {
             return Err(self.err("rigs", format!("expected 1 to 64 rigs, got {n}")));

@@ -140,6 +140,10 @@ fn configured_rigs(m: &Manifest, n: &NodeSpec) -> anyhow::Result<Vec<RigName>> {
     };
     let rig_name = |v: &toml::Value, field: &str| -> anyhow::Result<RigName> {
         let s = v.as_str().with_context(|| format!("node {}: {field} must be a string", n.name))?;
+        if s == "*" {
+            // A learner service: every rig's keys.
+            return Ok(RigName::every());
+        }
         RigName::new(s).with_context(|| format!("node {}: {field}", n.name))
     };
     let mut rigs = Vec::new();

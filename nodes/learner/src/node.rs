@@ -33,7 +33,9 @@ use crate::trainer::{Trainer, TrainerConfig};
 #[derive(Debug, Clone, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LearnerConfig {
-    /// The rigs whose episodes it learns from (a manifest's `rigs = "all"` lists them).
+    /// The rigs whose episodes it learns from (a manifest's `rigs = "all"` lists them), or
+    /// `["*"]`: every rig on the bus, each from its first whole episode (a learner service
+    /// that rigs' runs in other graphs join and leave).
     pub rigs: Vec<String>,
     /// Networks, SAC and replay settings (`preset = "small" | "paper"` plus overrides).
     pub trainer: TrainerConfig,
@@ -96,8 +98,19 @@ impl NodeConfig for LearnerConfig {
 }
 
 impl LearnerConfig {
-    /// `rigs` as names: at least one, each a key chunk, none twice.
+    /// Whether it learns from every rig on the bus (`rigs = ["*"]`).
+    pub fn every_rig(&self) -> bool {
+        self.rigs.len() == 1 && self.rigs[0] == "*"
+    }
+
+    /// `rigs` as names: at least one, each a key chunk, none twice (none for `["*"]`).
     pub fn rig_names(&self) -> Result<Vec<RigName>, FieldError> {
+        if self.every_rig() {
+            return Ok(Vec::new());
+        }
+        if self.rigs.iter().any(|r| r == "*") {
+            return Err(FieldError::new("rigs", "\"*\" (every rig on the bus) stands alone: rigs = [\"*\"]"));
+        }
         if self.rigs.is_empty() {
             return Err(FieldError::new("rigs", "expected at least one rig, e.g. [\"sim0\"]"));
         }
@@ -131,13 +144,14 @@ async fn release(
     version: u64,
     episode: u64,
     cfg: &LearnerConfig,
+    rigs: &[RigFeed],
     releases: &mut Releases,
 ) -> anyhow::Result<PolicyRelease> {
     let provenance = Provenance {
         source: "online".into(),
         episodes: episode,
         updates: trainer.updates_done(),
-        data: cfg.rigs.iter().map(|r| format!("rig {r}")).collect(),
+        data: rigs.iter().map(|r| format!("rig {}", r.rig)).collect(),
         software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
     };
     let ck = trainer.policy_checkpoint(version, provenance)?;
@@ -182,9 +196,7 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
     let mut events = bus.subscribe::<EpisodeEvent>(&topics::episode(&every)).await?;
     let mut rigs = Vec::with_capacity(rig_names.len());
     for rig in rig_names {
-        let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
-        let assembler = Assembler::new(react_rl::obs::ObservationSpec::default(), assembly);
-        rigs.push(RigFeed { rig, assembler, ready, latest_seq: 0, pending_update: None });
+        rigs.push(RigFeed::new(&bus, rig, assembly).await?);
     }
     let mut queries = bus.queryable(&topics::learner_checkpoint_all()).await?;
     let publisher = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await?;
@@ -193,11 +205,13 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
     // Version `version` is the policy the next interaction runs. It is announced again
     // every second, so a policy server that joins later still gets it (servers skip a
     // version they already run).
-    let latest = release(&publisher, &trainer, version, 0, &config, &mut releases).await?;
+    let latest = release(&publisher, &trainer, version, 0, &config, &rigs, &mut releases).await?;
     let mut announce = tokio::time::interval(std::time::Duration::from_secs(1));
     announce.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut l = Learner {
         config: &config,
+        bus,
+        assembly,
         rigs,
         publisher,
         releases,
@@ -220,14 +234,14 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
             }
             _ = announce.tick() => l.reannounce().await,
             Some(q) = queries.recv() => l.serve(q).await,
-            Some(e) = events.recv() => l.event(&e.key, &e.msg),
+            Some(e) = events.recv() => l.event(&e.key, &e.msg).await,
             Some(c) = cmds.recv() => {
-                if let Some(r) = l.feed(&c.key) {
+                if let Some(r) = l.feed(&c.key).await {
                     r.assembler.on_command(&c.msg);
                 }
             }
             Some(f) = frames.recv() => {
-                if let Some(r) = l.feed(&f.key) {
+                if let Some(r) = l.feed(&f.key).await {
                     r.latest_seq = r.latest_seq.max(f.msg.seq);
                     r.assembler.on_frame(&f.msg);
                 }
@@ -276,9 +290,20 @@ struct RigFeed {
     pending_update: Option<u64>,
 }
 
+impl RigFeed {
+    async fn new(bus: &Bus, rig: RigName, assembly: AssemblyConfig) -> anyhow::Result<Self> {
+        let ready = bus.publisher::<EpisodeEvent>(&topics::episode(&rig)).await?;
+        let assembler = Assembler::new(react_rl::obs::ObservationSpec::default(), assembly);
+        Ok(RigFeed { rig, assembler, ready, latest_seq: 0, pending_update: None })
+    }
+}
+
 /// The learner's state between bus messages.
 struct Learner<'c> {
     config: &'c LearnerConfig,
+    /// For the feeds of rigs that join (`rigs = ["*"]`).
+    bus: Bus,
+    assembly: AssemblyConfig,
     rigs: Vec<RigFeed>,
     publisher: Publisher<PolicyRelease>,
     releases: Releases,
@@ -318,7 +343,8 @@ impl Learner<'_> {
         }
         self.version += 1;
         t.set_policy_version(self.version);
-        self.latest = release(&self.publisher, &t, self.version, episode, self.config, &mut self.releases).await?;
+        self.latest =
+            release(&self.publisher, &t, self.version, episode, self.config, &self.rigs, &mut self.releases).await?;
         for ep in self.waiting.drain(..) {
             add(&mut t, &ep);
         }
@@ -358,15 +384,32 @@ impl Learner<'_> {
         }
     }
 
-    /// The rig a sample's key belongs to, if the learner learns from it.
-    fn feed(&mut self, key: &str) -> Option<&mut RigFeed> {
+    /// The rig a sample's key belongs to, if the learner learns from it; with `["*"]`, a
+    /// rig heard for the first time gets its feed.
+    async fn feed(&mut self, key: &str) -> Option<&mut RigFeed> {
         let rig = topics::rig_of_key(key)?;
-        self.rigs.iter_mut().find(|r| r.rig == rig)
+        if let Some(i) = self.rigs.iter().position(|r| r.rig == rig) {
+            return self.rigs.get_mut(i);
+        }
+        if !self.config.every_rig() {
+            return None;
+        }
+        match RigFeed::new(&self.bus, rig, self.assembly).await {
+            Ok(f) => {
+                info!(rig = %f.rig, "a new rig on the bus: learning from its whole episodes");
+                self.rigs.push(f);
+                self.rigs.last_mut()
+            }
+            Err(e) => {
+                warn!(key, "cannot answer a new rig: {e:#}");
+                None
+            }
+        }
     }
 
-    fn event(&mut self, key: &str, e: &EpisodeEvent) {
+    async fn event(&mut self, key: &str, e: &EpisodeEvent) {
         // Our own Ready comes back on the same topic; the assembler ignores it.
-        let Some(r) = self.feed(key) else { return };
+        let Some(r) = self.feed(key).await else { return };
         r.assembler.on_event(e);
         if e.phase == EpisodePhase::Update && e.event == PhaseEvent::Start {
             r.pending_update = Some(e.episode);
@@ -474,6 +517,19 @@ fn save(trainer: &Trainer, config: &LearnerConfig) -> anyhow::Result<()> {
 mod tests {
     #![allow(clippy::unwrap_used)]
     use super::*;
+
+    #[test]
+    fn rigs_are_names_each_once_or_every_rig_alone() {
+        let with = |rigs: &[&str]| LearnerConfig { rigs: rigs.iter().map(|r| r.to_string()).collect(), ..Default::default() };
+        assert_eq!(with(&["sim0", "t2"]).rig_names().unwrap().len(), 2);
+        assert!(!with(&["sim0"]).every_rig());
+        assert!(with(&["*"]).every_rig() && with(&["*"]).rig_names().unwrap().is_empty());
+        for bad in [&["*", "sim0"][..], &["sim0", "sim0"], &[], &["a/b"]] {
+            let e = with(bad).validate().expect_err("refused");
+            assert!(e.field.starts_with("rigs"), "{bad:?}: {e}");
+        }
+        assert!(with(&["sim0", "*"]).validate().unwrap_err().problem.contains("stands alone"));
+    }
 
     #[test]
     fn the_newest_release_is_the_highest_policy_file_and_other_files_do_not_count() {
