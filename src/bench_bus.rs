@@ -308,7 +308,7 @@ pub async fn bench_sink(rig: &str, args: &BusArgs) -> anyhow::Result<()> {
 
 /// Receives until the end marker: the latency histogram and the throughput, as JSON.
 async fn sink_report(bus: &Bus, rig: &RigName) -> anyhow::Result<serde_json::Value> {
-    let mut sub = bus.subscribe_raw(&topics::sensors(&rig), SubscribeOptions { capacity: 1 << 20 }).await?;
+    let mut sub = bus.subscribe_raw(&topics::sensors(rig), SubscribeOptions { capacity: 1 << 20 }).await?;
     let _token = bus.declare_alive(&NodeName::new(format!("{SINK}-{rig}"))?).await?;
     let mut hist = Histogram::<u64>::new_with_bounds(1, 60_000_000_000, 3)?;
     let (mut n_thr, mut first, mut last) = (0u64, 0u64, 0u64);
