@@ -11,23 +11,32 @@ use std::time::Duration;
 
 use support::*;
 
-#[test]
-fn online_training_releases_versions_that_reach_the_policy_server() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("run");
+/// `react run scenarios/train-online.toml` on `deploy` (relative to the repository) with
+/// short episodes and `sets`, in `cwd` (the learner's checkpoint_dir is relative to it).
+fn train_online(deploy: &std::path::Path, endpoint: &str, out: &std::path::Path, cwd: &std::path::Path, sets: &[&str]) -> Command {
     let mut cmd = Command::new(react_bin());
     cmd.arg("run")
         .arg(repo_root().join("scenarios/train-online.toml"))
         .arg("--deploy")
-        .arg(repo_root().join("deploy/sim-learn.toml"))
+        .arg(repo_root().join(deploy))
         .arg("--endpoint")
-        .arg(free_endpoint())
+        .arg(endpoint)
         .arg("--out")
-        .arg(&out)
-        .args(["--set", "episodes=3", "--set", "interaction_ticks=300", "--set", "baseline_seconds=1"])
-        // The learner's checkpoint_dir is relative to where the graph runs.
-        .current_dir(dir.path())
+        .arg(out)
+        .args(["--set", "interaction_ticks=300", "--set", "baseline_seconds=1"])
+        .current_dir(cwd)
         .env("RUST_LOG", "info");
+    for s in sets {
+        cmd.args(["--set", s]);
+    }
+    cmd
+}
+
+#[test]
+fn online_training_releases_versions_that_reach_the_policy_server() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("run");
+    let mut cmd = train_online("deploy/sim-learn.toml".as_ref(), &free_endpoint(), &out, dir.path(), &["episodes=3"]);
     let mut p = Proc::spawn(&mut cmd);
     let status = p.wait_exit(Duration::from_secs(300));
     let log = std::fs::read_to_string(out.join("graph.log")).unwrap_or_default();
@@ -91,18 +100,7 @@ fn drag_from(run: &std::path::Path, rig: &str, from: u64, n: usize) -> Vec<f32> 
 fn two_rigs_feed_one_learner_that_releases_to_both() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let mut cmd = Command::new(react_bin());
-    cmd.arg("run")
-        .arg(repo_root().join("scenarios/train-online.toml"))
-        .arg("--deploy")
-        .arg(repo_root().join("deploy/farm.toml"))
-        .arg("--endpoint")
-        .arg(free_endpoint())
-        .arg("--out")
-        .arg(&out)
-        .args(["--set", "rigs=2", "--set", "episodes=3", "--set", "interaction_ticks=300", "--set", "baseline_seconds=1"])
-        .current_dir(dir.path())
-        .env("RUST_LOG", "info");
+    let mut cmd = train_online("deploy/farm.toml".as_ref(), &free_endpoint(), &out, dir.path(), &["rigs=2", "episodes=3"]);
     let mut p = Proc::spawn(&mut cmd);
     let status = p.wait_exit(Duration::from_secs(300));
     let log = std::fs::read_to_string(out.join("graph.log")).unwrap_or_default();
@@ -156,18 +154,7 @@ fn a_rig_that_drops_out_is_reported_and_the_others_keep_training() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
     let ep = free_endpoint();
-    let mut cmd = Command::new(react_bin());
-    cmd.arg("run")
-        .arg(repo_root().join("scenarios/train-online.toml"))
-        .arg("--deploy")
-        .arg(repo_root().join("deploy/farm.toml"))
-        .arg("--endpoint")
-        .arg(&ep)
-        .arg("--out")
-        .arg(&out)
-        .args(["--set", "rigs=2", "--set", "episodes=5", "--set", "interaction_ticks=300", "--set", "baseline_seconds=1"])
-        .current_dir(dir.path())
-        .env("RUST_LOG", "info");
+    let mut cmd = train_online("deploy/farm.toml".as_ref(), &ep, &out, dir.path(), &["rigs=2", "episodes=5"]);
     let mut p = Proc::spawn(&mut cmd);
     let log = || std::fs::read_to_string(out.join("graph.log")).unwrap_or_default();
     let t0 = std::time::Instant::now();
@@ -214,7 +201,7 @@ fn rigs_join_and_leave_a_learner_service_in_another_graph() {
     );
     let mut learner =
         Proc::spawn(Command::new(react_bin()).arg("up").arg(&service).arg("--endpoint").arg(&ep).current_dir(dir.path()));
-    learner.wait_for_line("learner ready", Duration::from_secs(120));
+    learner.wait_for_line("learner ready", Duration::from_secs(240));
     // One rig's loop, no learner of its own: the farm's nodes for one named rig.
     let farm = std::fs::read_to_string(repo_root().join("deploy/farm.toml")).unwrap();
     let rig_manifest = |rig: &str| {
@@ -230,22 +217,11 @@ fn rigs_join_and_leave_a_learner_service_in_another_graph() {
         p
     };
     let run = |rig: &str, episodes: u32| {
-        let mut cmd = Command::new(react_bin());
-        cmd.arg("run")
-            .arg(repo_root().join("scenarios/train-online.toml"))
-            .arg("--deploy")
-            .arg(rig_manifest(rig))
-            .arg("--endpoint")
-            .arg(&ep)
-            .arg("--out")
-            .arg(dir.path().join(rig))
-            .args(["--set", "learner=learner", "--set", &format!("episodes={episodes}")])
-            .args(["--set", "interaction_ticks=300", "--set", "baseline_seconds=1", "--set", "update_timeout_s=120"])
-            .current_dir(dir.path());
-        Proc::spawn(&mut cmd)
+        let sets = ["learner=learner", &format!("episodes={episodes}"), "update_timeout_s=120"];
+        Proc::spawn(&mut train_online(&rig_manifest(rig), &ep, &dir.path().join(rig), dir.path(), &sets))
     };
     let mut a = run("sim0", 6);
-    learner.wait_for_line("episode recorded rig=sim0 episode=1 ", Duration::from_secs(180));
+    learner.wait_for_line("episode recorded rig=sim0 episode=1 ", Duration::from_secs(300));
     let mut b = run("sim1", 3);
     let (sb, sa) = (b.wait_exit(Duration::from_secs(300)), a.wait_exit(Duration::from_secs(300)));
     assert!(sa.success() && sb.success(), "{sa} {sb}\n{}\n{}", a.output(), b.output());

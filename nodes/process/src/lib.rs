@@ -23,7 +23,7 @@ pub mod group;
 
 use std::process::ExitCode;
 
-use react_runtime::{load_config, Bus, NodeArgs, Shutdown};
+use react_runtime::{Bus, NodeArgs, Shutdown};
 use tracing::error;
 
 pub use config::{Kind, Member, MemberSpec, ProcessConfig};
@@ -33,20 +33,10 @@ pub use config::{Kind, Member, MemberSpec, ProcessConfig};
 pub fn main(args: NodeArgs) -> ExitCode {
     let name = args.node_name.clone().unwrap_or_else(|| "process".into());
     react_runtime::init_tracing(&name);
-    let config: ProcessConfig = match load_config(args.node_config.as_deref()) {
+    let config: ProcessConfig = match react_runtime::start_config(&name, &args) {
         Ok(c) => c,
-        Err(e) => {
-            error!("{e}");
-            if args.check_config {
-                println!("{name}: {e}");
-            }
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
-    if args.check_config {
-        println!("{name}: config ok ({} members)", config.members.len());
-        return ExitCode::SUCCESS;
-    }
     let members = match config.members() {
         Ok(m) => m,
         Err(e) => {

@@ -38,7 +38,7 @@ pub use certs::{ensure_certificates, missing_certificates, CERTS_DIR, VALID_YEAR
 pub use config::{load_config, ConfigError, FieldError, NodeConfig};
 pub use denials::{Denial, DenialCounter};
 pub use error::RuntimeError;
-pub use node::{run_node, Node, DEFAULT_DRAIN};
+pub use node::{run_node, start_config, Node, DEFAULT_DRAIN};
 pub use ratelimit::RateLimited;
 pub use shutdown::Shutdown;
 pub use stats::{LatencyWindow, StatsRecorder};

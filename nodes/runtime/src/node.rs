@@ -89,6 +89,26 @@ impl Node {
     }
 }
 
+/// A node binary's config at start-up: loaded and validated (errors logged, and printed
+/// under `--check-config`). `Err` is the exit code to leave with: 2 for a bad config, 0
+/// after `--check-config` printed "config ok".
+pub fn start_config<C: NodeConfig>(name: &str, args: &NodeArgs) -> std::result::Result<C, ExitCode> {
+    match load_config(args.node_config.as_deref()) {
+        Ok(_) if args.check_config => {
+            println!("{name}: config ok");
+            Err(ExitCode::SUCCESS)
+        }
+        Ok(c) => Ok(c),
+        Err(e) => {
+            error!("{e}");
+            if args.check_config {
+                println!("{name}: {e}");
+            }
+            Err(ExitCode::from(2))
+        }
+    }
+}
+
 /// Runs a node binary: tracing, config (TOML, validated), signals, bus, `body`, drain.
 ///
 /// `body(config, bus, shutdown)` is the node's `run`; it should return soon after
@@ -108,20 +128,10 @@ where
             return ExitCode::from(2);
         }
     };
-    let config: C = match load_config(args.node_config.as_deref()) {
+    let config: C = match start_config(name.as_str(), &args) {
         Ok(c) => c,
-        Err(e) => {
-            error!("{e}");
-            if args.check_config {
-                println!("{name}: {e}");
-            }
-            return ExitCode::from(2);
-        }
+        Err(code) => return code,
     };
-    if args.check_config {
-        println!("{name}: config ok");
-        return ExitCode::SUCCESS;
-    }
     let runtime = match crate::build_runtime() {
         Ok(r) => r,
         Err(e) => {
