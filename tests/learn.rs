@@ -79,6 +79,12 @@ fn online_training_releases_versions_that_reach_the_policy_server() {
     assert!(sidecar.contains("\"offline\""), "{sidecar}");
 }
 
+/// The policy version each interaction phase of a phase log ran.
+fn interaction_versions(phases: &serde_json::Value) -> Vec<u64> {
+    let interactions = phases["phases"].as_array().unwrap().iter().filter(|p| p["kind"] == "interaction");
+    interactions.map(|p| p["policy_version"].as_u64().unwrap()).collect()
+}
+
 /// The drag of `rig`'s first `n` frames from tick `from` in a run's recording.
 fn drag_from(run: &std::path::Path, rig: &str, from: u64, n: usize) -> Vec<f32> {
     let contents = react_recording::read_run(run).unwrap();
@@ -111,13 +117,7 @@ fn two_rigs_feed_one_learner_that_releases_to_both() {
         let phases: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join(file)).unwrap()).unwrap();
         assert_eq!(phases["rig"], rig);
         assert_eq!(phases["complete"], true);
-        let versions: Vec<u64> = phases["phases"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|p| p["kind"] == "interaction")
-            .map(|p| p["policy_version"].as_u64().unwrap())
-            .collect();
+        let versions = interaction_versions(&phases);
         assert_eq!(versions.len(), 3, "{rig}: {phases}");
         // Each episode after the first runs a version released after the rig's last update.
         assert!(versions[0] == 0 && versions[1] >= 1 && versions[2] > versions[1], "{rig}: {versions:?}");
@@ -173,13 +173,7 @@ fn a_rig_that_drops_out_is_reported_and_the_others_keep_training() {
     let read = |f: &str| -> serde_json::Value { serde_json::from_slice(&std::fs::read(out.join(f)).unwrap()).unwrap() };
     let (sim0, sim1) = (read("phases.json"), read("phases-sim1.json"));
     assert_eq!((sim0["complete"].as_bool(), sim1["complete"].as_bool()), (Some(true), Some(false)));
-    let versions: Vec<u64> = sim0["phases"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|p| p["kind"] == "interaction")
-        .map(|p| p["policy_version"].as_u64().unwrap())
-        .collect();
+    let versions = interaction_versions(&sim0);
     assert_eq!(versions.len(), 5, "{sim0}");
     assert!(versions.windows(2).all(|w| w[1] > w[0]), "the learner kept releasing to sim0: {versions:?}");
     assert_eq!(log.matches("episode recorded rig=sim0 ").count(), 5, "{log}");
@@ -229,8 +223,7 @@ fn rigs_join_and_leave_a_learner_service_in_another_graph() {
         let phases: serde_json::Value =
             serde_json::from_slice(&std::fs::read(dir.path().join(rig).join("phases.json")).unwrap()).unwrap();
         assert_eq!(phases["complete"], true, "{phases}");
-        let v = phases["phases"].as_array().unwrap().iter().filter(|p| p["kind"] == "interaction");
-        v.map(|p| p["policy_version"].as_u64().unwrap()).collect()
+        interaction_versions(&phases)
     };
     let (va, vb) = (versions("sim0"), versions("sim1"));
     assert_eq!((va.len(), vb.len()), (6, 3));
