@@ -51,7 +51,7 @@ struct LoopNode {
     config: String,
 }
 
-fn bin(name: &str) -> anyhow::Result<PathBuf> {
+pub(crate) fn bin(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the react binary")?;
     let p = exe.parent().map(|d| d.join(name)).unwrap_or_default();
     if !p.is_file() {
@@ -60,7 +60,13 @@ fn bin(name: &str) -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
-fn spawn(name: &str, bin_name: &str, dir: &Path, ep: &str, config: &str) -> anyhow::Result<tokio::process::Child> {
+pub(crate) fn spawn(
+    name: &str,
+    bin_name: &str,
+    dir: &Path,
+    ep: &str,
+    config: &str,
+) -> anyhow::Result<tokio::process::Child> {
     let cfg = dir.join(format!("{name}.toml"));
     std::fs::write(&cfg, config)?;
     let mut cmd = tokio::process::Command::new(bin(bin_name)?);

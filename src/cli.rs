@@ -409,6 +409,46 @@ pub enum BenchCmd {
         #[arg(long, default_value_t = 3)]
         rounds: u32,
     },
+    /// N lockstep rigs' policy ticks: N policy-server processes against one server
+    /// answering all N with one batched inference per tick, in the same run.
+    Serve {
+        /// Numbers of rigs measured, e.g. `--rigs 1 2 4 8`.
+        #[arg(long, num_args = 1.., default_values_t = [1usize, 2, 4, 8])]
+        rigs: Vec<usize>,
+        #[arg(long, default_value_t = 2_000)]
+        ticks: u64,
+        /// The rigs' tick rate, Hz (0: back to back).
+        #[arg(long, default_value_t = 100.0)]
+        rate: f64,
+        /// Each layout measured this many times per number of rigs, alternately.
+        #[arg(long, default_value_t = 2)]
+        rounds: u32,
+        #[arg(long, default_value = "paper", value_parser = ["paper", "small"])]
+        preset: String,
+        /// The batched server's batch_wait_us.
+        #[arg(long, default_value_t = 300)]
+        batch_wait_us: u64,
+    },
+    /// The learner's throughput against N lockstep simulated rigs: episodes and updates per
+    /// hour and the wall time to a fixed return, one `react run` per N.
+    Farm {
+        /// Numbers of rigs measured.
+        #[arg(long, num_args = 1.., default_values_t = [1usize, 2, 4, 8])]
+        rigs: Vec<usize>,
+        /// Episodes over all rigs per N (each rig runs ⌈episodes / N⌉).
+        #[arg(long, default_value_t = 8)]
+        episodes: usize,
+        #[arg(long, default_value = "scenarios/train-online.toml")]
+        scenario: std::path::PathBuf,
+        #[arg(long, default_value = "deploy/farm.toml")]
+        deploy: std::path::PathBuf,
+        /// The return every N chases (default: the mean of the first N's last quarter).
+        #[arg(long)]
+        target_return: Option<f64>,
+        /// Keep the runs here (default: a temporary folder).
+        #[arg(long)]
+        out: Option<std::path::PathBuf>,
+    },
     /// (internal) the receiving process of the TCP floor of `bench bus`.
     #[command(hide = true)]
     TcpSink {

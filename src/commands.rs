@@ -9,7 +9,7 @@ use react_messages::RigName;
 use react_runtime::{estop, BusArgs, Mode, Shutdown};
 
 use crate::cli::{BenchCmd, EstopCmd, PlayArgs};
-use crate::{bench_bus, bench_tunnel, inspect, play};
+use crate::{bench_bus, bench_farm, bench_serve, bench_tunnel, inspect, play};
 
 pub(crate) fn seconds(s: f64, what: &str) -> anyhow::Result<Duration> {
     Duration::try_from_secs_f64(s)
@@ -185,6 +185,14 @@ pub(crate) async fn bench_cmd(which: BenchCmd) -> anyhow::Result<()> {
         BenchCmd::Tunnel { ticks, rate, controller, rounds } => {
             let opts = bench_tunnel::BenchTunnelOptions { ticks, rate_hz: rate, controller, rounds };
             bench_tunnel::bench_tunnel(opts).await?;
+        }
+        BenchCmd::Serve { rigs, ticks, rate, rounds, preset, batch_wait_us } => {
+            let opts = bench_serve::BenchServeOptions { rigs, ticks, rate_hz: rate, rounds, preset, batch_wait_us };
+            bench_serve::bench_serve(opts).await?;
+        }
+        BenchCmd::Farm { rigs, episodes, scenario, deploy, target_return, out } => {
+            let opts = bench_farm::BenchFarmOptions { rigs, episodes, scenario, deploy, target_return, out };
+            bench_farm::bench_farm(opts).await?;
         }
         BenchCmd::TcpSink { port, bytes, count } => bench_bus::tcp_sink(port, bytes, count)?,
         BenchCmd::BusSink { rig, connect, low_latency, client, bus_access, bus_user } => {

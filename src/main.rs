@@ -5,6 +5,8 @@
 //! recordings (`info`, `export`) and benchmarks (`bench`). It never links libtorch.
 
 mod bench_bus;
+mod bench_farm;
+mod bench_serve;
 mod bench_tunnel;
 mod check_rig;
 mod checks;

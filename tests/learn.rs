@@ -9,11 +9,19 @@ mod support;
 use std::process::Command;
 use std::time::Duration;
 
+use react_messages::ProgressLine;
+
 use support::*;
 
 /// `react run scenarios/train-online.toml` on `deploy` (relative to the repository) with
 /// short episodes and `sets`, in `cwd` (the learner's checkpoint_dir is relative to it).
-fn train_online(deploy: &std::path::Path, endpoint: &str, out: &std::path::Path, cwd: &std::path::Path, sets: &[&str]) -> Command {
+fn train_online(
+    deploy: &std::path::Path,
+    endpoint: &str,
+    out: &std::path::Path,
+    cwd: &std::path::Path,
+    sets: &[&str],
+) -> Command {
     let mut cmd = Command::new(react_bin());
     cmd.arg("run")
         .arg(repo_root().join("scenarios/train-online.toml"))
@@ -106,7 +114,8 @@ fn drag_from(run: &std::path::Path, rig: &str, from: u64, n: usize) -> Vec<f32> 
 fn two_rigs_feed_one_learner_that_releases_to_both() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("run");
-    let mut cmd = train_online("deploy/farm.toml".as_ref(), &free_endpoint(), &out, dir.path(), &["rigs=2", "episodes=3"]);
+    let mut cmd =
+        train_online("deploy/farm.toml".as_ref(), &free_endpoint(), &out, dir.path(), &["rigs=2", "episodes=3"]);
     let mut p = Proc::spawn(&mut cmd);
     let status = p.wait_exit(Duration::from_secs(300));
     let log = std::fs::read_to_string(out.join("graph.log")).unwrap_or_default();
@@ -124,16 +133,30 @@ fn two_rigs_feed_one_learner_that_releases_to_both() {
         newest = newest.max(versions[2]);
         let recorded = log.matches(&format!("episode recorded rig={rig} ")).count();
         assert_eq!(recorded, 3, "{rig}'s episodes reach the learner\n{log}");
-        let swapped = log.lines().filter(|l| l.contains(&format!("policy-server-{rig} ")) && l.contains("swapped in")).count();
+        let swapped =
+            log.lines().filter(|l| l.contains(&format!("policy-server-{rig} ")) && l.contains("swapped in")).count();
         assert!(swapped >= 2, "{rig}'s server swaps in released versions\n{log}");
     }
     assert!(newest >= 3, "one learner's versions for both rigs: {newest}");
+    // The learner's progress log: every episode of both rigs, each update's release.
+    let text = std::fs::read_to_string(dir.path().join("runs/learner/progress.jsonl")).unwrap();
+    let lines = react_messages::parse_progress(&text).unwrap();
+    for rig in ["sim0", "sim1"] {
+        let eps = lines.iter().filter(|l| matches!(l, ProgressLine::Episode { rig: r, .. } if r == rig)).count();
+        assert_eq!(eps, 3, "{rig}'s episodes in the progress log\n{text}");
+    }
+    let versions: Vec<u64> = lines
+        .iter()
+        .filter_map(|l| if let ProgressLine::Update { version, .. } = l { Some(*version) } else { None })
+        .collect();
+    assert!(versions.windows(2).all(|w| w[0] < w[1]) && versions.last() >= Some(&newest), "{versions:?}");
     // Each rig's simulator is reset to its own seed: the rigs' uncontrolled first ticks differ.
     let start = |file: &str| -> u64 {
         let phases: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join(file)).unwrap()).unwrap();
         phases["phases"][0]["start_seq"].as_u64().unwrap()
     };
-    let (a, b) = (drag_from(&out, "sim0", start("phases.json"), 50), drag_from(&out, "sim1", start("phases-sim1.json"), 50));
+    let (a, b) =
+        (drag_from(&out, "sim0", start("phases.json"), 50), drag_from(&out, "sim1", start("phases-sim1.json"), 50));
     assert_eq!((a.len(), b.len()), (50, 50));
     assert!(a.iter().zip(&b).filter(|(x, y)| x != y).count() > 40, "{a:?}\n{b:?}");
 
@@ -193,8 +216,9 @@ fn rigs_join_and_leave_a_learner_service_in_another_graph() {
          [[node]]\nname = \"learner\"\nbin = \"react-learner\"\n[node.config]\nrigs = [\"*\"]\nupdates_per_episode = 4\n\
          checkpoint_dir = \"service\"\n[node.config.trainer]\npreset = \"small\"\nseed = 1\n",
     );
-    let mut learner =
-        Proc::spawn(Command::new(react_bin()).arg("up").arg(&service).arg("--endpoint").arg(&ep).current_dir(dir.path()));
+    let mut learner = Proc::spawn(
+        Command::new(react_bin()).arg("up").arg(&service).arg("--endpoint").arg(&ep).current_dir(dir.path()),
+    );
     learner.wait_for_line("learner ready", Duration::from_secs(240));
     // One rig's loop, no learner of its own: the farm's nodes for one named rig.
     let farm = std::fs::read_to_string(repo_root().join("deploy/farm.toml")).unwrap();

@@ -82,7 +82,8 @@ async fn a_member_that_panics_leaves_the_rest_of_its_process_and_the_flaps_safe(
     let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await.unwrap();
     let dir = tempfile::tempdir().unwrap();
     let m = write_manifest(dir.path(), &manifest(&ep));
-    let mut graph = Proc::spawn(Command::new(react_bin()).arg("up").arg(&m).current_dir(dir.path()).env("RUST_LOG", "info"));
+    let mut graph =
+        Proc::spawn(Command::new(react_bin()).arg("up").arg(&m).current_dir(dir.path()).env("RUST_LOG", "info"));
     for n in ["wake-sim", "policy-server", "actuator-bridge"] {
         bus.wait_for_node(n, Duration::from_secs(60)).await.unwrap_or_else(|e| panic!("{n}: {e}\n{}", graph.output()));
     }
@@ -104,7 +105,10 @@ async fn a_member_that_panics_leaves_the_rest_of_its_process_and_the_flaps_safe(
         if t0.elapsed() > Duration::from_secs(11) && !server_gone {
             let alive = bus.alive_nodes(Duration::from_secs(1)).await.unwrap();
             server_gone = !alive.contains(&"policy-server".to_string());
-            assert!(alive.contains(&"wake-sim".to_string()) && alive.contains(&"actuator-bridge".to_string()), "{alive:?}");
+            assert!(
+                alive.contains(&"wake-sim".to_string()) && alive.contains(&"actuator-bridge".to_string()),
+                "{alive:?}"
+            );
         }
     }
     // From the first command on (before it, the bridge holds neutral for want of one).

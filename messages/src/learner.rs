@@ -1,4 +1,4 @@
-//! Policy versions released by the learner.
+//! Policy versions released by the learner, and the lines of its progress log.
 
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -63,4 +63,35 @@ impl Message for PolicyCheckpoint {
         }
         Ok(())
     }
+}
+
+/// One line of a learner's `progress.jsonl` (a file, not a bus message): an episode it
+/// recorded or an update it finished, stamped with the wall time (ns since the epoch).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ProgressLine {
+    /// An episode recorded from `rig` (its return in the reward's units).
+    Episode {
+        t_ns: u64,
+        rig: String,
+        episode: u64,
+        ticks: usize,
+        gaps: usize,
+        u_inf_mps: f32,
+        r#return: f64,
+        drag_change_pct: f64,
+    },
+    /// An update phase finished: `updates` SAC updates so far, `version` released, trained
+    /// for `episodes_trained` rigs' episodes.
+    Update { t_ns: u64, updates: u64, version: u64, episodes_trained: usize },
+}
+
+/// Every line of a progress log's text (blank lines skipped); a line that does not parse
+/// is an error naming its number.
+pub fn parse_progress(text: &str) -> Result<Vec<ProgressLine>, String> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| serde_json::from_str(l).map_err(|e| format!("line {}: {e}", i + 1)))
+        .collect()
 }

@@ -30,7 +30,7 @@ pub use control::{
     ControlMode, EStop, EStopLatch, EStopReset, EpisodeEvent, EpisodePhase, PhaseEvent, SimControlReply,
     SimControlRequest,
 };
-pub use learner::{PolicyCheckpoint, PolicyRelease};
+pub use learner::{parse_progress, PolicyCheckpoint, PolicyRelease, ProgressLine};
 pub use piv::{PivCommand, PivFrame, PivTrigger};
 pub use sensor::{FlapCommand, FlapSetpoint, SensorFrame, SetpointReason, N_FLAPS, N_TAPS};
 pub use stats::{LatencySummary, NodeStats};

@@ -106,12 +106,17 @@ pub fn derive(
         c.run = run_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     })?;
     let mut loop_nodes = vec![name_of(table(nodes, logger, "logger")?)];
-    for l in &roles.loops {
-        start_server_at_neutral(table(nodes, l.server, "policy-server")?, deploy, run_dir)?;
+    for (k, l) in roles.loops.iter().enumerate() {
+        // A server of several rigs is set up once, with its first rig.
+        let first_of_server = roles.loops[..k].iter().all(|o| o.server != l.server);
+        if first_of_server {
+            start_server_at_neutral(table(nodes, l.server, "policy-server")?, deploy, run_dir)?;
+        }
         if lockstep {
             edit_config(table(nodes, l.bridge, "actuator-bridge")?, deploy, bridge_for_lockstep)?;
         }
-        let rig_nodes = [Some(l.server), Some(l.bridge), l.piv].into_iter().flatten();
+        let server = Some(l.server).filter(|_| first_of_server);
+        let rig_nodes = [server, Some(l.bridge), l.piv].into_iter().flatten();
         loop_nodes.extend(rig_nodes.filter_map(|i| nodes[i].as_table().map(name_of)));
     }
     loop_nodes.extend(roles.learner.and_then(|i| nodes[i].as_table().map(name_of)));
@@ -204,8 +209,8 @@ impl Roles {
             );
         }
         let mut loops: Vec<RigLoop> = Vec::with_capacity(servers.len());
-        for server in servers {
-            let rig = rig_of(&nodes[server]);
+        // A server of several rigs (`rigs = [...]`) is each of its rigs' loop.
+        for (server, rig) in servers.into_iter().flat_map(|i| served_rigs(&nodes[i]).into_iter().map(move |r| (i, r))) {
             if loops.iter().any(|l| l.rig == rig) {
                 bail!("{}: two policy servers for rig {rig}: a rig has one loop", deploy.display());
             }
@@ -263,6 +268,15 @@ impl Roles {
 
 fn table<'a>(nodes: &'a mut [Value], i: usize, what: &str) -> anyhow::Result<&'a mut Table> {
     nodes[i].as_table_mut().with_context(|| format!("{what} node is not a table"))
+}
+
+/// The rigs a policy server answers: its `rigs` list, or its one `rig`.
+fn served_rigs(node: &Value) -> Vec<String> {
+    let list = node.get("config").and_then(|c| c.get("rigs")).and_then(Value::as_array);
+    match list.filter(|l| !l.is_empty()) {
+        Some(l) => l.iter().filter_map(Value::as_str).map(String::from).collect(),
+        None => vec![rig_of(node)],
+    }
 }
 
 /// The rig a node is configured for (the nodes' default, `sim0`, when it names none).
@@ -478,22 +492,55 @@ mod tests {
     #[test]
     fn a_rig_without_its_own_actuator_bridge_is_refused_by_name() {
         let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-        let mut farm: toml::Table = toml::from_str(&std::fs::read_to_string(root.join("deploy/farm.toml")).unwrap()).unwrap();
-        let zenoh = root.join("deploy/zenoh-local.json5").display().to_string();
-        farm["bus"].as_table_mut().unwrap().insert("zenoh_config".into(), zenoh.into());
-        // The farm's bridge as one node of rig sim0 instead of one per rig.
-        let nodes = farm["node"].as_array_mut().unwrap();
-        let bridge = nodes.iter_mut().find(|n| n["bin"].as_str() == Some("react-actuator-bridge")).unwrap();
-        let bridge = bridge.as_table_mut().unwrap();
-        assert_eq!(bridge.remove("rigs").and_then(|v| v.as_str().map(String::from)).as_deref(), Some("each"));
-        bridge["config"].as_table_mut().unwrap().insert("rig".into(), "sim0".into());
         let dir = tempfile::tempdir().unwrap();
-        let p = dir.path().join("farm.toml");
-        std::fs::write(&p, toml::to_string(&farm).unwrap()).unwrap();
+        // The farm's bridge as one node of rig sim0 instead of one per rig.
+        let p = edited_farm(dir.path(), |farm| {
+            let bridge = node_mut(farm, "react-actuator-bridge");
+            assert_eq!(bridge.remove("rigs").and_then(|v| v.as_str().map(String::from)).as_deref(), Some("each"));
+            bridge["config"].as_table_mut().unwrap().insert("rig".into(), "sim0".into());
+        });
         let scenario = Scenario::load(&root.join("scenarios/train-online.toml"), &[]).unwrap();
         let phases = plan::expand(&scenario).unwrap();
         let e = derive(&p, &scenario, &phases, dir.path(), None).expect_err("sim1 has no bridge");
         assert!(format!("{e:#}").contains("no actuator-bridge node for rig sim1"), "{e:#}");
+    }
+
+    /// deploy/farm.toml with one node edited, written where its relative paths still resolve.
+    fn edited_farm(dir: &Path, edit: impl FnOnce(&mut Table)) -> PathBuf {
+        let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let mut farm: toml::Table =
+            toml::from_str(&std::fs::read_to_string(root.join("deploy/farm.toml")).unwrap()).unwrap();
+        let zenoh = root.join("deploy/zenoh-local.json5").display().to_string();
+        farm["bus"].as_table_mut().unwrap().insert("zenoh_config".into(), zenoh.into());
+        edit(&mut farm);
+        let p = dir.join("farm.toml");
+        std::fs::write(&p, toml::to_string(&farm).unwrap()).unwrap();
+        p
+    }
+
+    fn node_mut<'a>(farm: &'a mut Table, bin: &str) -> &'a mut Table {
+        let nodes = farm["node"].as_array_mut().unwrap();
+        nodes.iter_mut().find(|n| n["bin"].as_str() == Some(bin)).unwrap().as_table_mut().unwrap()
+    }
+
+    #[test]
+    fn one_policy_server_for_all_rigs_is_every_rigs_loop() {
+        let root = &Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let dir = tempfile::tempdir().unwrap();
+        let p = edited_farm(dir.path(), |farm| {
+            node_mut(farm, "react-policy-server").insert("rigs".into(), "all".into());
+        });
+        let scenario = Scenario::load(&root.join("scenarios/train-online.toml"), &["rigs=3".into()]).unwrap();
+        let phases = plan::expand(&scenario).unwrap();
+        let d = derive(&p, &scenario, &phases, dir.path(), None).unwrap();
+        assert_eq!(d.rigs, ["sim0", "sim1", "sim2"], "each rig of the one server is a loop");
+        let raw: Table = toml::from_str(&d.text).unwrap();
+        let servers = configs_of(&raw, "react-policy-server");
+        assert_eq!(servers.len(), 1);
+        assert_eq!(servers[0]["controller"].as_str(), Some("neutral"));
+        assert_eq!(servers[0]["rigs"].as_array().unwrap().len(), 3);
+        assert_eq!(d.wait_for.iter().filter(|w| *w == "policy-server").count(), 1, "{:?}", d.wait_for);
+        assert_eq!(configs_of(&raw, "react-actuator-bridge").len(), 3, "still one bridge per rig");
     }
 
     #[test]

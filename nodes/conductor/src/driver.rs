@@ -10,8 +10,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
 use react_messages::{
-    now_ns, topics, ControlMode, EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, PivCommand, RigName,
-    SensorFrame, SimControlReply, SimControlRequest,
+    now_ns, topics, ControlMode, EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, PivCommand, RigName, SensorFrame,
+    SimControlReply, SimControlRequest,
 };
 use react_runtime::{Bus, Publisher, Subscriber};
 use tracing::{info, warn};

@@ -272,7 +272,6 @@ async fn join(derived: &Derived, graph: &mut Graph, shutdown: &Shutdown) -> anyh
     Ok(bus)
 }
 
-
 /// Every rig through the phases at once, one [`Driver`] each; their phase logs, the first
 /// rig's first. A rig that fails is reported and the others go on (a farm keeps training
 /// when one rig drops out); the run fails when every rig did.

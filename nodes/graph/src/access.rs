@@ -440,7 +440,10 @@ args = ["tap", "react/**"]
             assert!(group.publish.contains(&key.to_string()), "{key}: {group:?}");
         }
         assert!(group.serve.contains(&"react/sim0/actuator/status".to_string()));
-        assert!(group.alive.contains(&"react/@alive/bridge".to_string()) && group.alive.contains(&"react/@alive/policy".to_string()));
+        assert!(
+            group.alive.contains(&"react/@alive/bridge".to_string())
+                && group.alive.contains(&"react/@alive/policy".to_string())
+        );
         assert!(!group.publish.iter().any(|k| k.contains("sim1") || k.ends_with("estop/reset")), "{group:?}");
         let once = group.publish.iter().filter(|k| k.as_str() == "react/*/estop").count();
         assert_eq!(once, 1, "each key once: {:?}", group.publish);

@@ -38,19 +38,28 @@ pub fn validate(m: &Manifest) -> Result<(), (String, String)> {
         };
         NodeName::new(group.clone()).map_err(|e| (field("process"), e.to_string()))?;
         if let Some(other) = m.nodes.iter().position(|o| &o.name == group) {
-            return Err((field("process"), format!("{group:?} is also node[{other}]'s name; a group needs a name of its own")));
+            return Err((
+                field("process"),
+                format!("{group:?} is also node[{other}]'s name; a group needs a name of its own"),
+            ));
         }
         match n.bin.as_deref() {
             Some(b) if GROUPABLE_BINS.contains(&b) => {}
             _ => {
                 return Err((
                     field("process"),
-                    format!("only these nodes can share a process: {} (`bin`, not `command`)", GROUPABLE_BINS.join(", ")),
+                    format!(
+                        "only these nodes can share a process: {} (`bin`, not `command`)",
+                        GROUPABLE_BINS.join(", ")
+                    ),
                 ))
             }
         }
         if !n.args.is_empty() || !n.env.is_empty() {
-            return Err((field("process"), "a member has no `args` or `env` of its own (one process, one environment)".into()));
+            return Err((
+                field("process"),
+                "a member has no `args` or `env` of its own (one process, one environment)".into(),
+            ));
         }
         let host = n.host.as_deref();
         match host_of.get(group.as_str()) {
@@ -94,12 +103,20 @@ pub fn fold(m: &Manifest, plan: Vec<LaunchSpec>, react_dir: &Path) -> Result<Vec
         .collect()
 }
 
-fn group_launch(m: &Manifest, group: &str, members: &[LaunchSpec], react_dir: &Path) -> Result<LaunchSpec, ManifestError> {
+fn group_launch(
+    m: &Manifest,
+    group: &str,
+    members: &[LaunchSpec],
+    react_dir: &Path,
+) -> Result<LaunchSpec, ManifestError> {
     let err = |field: String, problem: String| ManifestError { file: m.file.clone(), field, problem };
     let program = crate::manifest::resolve_bin(PROCESS_BIN, &m.dir, react_dir).ok_or_else(|| {
         err(
             format!("process {group:?}"),
-            format!("no executable {PROCESS_BIN} next to react ({}); build it with `cargo build --workspace --bins`", react_dir.display()),
+            format!(
+                "no executable {PROCESS_BIN} next to react ({}); build it with `cargo build --workspace --bins`",
+                react_dir.display()
+            ),
         )
     })?;
     let mut tables = Vec::with_capacity(members.len());
@@ -226,7 +243,8 @@ mod tests {
             let e = m.expect_err("refused").to_string();
             assert!(e.contains(field) && e.contains(says), "{e}");
         };
-        let node = |name: &str, bin: &str, extra: &str| format!("[[node]]\nname = \"{name}\"\nbin = \"{bin}\"\n{extra}");
+        let node =
+            |name: &str, bin: &str, extra: &str| format!("[[node]]\nname = \"{name}\"\nbin = \"{bin}\"\n{extra}");
         refused(&node("l", "react-learner", "process = \"loop\"\n"), "node[0].process", "only these nodes");
         refused(
             &format!("{}{}", node("a", "react-wake-sim", "process = \"a\"\n"), node("b", "react-logger", "")),
@@ -243,6 +261,10 @@ mod tests {
             "node[1].host",
             "one host",
         );
-        refused(&node("a", "react-wake-sim", "[node.drill]\npanic_after_ms = 5\n"), "node[0].drill", "process groups only");
+        refused(
+            &node("a", "react-wake-sim", "[node.drill]\npanic_after_ms = 5\n"),
+            "node[0].drill",
+            "process groups only",
+        );
     }
 }

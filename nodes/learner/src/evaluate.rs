@@ -94,7 +94,8 @@ pub fn evaluate(o: &EvaluateOptions) -> anyhow::Result<Evaluation> {
     };
     // A checkpoint that does not load fails here, before any run.
     for (label, path) in &o.policies {
-        load_file(path, Precision::F32, 0).map_err(|e| anyhow::anyhow!("--policy {label}={}: {e}", path.display()))?;
+        load_file(path, Precision::F32, 0, 1)
+            .map_err(|e| anyhow::anyhow!("--policy {label}={}: {e}", path.display()))?;
     }
     let seeds: Vec<u64> = (0..o.repeats).map(|r| o.seed + r).collect();
     let mut rows = Vec::new();
@@ -107,7 +108,7 @@ pub fn evaluate(o: &EvaluateOptions) -> anyhow::Result<Evaluation> {
         for (label, path) in &o.policies {
             let failures = Arc::new(AtomicUsize::new(0));
             let make = |_: usize| -> Result<Box<dyn Driver>, String> {
-                let p = load_file(path, Precision::F32, 0)?;
+                let p = load_file(path, Precision::F32, 0, 1)?;
                 Ok(Box::new(PolicyDriver {
                     c: PolicyController::new(p, true, Exploration::White),
                     failures: Arc::clone(&failures),

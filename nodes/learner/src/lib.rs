@@ -14,6 +14,7 @@ pub mod evaluate;
 pub mod inprocess;
 pub mod node;
 pub mod offline;
+pub mod progress;
 pub mod trainer;
 
 pub use node::{run, LearnerConfig};

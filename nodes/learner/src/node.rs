@@ -27,6 +27,7 @@ use serde::Deserialize;
 use tracing::{error, info, warn};
 
 use crate::episode::{Assembler, AssemblyConfig, RecordedEpisode};
+use crate::progress::Progress;
 use crate::trainer::{Trainer, TrainerConfig};
 
 /// `[node.config]` of the learner.
@@ -41,7 +42,8 @@ pub struct LearnerConfig {
     pub trainer: TrainerConfig,
     /// SAC updates after each episode (paper: 40).
     pub updates_per_episode: usize,
-    /// Where checkpoints go: `<dir>/learner/` (the full state) and `<dir>/policy-vN.*`.
+    /// Where checkpoints go: `<dir>/learner/` (the full state), `<dir>/policy-vN.*` and
+    /// `<dir>/progress.jsonl` (each episode recorded and update done, [`crate::progress`]).
     pub checkpoint_dir: PathBuf,
     /// Save the full learner state every this many updates (and on shutdown).
     pub checkpoint_every: u64,
@@ -220,6 +222,7 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
         last_saved: trainer.updates_done(),
         idle: Some(trainer),
         waiting: Vec::new(),
+        progress: Progress::open(&config.checkpoint_dir),
     };
     // The trainer is away (on a blocking thread) while it trains; the loop keeps draining
     // the bus meanwhile, and episodes recorded then wait in `waiting`.
@@ -316,6 +319,7 @@ struct Learner<'c> {
     idle: Option<Trainer>,
     /// Episodes recorded while the trainer was away.
     waiting: Vec<RecordedEpisode>,
+    progress: Progress,
 }
 
 impl Learner<'_> {
@@ -345,6 +349,7 @@ impl Learner<'_> {
         t.set_policy_version(self.version);
         self.latest =
             release(&self.publisher, &t, self.version, episode, self.config, &self.rigs, &mut self.releases).await?;
+        self.progress.update(t.updates_done(), self.version, batch.len());
         for ep in self.waiting.drain(..) {
             add(&mut t, &ep);
         }
@@ -435,6 +440,7 @@ impl Learner<'_> {
                         drag_change_pct = format!("{:+.2}", ep.drag_change_pct),
                         "episode recorded"
                     );
+                    self.progress.episode(&r.rig, &ep);
                     match &mut self.idle {
                         Some(t) => add(t, &ep),
                         None => self.waiting.push(ep),
@@ -520,7 +526,8 @@ mod tests {
 
     #[test]
     fn rigs_are_names_each_once_or_every_rig_alone() {
-        let with = |rigs: &[&str]| LearnerConfig { rigs: rigs.iter().map(|r| r.to_string()).collect(), ..Default::default() };
+        let with =
+            |rigs: &[&str]| LearnerConfig { rigs: rigs.iter().map(|r| r.to_string()).collect(), ..Default::default() };
         assert_eq!(with(&["sim0", "t2"]).rig_names().unwrap().len(), 2);
         assert!(!with(&["sim0"]).every_rig());
         assert!(with(&["*"]).every_rig() && with(&["*"]).rig_names().unwrap().is_empty());

@@ -39,19 +39,20 @@ pub fn episodes_of(run: &Path, config: AssemblyConfig) -> anyhow::Result<Vec<Rec
     }
     let mut rigs: BTreeMap<RigName, (Assembler, u64)> = BTreeMap::new();
     let mut out = Vec::new();
-    let take = |rig: &RigName, a: &mut Assembler, latest: u64, force: bool, out: &mut Vec<RecordedEpisode>| {
-        match a.take_ready(latest, force) {
-            Some(Ok(mut e)) => {
-                e.source = format!("rig {rig} of {}", run.display());
-                out.push(e);
-            }
-            Some(Err(e)) => warn!(run = %run.display(), rig = %rig, "episode dropped: {e}"),
-            None => {}
+    let take = |rig: &RigName, a: &mut Assembler, latest: u64, force: bool, out: &mut Vec<RecordedEpisode>| match a
+        .take_ready(latest, force)
+    {
+        Some(Ok(mut e)) => {
+            e.source = format!("rig {rig} of {}", run.display());
+            out.push(e);
         }
+        Some(Err(e)) => warn!(run = %run.display(), rig = %rig, "episode dropped: {e}"),
+        None => {}
     };
     for m in &contents.messages {
         let Some(rig) = topics::rig_of_key(&m.topic) else { continue };
-        let (a, latest) = rigs.entry(rig.clone()).or_insert_with(|| (Assembler::new(ObservationSpec::default(), config), 0));
+        let (a, latest) =
+            rigs.entry(rig.clone()).or_insert_with(|| (Assembler::new(ObservationSpec::default(), config), 0));
         match MessageKind::of_key(&m.topic) {
             Some(MessageKind::SensorFrame) => {
                 if let Ok(f) = m.decode::<SensorFrame>() {

@@ -124,6 +124,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<()> {
     let unfused = unfused_tick(&actor, args.ticks);
     line(with(json!({"impl": "tch-unfused-f32", "p50_us": unfused.p50, "p99_us": unfused.p99, "max_us": unfused.max})));
     let best = fused_ticks(&ck, args.ticks, &with)?;
+    batched_ticks(&ck, args.ticks, &with)?;
     baseline_ticks(args.ticks, &with)?;
     if args.pytorch {
         match pytorch_reference(&cfg, args.threads, args.ticks) {
@@ -169,7 +170,7 @@ fn fused_ticks(
 ) -> anyhow::Result<Option<(String, Percentiles)>> {
     let mut best: Option<(String, Percentiles)> = None;
     for precision in [Precision::F32, Precision::Bf16, Precision::Int8] {
-        let p = prepare(ck, precision, 0, "bench".into()).map_err(anyhow::Error::msg)?;
+        let p = prepare(ck, precision, 0, 1, "bench".into()).map_err(anyhow::Error::msg)?;
         let bytes = p.step.weight_bytes();
         let mut pc = PolicyController::new(p, false, react_rl::Exploration::White);
         let mut seq = 0u64;
@@ -199,6 +200,42 @@ fn fused_ticks(
         }
     }
     Ok(best)
+}
+
+/// One tick of N rigs as one batched inference (f32), against N one-rig ticks in the same
+/// run: what a policy server of several rigs computes per tick.
+fn batched_ticks(
+    ck: &Checkpoint,
+    ticks: usize,
+    with: &dyn Fn(serde_json::Value) -> serde_json::Value,
+) -> anyhow::Result<()> {
+    let frames: Vec<SensorFrame> = (0..64).map(frame).collect();
+    let single = {
+        let p = prepare(ck, Precision::F32, 0, 1, "bench".into()).map_err(anyhow::Error::msg)?;
+        let mut pc = PolicyController::new(p, true, react_rl::Exploration::White);
+        let mut seq = 0usize;
+        measure(ticks, || {
+            seq += 1;
+            let _ = std::hint::black_box(pc.act(&frames[seq % 64]));
+        })
+    };
+    for n in [2usize, 4, 8] {
+        let p = prepare(ck, Precision::F32, 0, n, "bench".into()).map_err(anyhow::Error::msg)?;
+        let mut pc = PolicyController::new(p, true, react_rl::Exploration::White);
+        let mut seq = 0usize;
+        let batch = measure(ticks, || {
+            seq += 1;
+            let rows: Vec<(usize, &SensorFrame)> = (0..n).map(|k| (k, &frames[(seq + k) % 64])).collect();
+            let _ = std::hint::black_box(pc.act_rows(&rows));
+        });
+        line(with(json!({
+            "impl": "tch-fused-f32-batched", "rigs": n, "p50_us": batch.p50, "p99_us": batch.p99, "max_us": batch.max,
+            "p50_us_per_rig": batch.p50 / n as f64, "one_rig_p50_us": single.p50,
+            "p50_over_n_one_rig_ticks": batch.p50 / (n as f64 * single.p50),
+            "includes": "N observation pipelines + one batched actor step + N samplings"
+        })));
+    }
+    Ok(())
 }
 
 /// The baselines, for scale.

@@ -1,27 +1,35 @@
-//! The policy-server node: one `cmd` per `sensors` frame, controller chosen by `mode`,
-//! policy versions followed from `react/learner/policy`.
+//! The policy-server node: one `cmd` per `sensors` frame of each rig it answers,
+//! controller chosen by the rig's `mode`, policy versions followed from
+//! `react/learner/policy`. The tick path lives in [`crate::serve`].
 
 use std::path::PathBuf;
-use std::time::{Duration, Instant};
 
 use react_messages::rig::RigGeometry;
-use react_messages::{
-    now_ns, topics, ControlMode, EpisodeEvent, FlapCommand, PhaseEvent, PolicyRelease, RigName, SensorFrame,
-};
+use react_messages::{now_ns, topics, ControlMode, EpisodeEvent, FlapCommand, PolicyRelease, RigName, SensorFrame};
 use react_rl::{Exploration, Precision};
-use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, Shutdown, StatsRecorder};
+use react_runtime::{Bus, FieldError, NodeConfig, RateLimited, Shutdown};
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
-use tracing::{error, info, warn};
+use tracing::info;
 
 use crate::controllers::{self, BaselineConfig, Controller, CopFeedback, Neutral, Replay};
-use crate::policy::{self, LoadedPolicy, PolicyController};
+use crate::policy::{self, PolicyController};
+use crate::serve::{LoadedReplay, Ready, RigLoop, Server};
 
 /// The node's configuration (TOML). Every field has a default.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PolicyServerConfig {
-    pub rig: String,
+    /// The rig it answers (`sim0` when neither this nor `rigs` is given).
+    pub rig: Option<String>,
+    /// Several rigs answered by this one process instead (a manifest's `rigs = "all"`
+    /// lists them): each rig keeps its own controller, mode, episode resets and LSTM
+    /// state; the rigs running `policy` are answered with one batched inference per tick.
+    pub rigs: Vec<String>,
+    /// With several rigs: the longest a policy rig's frame waits for the frames of the
+    /// other policy rigs that are ticking, so that one inference answers them all (µs,
+    /// 0 to 5000; 0 batches only frames already queued). No frame waits longer.
+    pub batch_wait_us: u64,
     /// Controller at start-up (`neutral`, `proportional`, `filtered`, `loop-shaped`,
     /// `replay`, `policy`); `mode` messages change it.
     pub controller: String,
@@ -48,7 +56,9 @@ pub struct PolicyServerConfig {
 impl Default for PolicyServerConfig {
     fn default() -> Self {
         Self {
-            rig: "sim0".into(),
+            rig: None,
+            rigs: Vec::new(),
+            batch_wait_us: 300,
             controller: "neutral".into(),
             deterministic: true,
             checkpoint: None,
@@ -65,7 +75,10 @@ impl Default for PolicyServerConfig {
 
 impl NodeConfig for PolicyServerConfig {
     fn validate(&self) -> Result<(), FieldError> {
-        RigName::new(self.rig.clone()).map_err(|e| FieldError::new("rig", e.to_string()))?;
+        self.rig_names()?;
+        if self.batch_wait_us > 5_000 {
+            return Err(FieldError::new("batch_wait_us", format!("expected 0 to 5000, got {}", self.batch_wait_us)));
+        }
         if !(1..=64).contains(&self.threads) {
             return Err(FieldError::new("threads", format!("expected 1 to 64, got {}", self.threads)));
         }
@@ -108,10 +121,38 @@ impl NodeConfig for PolicyServerConfig {
     }
 }
 
+/// Most rigs one server answers (slots of one batched inference).
+const MAX_RIGS: usize = 64;
+
+impl PolicyServerConfig {
+    /// The rigs it answers, in order (rig k runs slot k of the policy): `rigs`, or `rig`.
+    pub fn rig_names(&self) -> Result<Vec<RigName>, FieldError> {
+        if self.rigs.is_empty() {
+            let rig = self.rig.clone().unwrap_or_else(|| "sim0".into());
+            return Ok(vec![RigName::new(rig).map_err(|e| FieldError::new("rig", e.to_string()))?]);
+        }
+        if self.rig.is_some() {
+            return Err(FieldError::new("rig", "give rig (one rig) or rigs (several), not both"));
+        }
+        if self.rigs.len() > MAX_RIGS {
+            return Err(FieldError::new("rigs", format!("at most {MAX_RIGS} rigs, got {}", self.rigs.len())));
+        }
+        let mut names: Vec<RigName> = Vec::with_capacity(self.rigs.len());
+        for (i, r) in self.rigs.iter().enumerate() {
+            let rig = RigName::new(r.clone()).map_err(|e| FieldError::new(format!("rigs[{i}]"), e.to_string()))?;
+            if names.contains(&rig) {
+                return Err(FieldError::new(format!("rigs[{i}]"), format!("{r:?} is listed twice")));
+            }
+            names.push(rig);
+        }
+        Ok(names)
+    }
+}
+
 /// The recording a replay mode plays: its `source` inside `baselines.replay.dir`, or the
 /// configured `path` when the mode names none. A source outside the directory (after
 /// resolving `..` and links) is refused, so a mode cannot make the server read any file.
-fn replay_path(cfg: &controllers::ReplayConfig, source: &str) -> Result<PathBuf, String> {
+pub(crate) fn replay_path(cfg: &controllers::ReplayConfig, source: &str) -> Result<PathBuf, String> {
     if source.is_empty() {
         if cfg.path.is_empty() {
             return Err("replay: no source file in the mode and none configured".into());
@@ -130,24 +171,20 @@ fn replay_path(cfg: &controllers::ReplayConfig, source: &str) -> Result<PathBuf,
     Ok(file)
 }
 
-/// A replay mode's recording, read off the tick path, with the number of the mode that
-/// asked for it (a later mode supersedes it).
-type LoadedReplay = (u64, PathBuf, Result<Vec<[f32; 2]>, String>);
-
-/// What the server runs now.
-enum Active {
+/// What a rig's loop runs now.
+pub(crate) enum Active {
     Baseline(Box<dyn Controller>),
     Policy,
 }
 
 /// Builds baselines from the config and a mode's parameters.
-struct Factory {
+pub(crate) struct Factory {
     cfg: PolicyServerConfig,
-    policy_loaded: bool,
+    pub(crate) policy_loaded: bool,
 }
 
 impl Factory {
-    fn build(&mut self, mode: &ControlMode) -> Result<Active, String> {
+    pub(crate) fn build(&mut self, mode: &ControlMode) -> Result<Active, String> {
         let rig = self.cfg.geometry.clone().validated().map_err(|e| e.to_string())?;
         let b = &self.cfg.baselines;
         let p = &mode.params;
@@ -173,16 +210,13 @@ impl Factory {
     }
 }
 
-/// A loaded policy, or why a release was refused.
-type Ready = Result<LoadedPolicy, String>;
-
 /// Runs the server until shutdown.
 pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
-    let rig = RigName::new(config.rig.clone())?;
+    let rigs = config.rig_names().map_err(|e| anyhow::anyhow!("{}: {}", e.field, e.problem))?;
     tch::set_num_threads(config.threads as i32);
     let policy: Option<PolicyController> = match &config.checkpoint {
         Some(path) => {
-            let p = policy::load_file(path, config.precision, config.seed).map_err(anyhow::Error::msg)?;
+            let p = policy::load_file(path, config.precision, config.seed, rigs.len()).map_err(anyhow::Error::msg)?;
             info!(version = p.version, sha256 = %p.sha256, path = %path.display(), "policy loaded");
             Some(PolicyController::new(p, config.deterministic, config.exploration))
         }
@@ -196,29 +230,31 @@ pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> an
         params: Default::default(),
         source: String::new(),
     };
-    let active = factory.build(&initial).map_err(anyhow::Error::msg)?;
-
-    let mut frames = bus.subscribe::<SensorFrame>(&topics::sensors(&rig)).await?;
-    let mut modes = bus.subscribe::<ControlMode>(&topics::mode(&rig)).await?;
-    let mut episodes = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
+    let keys = |topic: fn(&RigName) -> String| rigs.iter().map(topic).collect::<Vec<_>>();
+    let mut frames = bus.subscribe_each::<SensorFrame>(&keys(topics::sensors)).await?;
+    let mut modes = bus.subscribe_each::<ControlMode>(&keys(topics::mode)).await?;
+    let mut episodes = bus.subscribe_each::<EpisodeEvent>(&keys(topics::episode)).await?;
     let mut releases = bus.subscribe::<PolicyRelease>(&topics::learner_policy()).await?;
-    // The tick path never awaits the network: commands leave through a bounded queue.
-    let commands = bus.publisher::<FlapCommand>(&topics::cmd(&rig)).await?.into_outbox(10);
+    let mut loops = Vec::with_capacity(rigs.len());
+    for rig in &rigs {
+        let active = factory.build(&initial).map_err(anyhow::Error::msg)?;
+        // The tick path never awaits the network: commands leave through a bounded queue.
+        let commands = bus.publisher::<FlapCommand>(&topics::cmd(rig)).await?.into_outbox(10);
+        loops.push(RigLoop::new(rig.clone(), active, commands));
+    }
     let (ready_tx, mut ready_rx) = mpsc::channel::<Ready>(4);
-    let (replay_tx, mut replay_rx) = mpsc::channel::<LoadedReplay>(2);
-    info!(rig = %rig, controller = %config.controller, threads = config.threads, precision = ?config.precision, "policy server ready");
+    let (replay_tx, mut replay_rx) = mpsc::channel::<LoadedReplay>(2 * rigs.len());
+    let names: Vec<&str> = rigs.iter().map(RigName::as_str).collect();
+    info!(rigs = ?names, controller = %config.controller, threads = config.threads, precision = ?config.precision, "policy server ready");
     let mut server = Server {
         config: &config,
         stats: bus.stats().clone(),
         bus,
         policy,
         factory,
-        active,
-        commands,
+        rigs: loops,
         ready_tx,
         replay_tx,
-        modes_seen: 0,
-        loading: None,
         log: RateLimited::per_second(),
         skip_log: RateLimited::per_second(),
     };
@@ -229,211 +265,23 @@ pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> an
             // Control messages first: each is applied between two ticks.
             Some(ready) = ready_rx.recv() => server.swap_in(ready),
             Some(loaded) = replay_rx.recv() => server.replay_loaded(loaded),
-            Some(m) = modes.recv() => server.mode(m.msg),
-            Some(e) = episodes.recv() => server.episode(&e.msg),
+            Some(m) = modes.recv() => server.mode(m),
+            Some(e) = episodes.recv() => server.episode(e),
             Some(r) = releases.recv() => server.release(r.msg),
             Some(f) = frames.recv() => {
-                // Answering an old frame is useless (its tick has closed): take the newest.
-                let (mut frame, mut skipped) = (f.msg, 0u64);
+                // Answering an old frame is useless (its tick has closed): each rig's newest.
+                server.take(f);
                 while let Some(newer) = frames.try_recv() {
-                    frame = newer.msg;
-                    skipped += 1;
+                    server.take(newer);
                 }
-                server.frame(&frame, skipped);
+                server.answer_ready();
             }
+            _ = tokio::time::sleep_until(server.batch_closes()), if server.batch_open() => server.answer_batch(),
             else => break,
         }
     }
     info!("policy server stopped");
     Ok(())
-}
-
-/// The server's state between ticks.
-struct Server<'c> {
-    config: &'c PolicyServerConfig,
-    bus: Bus,
-    policy: Option<PolicyController>,
-    factory: Factory,
-    active: Active,
-    commands: react_runtime::Outbox<FlapCommand>,
-    ready_tx: mpsc::Sender<Ready>,
-    replay_tx: mpsc::Sender<LoadedReplay>,
-    /// Modes received so far, and the recording being read for the latest (a repeated
-    /// mode for it is not read twice; any other mode supersedes it).
-    modes_seen: u64,
-    loading: Option<(PathBuf, u64)>,
-    stats: std::sync::Arc<StatsRecorder>,
-    log: RateLimited,
-    skip_log: RateLimited,
-}
-
-impl Server<'_> {
-    /// A fetched release: swapped in between two ticks, if newer than the running one.
-    fn swap_in(&mut self, ready: Ready) {
-        match ready {
-            Ok(p) if self.policy.as_ref().is_some_and(|running| running.version() >= p.version) => {
-                let running = self.policy.as_ref().map_or(0, |r| r.version());
-                error!(version = p.version, running, "policy release refused: versions only move forward");
-            }
-            Ok(p) => {
-                info!(version = p.version, sha256 = %p.sha256, from = %p.origin, "policy version swapped in");
-                match &mut self.policy {
-                    Some(pc) => {
-                        // The old version is dropped here, between two ticks.
-                        pc.swap(p);
-                    }
-                    None => {
-                        self.policy = Some(PolicyController::new(p, self.config.deterministic, self.config.exploration))
-                    }
-                }
-                self.factory.policy_loaded = true;
-            }
-            Err(e) => error!("policy release refused, the running policy is kept: {e}"),
-        }
-    }
-
-    /// A recording read for a `replay` mode: the controller, unless a later mode came.
-    fn replay_loaded(&mut self, (mode_no, path, loaded): LoadedReplay) {
-        if self.loading.as_ref().map(|(_, n)| *n) != Some(mode_no) {
-            info!(path = %path.display(), "replay superseded by a later mode while it was read");
-            return;
-        }
-        self.loading = None;
-        match loaded {
-            Ok(actions) => {
-                info!(path = %path.display(), commands = actions.len(), "replay loaded; controller switched");
-                self.active = Active::Baseline(Box::new(Replay::new(actions, self.config.baselines.replay.repeat)));
-            }
-            Err(e) => error!(path = %path.display(), "replay refused, keeping the current controller: {e}"),
-        }
-    }
-
-    fn mode(&mut self, m: ControlMode) {
-        if m.controller == "replay" {
-            return self.read_replay(&m);
-        }
-        self.modes_seen += 1;
-        self.loading = None;
-        match self.factory.build(&m) {
-            Ok(a) => {
-                if let (Active::Policy, Some(pc)) = (&a, &mut self.policy) {
-                    pc.set_deterministic(m.deterministic);
-                    pc.reset();
-                }
-                info!(controller = %m.controller, params = ?m.params, deterministic = m.deterministic, "controller switched");
-                self.active = a;
-            }
-            Err(e) => error!(requested = %m.controller, "mode refused, keeping the current controller: {e}"),
-        }
-    }
-
-    /// Reading a recording takes milliseconds to seconds: never on the tick path.
-    fn read_replay(&mut self, m: &ControlMode) {
-        match replay_path(&self.config.baselines.replay, &m.source) {
-            Ok(path) if self.loading.as_ref().is_some_and(|(p, _)| *p == path) => {}
-            Ok(path) => {
-                self.modes_seen += 1;
-                self.loading = Some((path.clone(), self.modes_seen));
-                let (tx, mode_no) = (self.replay_tx.clone(), self.modes_seen);
-                tokio::task::spawn_blocking(move || {
-                    let loaded = controllers::load_replay(&path).map_err(|e| e.to_string());
-                    let _ = tx.blocking_send((mode_no, path, loaded));
-                });
-            }
-            Err(e) => error!("mode refused, keeping the current controller: {e}"),
-        }
-    }
-
-    /// An episode's start resets the controllers' state.
-    fn episode(&mut self, e: &EpisodeEvent) {
-        if e.event == PhaseEvent::Start {
-            if let Active::Baseline(c) = &mut self.active {
-                c.reset();
-            }
-            if let Some(pc) = &mut self.policy {
-                pc.reset();
-            }
-        }
-    }
-
-    /// A release announced: fetched off the tick path unless it is running or older.
-    fn release(&mut self, r: PolicyRelease) {
-        // Learners re-announce their latest version (so a server that joined late gets
-        // it): one already running is not fetched again.
-        if self.policy.as_ref().is_some_and(|p| p.version() == r.version && p.sha256() == r.sha256) {
-            return;
-        }
-        if let Some(running) = self.policy.as_ref().map(|p| p.version()).filter(|&v| v >= r.version) {
-            self.stats.rejected();
-            error!(version = r.version, running, "policy release refused: versions only move forward");
-            return;
-        }
-        info!(version = r.version, key = %r.checkpoint_key, "policy release announced; fetching");
-        let (bus, tx) = (self.bus.clone(), self.ready_tx.clone());
-        let c = self.config;
-        let (timeout, precision, seed) = (Duration::from_millis(c.fetch_timeout_ms), c.precision, c.seed);
-        tokio::spawn(async move {
-            let _ = tx.send(policy::fetch_release(&bus, &r, timeout, precision, seed).await).await;
-        });
-    }
-
-    /// The newest frame, after `skipped` older ones (each a deadline miss).
-    fn frame(&mut self, frame: &SensorFrame, skipped: u64) {
-        for _ in 0..skipped {
-            self.stats.deadline_miss();
-        }
-        if skipped > 0 {
-            if let Some(suppressed) = self.skip_log.allow() {
-                warn!(skipped, seq = frame.seq, suppressed, "behind the sensor stream: older frames skipped");
-            }
-        }
-        answer(frame, &mut self.active, &mut self.policy, &self.commands, &self.stats, &self.log);
-    }
-}
-
-fn answer(
-    frame: &SensorFrame,
-    active: &mut Active,
-    policy: &mut Option<PolicyController>,
-    commands: &react_runtime::Outbox<FlapCommand>,
-    stats: &StatsRecorder,
-    log: &RateLimited,
-) {
-    let t0 = Instant::now();
-    let controller: &mut dyn Controller = match active {
-        Active::Baseline(c) => c.as_mut(),
-        Active::Policy => match policy {
-            Some(p) => p,
-            None => return,
-        },
-    };
-    match controller.act(frame) {
-        Ok(action) if action.iter().all(|a| a.is_finite()) => {
-            let compute = t0.elapsed();
-            let cmd = FlapCommand {
-                seq: frame.seq,
-                t_ns: now_ns(),
-                action,
-                controller: controller.label(),
-                policy_version: controller.policy_version(),
-                compute_us: compute.as_secs_f32() * 1e6,
-            };
-            commands.offer(cmd);
-            stats.record_step(compute);
-        }
-        Ok(action) => {
-            stats.rejected();
-            if let Some(suppressed) = log.allow() {
-                error!(seq = frame.seq, ?action, suppressed, "controller produced a non-finite action; not sent");
-            }
-        }
-        Err(e) => {
-            stats.rejected();
-            if let Some(suppressed) = log.allow() {
-                warn!(seq = frame.seq, suppressed, controller = %controller.label(), "no command for this frame: {e}");
-            }
-        }
-    }
 }
 
 #[cfg(test)]

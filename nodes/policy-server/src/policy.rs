@@ -4,7 +4,9 @@
 use std::time::Duration;
 
 use react_messages::{decode, PolicyCheckpoint, PolicyRelease, SensorFrame, N_FLAPS};
-use react_rl::{checkpoint::sha256_hex, ActorStep, Checkpoint, Exploration, ObservationSpec, Precision, OBS_DIM};
+use react_rl::{
+    checkpoint::sha256_hex, ActorStep, BatchRow, Checkpoint, Exploration, ObservationSpec, Precision, OBS_DIM,
+};
 use react_runtime::Bus;
 use tch::Device;
 
@@ -20,17 +22,29 @@ pub struct LoadedPolicy {
     pub origin: String,
 }
 
-/// Validates a checkpoint against this server's observation pipeline and fuses it.
-pub fn prepare(ck: &Checkpoint, precision: Precision, seed: u64, origin: String) -> Result<LoadedPolicy, String> {
+/// Validates a checkpoint against this server's observation pipeline and fuses it for
+/// `slots` rigs (slot k samples with seed + k).
+pub fn prepare(
+    ck: &Checkpoint,
+    precision: Precision,
+    seed: u64,
+    slots: usize,
+    origin: String,
+) -> Result<LoadedPolicy, String> {
     let actor = ck.to_actor(&ObservationSpec::default(), Device::Cpu).map_err(|e| e.to_string())?;
-    let step = ActorStep::new(&actor, precision, seed)?;
+    let step = ActorStep::with_slots(&actor, precision, seed, slots)?;
     Ok(LoadedPolicy { step, version: ck.sidecar.version, sha256: ck.sidecar.sha256.clone(), origin })
 }
 
-/// Loads a checkpoint file (either file of the safetensors + JSON pair).
-pub fn load_file(path: &std::path::Path, precision: Precision, seed: u64) -> Result<LoadedPolicy, String> {
+/// Loads a checkpoint file (either file of the safetensors + JSON pair) for `slots` rigs.
+pub fn load_file(
+    path: &std::path::Path,
+    precision: Precision,
+    seed: u64,
+    slots: usize,
+) -> Result<LoadedPolicy, String> {
     let ck = Checkpoint::load(path).map_err(|e| e.to_string())?;
-    prepare(&ck, precision, seed, path.display().to_string())
+    prepare(&ck, precision, seed, slots, path.display().to_string())
 }
 
 /// Writes a freshly initialised actor of `preset` as a checkpoint pair at `out`.
@@ -58,6 +72,7 @@ pub async fn fetch_release(
     timeout: Duration,
     precision: Precision,
     seed: u64,
+    slots: usize,
 ) -> Result<LoadedPolicy, String> {
     let key = &release.checkpoint_key;
     let replies = bus.query(key, None, timeout).await.map_err(|e| format!("querying {key}: {e}"))?;
@@ -75,31 +90,59 @@ pub async fn fetch_release(
     // Validation and fusion copy megabytes: keep them off the async workers.
     tokio::task::spawn_blocking(move || {
         let ck = Checkpoint::from_message(&msg).map_err(|e| format!("{origin}: {e}"))?;
-        prepare(&ck, precision, seed, origin)
+        prepare(&ck, precision, seed, slots, origin)
     })
     .await
     .map_err(|e| format!("validation task failed: {e}"))?
 }
 
-/// The actor in the loop.
+/// The actor in the loop, for one rig or several: one fused network, one slot of LSTM
+/// state, previous action and sampling noise per rig, and each rig's own
+/// deterministic/stochastic choice.
 #[derive(Debug)]
 pub struct PolicyController {
     policy: LoadedPolicy,
     obs: ObservationSpec,
-    deterministic: bool,
+    deterministic: Vec<bool>,
     /// The stochastic action's noise in time, kept across releases.
     exploration: Exploration,
-    buf: [f32; OBS_DIM],
+    bufs: Vec<[f32; OBS_DIM]>,
 }
 
 impl PolicyController {
+    /// Every slot of `policy` starts `deterministic` (or not).
     pub fn new(mut policy: LoadedPolicy, deterministic: bool, exploration: Exploration) -> Self {
         policy.step.set_exploration(exploration);
-        Self { policy, obs: ObservationSpec::default(), deterministic, exploration, buf: [0.0; OBS_DIM] }
+        let n = policy.step.slots();
+        Self {
+            policy,
+            obs: ObservationSpec::default(),
+            deterministic: vec![deterministic; n],
+            exploration,
+            bufs: vec![[0.0; OBS_DIM]; n],
+        }
     }
 
+    /// How many rigs it runs side by side.
+    pub fn slots(&self) -> usize {
+        self.deterministic.len()
+    }
+
+    /// Every slot's choice.
     pub fn set_deterministic(&mut self, d: bool) {
-        self.deterministic = d;
+        self.deterministic.iter_mut().for_each(|x| *x = d);
+    }
+
+    /// One slot's choice (a slot past the end is ignored).
+    pub fn set_deterministic_of(&mut self, slot: usize, d: bool) {
+        if let Some(x) = self.deterministic.get_mut(slot) {
+            *x = d;
+        }
+    }
+
+    /// One slot's episode start.
+    pub fn reset_slot(&mut self, slot: usize) {
+        self.policy.step.reset_slot(slot);
     }
 
     /// SHA-256 of the running policy's weights.
@@ -111,15 +154,63 @@ impl PolicyController {
         self.policy.version
     }
 
-    /// Swaps in new weights; the LSTM state starts from zero with them (a state built by
-    /// other weights means nothing to the new ones). Returns the old policy.
-    pub fn swap(&mut self, mut new: LoadedPolicy) -> LoadedPolicy {
+    /// Swaps in new weights (prepared with as many slots); every slot's LSTM state starts
+    /// from zero with them (a state built by other weights means nothing to the new ones).
+    /// Returns the old policy; refuses one prepared for another number of rigs.
+    pub fn swap(&mut self, mut new: LoadedPolicy) -> Result<LoadedPolicy, String> {
+        if new.step.slots() != self.slots() {
+            return Err(format!(
+                "version {} was prepared for {} rigs, this server runs {}",
+                new.version,
+                new.step.slots(),
+                self.slots()
+            ));
+        }
         new.step.set_exploration(self.exploration);
-        std::mem::replace(&mut self.policy, new)
+        Ok(std::mem::replace(&mut self.policy, new))
     }
 
     pub fn policy(&self) -> &LoadedPolicy {
         &self.policy
+    }
+
+    /// One tick of each row's slot (distinct slots) in one batched inference: the actions
+    /// in the rows' order, each its own result (a frame that cannot be observed, or a
+    /// non-finite action, fails only its row; its slot's state stays where it was).
+    pub fn act_rows(&mut self, rows: &[(usize, &SensorFrame)]) -> Vec<Result<[f32; N_FLAPS], ControlError>> {
+        let mut out: Vec<Result<[f32; N_FLAPS], ControlError>> = Vec::with_capacity(rows.len());
+        let mut batch = Vec::with_capacity(rows.len());
+        for &(slot, frame) in rows {
+            let Some(buf) = self.bufs.get_mut(slot) else {
+                out.push(Err(ControlError::Policy(format!("slot {slot} of {}", self.deterministic.len()))));
+                continue;
+            };
+            match self.obs.observe_into(frame, buf) {
+                Ok(()) => {
+                    batch.push(slot);
+                    out.push(Ok([0.0; N_FLAPS]));
+                }
+                Err(e) => out.push(Err(ControlError::Observation(e.to_string()))),
+            }
+        }
+        if batch.is_empty() {
+            return out;
+        }
+        let step_rows: Vec<BatchRow> = batch
+            .iter()
+            .map(|&slot| BatchRow { slot, obs: &self.bufs[slot], deterministic: self.deterministic[slot] })
+            .collect();
+        let results = self.policy.step.step_batch(&step_rows);
+        let mut next = batch.iter().zip(match results {
+            Ok(v) => v.into_iter().map(|r| r.map(|s| s.action)).collect::<Vec<_>>(),
+            Err(e) => vec![Err(e); batch.len()],
+        });
+        for r in out.iter_mut().filter(|r| r.is_ok()) {
+            if let Some((_, got)) = next.next() {
+                *r = got.map_err(ControlError::Policy);
+            }
+        }
+        out
     }
 }
 
@@ -130,12 +221,12 @@ impl Controller for PolicyController {
     fn policy_version(&self) -> u64 {
         self.policy.version
     }
+    /// Every slot's episode start.
     fn reset(&mut self) {
         self.policy.step.reset();
     }
+    /// Slot 0's tick (the one-rig server, in-process evaluation).
     fn act(&mut self, frame: &SensorFrame) -> Result<[f32; N_FLAPS], ControlError> {
-        self.obs.observe_into(frame, &mut self.buf).map_err(|e| ControlError::Observation(e.to_string()))?;
-        let out = self.policy.step.step(&self.buf, self.deterministic).map_err(ControlError::Policy)?;
-        Ok(out.action)
+        self.act_rows(&[(0, frame)]).remove(0)
     }
 }

@@ -22,7 +22,8 @@ pub enum Kind {
 }
 
 impl Kind {
-    pub const ALL: [Kind; 5] = [Kind::WakeSim, Kind::SensorBridge, Kind::PolicyServer, Kind::ActuatorBridge, Kind::PivTrigger];
+    pub const ALL: [Kind; 5] =
+        [Kind::WakeSim, Kind::SensorBridge, Kind::PolicyServer, Kind::ActuatorBridge, Kind::PivTrigger];
 
     /// The binary the node has when it runs alone (what a manifest's `bin` names).
     pub fn bin(self) -> &'static str {
@@ -53,9 +54,9 @@ impl Kind {
 
 /// `table` as `C`, validated; the field names are relative to `config`.
 pub fn parse<C: NodeConfig>(table: &toml::Table) -> Result<C, FieldError> {
-    let c: C = toml::Value::Table(table.clone()).try_into().map_err(|e: toml::de::Error| {
-        FieldError::new("config", e.message().to_string())
-    })?;
+    let c: C = toml::Value::Table(table.clone())
+        .try_into()
+        .map_err(|e: toml::de::Error| FieldError::new("config", e.message().to_string()))?;
     c.validate().map_err(|e| FieldError::new(format!("config.{}", e.field), e.problem))?;
     Ok(c)
 }
@@ -136,7 +137,10 @@ impl ProcessConfig {
             }
             let kind = Kind::from_bin(&m.bin).ok_or_else(|| {
                 let known: Vec<&str> = Kind::ALL.iter().map(|k| k.bin()).collect();
-                FieldError::new(at("bin"), format!("{:?} cannot run in a process group (one of {})", m.bin, known.join(", ")))
+                FieldError::new(
+                    at("bin"),
+                    format!("{:?} cannot run in a process group (one of {})", m.bin, known.join(", ")),
+                )
             })?;
             kind.check(&m.config).map_err(|e| FieldError::new(at(&e.field), e.problem))?;
             if m.backoff_ms == 0 {

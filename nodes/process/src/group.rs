@@ -71,7 +71,12 @@ async fn supervise(m: &Member, bus: &Bus, shutdown: &Shutdown) -> Ended {
             return Ended::Failed(why);
         }
         restarts += 1;
-        warn!(restart = restarts, of = m.max_restarts, in_ms = backoff.as_millis() as u64, "member failed: {why}; restarting");
+        warn!(
+            restart = restarts,
+            of = m.max_restarts,
+            in_ms = backoff.as_millis() as u64,
+            "member failed: {why}; restarting"
+        );
         tokio::select! {
             _ = tokio::time::sleep(backoff) => {}
             _ = shutdown.wait() => return Ended::Done,
@@ -116,7 +121,13 @@ fn panic_text(j: JoinError) -> String {
 }
 
 /// The member's node, as its own binary runs it; with a drill, it panics after `drill`.
-async fn body(kind: Kind, table: toml::Table, bus: Bus, shutdown: Shutdown, drill: Option<Duration>) -> anyhow::Result<()> {
+async fn body(
+    kind: Kind,
+    table: toml::Table,
+    bus: Bus,
+    shutdown: Shutdown,
+    drill: Option<Duration>,
+) -> anyhow::Result<()> {
     let node = node(kind, table, bus, shutdown);
     match drill {
         None => node.await,

@@ -77,6 +77,14 @@ impl Mat {
         }
     }
 
+    /// `bias + x Wᵀ` for rows `x` `[n, K]`.
+    fn affine_rows(&self, bias: &Tensor, x: &Tensor) -> Tensor {
+        match self {
+            Mat::Dense(w) => bias.addmm(x, &w.tr()),
+            Mat::Int8 { w, scales } => x.internal_weight_int8pack_mm(w, scales) + bias,
+        }
+    }
+
     fn bytes(&self) -> usize {
         let b = |t: &Tensor| t.numel() * t.kind().elt_size_in_bytes();
         match self {
@@ -95,7 +103,10 @@ pub struct StepOutput<const A: usize> {
     pub log_std: [f32; A],
 }
 
-/// The actor prepared for ticks, with its LSTM state and previous action.
+/// The actor prepared for ticks: fused weights shared by one or more slots, each slot one
+/// rig's episode (its LSTM state, previous action and sampling noise). Slot 0 of a
+/// one-slot step is the policy server's single rig; [`ActorStep::step_batch`] runs several
+/// slots' ticks as one batched product over weights read once.
 #[derive(Debug)]
 pub struct ActorStep {
     config: ActorConfig,
@@ -110,31 +121,57 @@ pub struct ActorStep {
     b_fc2: Tensor,
     w_head: Tensor,
     b_head: Tensor,
-    h: Tensor,
-    c: Tensor,
     /// The actor's observation normaliser, as `Actor::normalise` computes it.
     norm_mean: Vec<f32>,
     norm_std: Vec<f32>,
-    prev_action: Vec<f32>,
+    slots: Vec<Slot>,
+    /// `[obs, prev_action]` rows of the tick being computed.
     input: Vec<f32>,
-    /// The sampling noise ε (white unless [`ActorStep::set_exploration`] says otherwise).
-    noise: NoiseProcess,
     seed: u64,
+}
+
+/// One episode's state inside an [`ActorStep`].
+#[derive(Debug)]
+struct Slot {
+    h: Tensor,
+    c: Tensor,
+    prev_action: [f32; ACT],
+    /// The sampling noise ε (white unless [`ActorStep::set_exploration`] says otherwise);
+    /// slot k draws from seed + k.
+    noise: NoiseProcess,
+}
+
+/// One slot's tick of a batch.
+#[derive(Debug, Clone, Copy)]
+pub struct BatchRow<'a> {
+    pub slot: usize,
+    /// The pipeline's observation, raw (normalised inside).
+    pub obs: &'a [f32],
+    pub deterministic: bool,
 }
 
 /// Only the two-flap layout is run per tick.
 pub const ACT: usize = 2;
 
 impl ActorStep {
-    /// Fuses `actor`'s current weights (a copy: later training does not affect this step).
+    /// Fuses `actor`'s current weights (a copy: later training does not affect this step),
+    /// with one slot.
     pub fn new(actor: &Actor, precision: Precision, seed: u64) -> Result<Self, String> {
+        Self::with_slots(actor, precision, seed, 1)
+    }
+
+    /// Fuses `actor`'s weights for `slots` episodes at once (1 to 256).
+    pub fn with_slots(actor: &Actor, precision: Precision, seed: u64, slots: usize) -> Result<Self, String> {
         let cfg = actor.config.clone();
         if cfg.act_dim != ACT {
             return Err(format!("the per-tick actor drives {ACT} flaps, the network has {} outputs", cfg.act_dim));
         }
+        if !(1..=256).contains(&slots) {
+            return Err(format!("expected 1 to 256 slots, got {slots}"));
+        }
         let kind = precision.kind();
         let dev = Device::Cpu;
-        let (o, a, h) = (cfg.obs_dim as i64, cfg.act_dim as i64, cfg.hidden as i64);
+        let (a, h) = (cfg.act_dim as i64, cfg.hidden as i64);
         let fused = tch::no_grad(|| {
             let cpu = |t: &Tensor| t.detach().to_device(dev).to_kind(Kind::Float);
             // [W_ff | 0] over [obs, prev_action]: the ff branch ignores the action.
@@ -162,16 +199,14 @@ impl ActorStep {
             ))
         })?;
         let (w_in, b_in, w_gates, b_gates, w_fc1, b_fc1, w_fc2, b_fc2, w_head, b_head) = fused;
+        let (norm_mean, norm_std) = normaliser(actor)?;
         let l = cfg.lstm_hidden as i64;
-        let to_vec =
-            |t: Tensor| Vec::<f32>::try_from(t.to_device(dev)).map_err(|e| format!("observation normaliser: {e}"));
-        let (norm_mean, norm_std) = tch::no_grad(|| {
-            let n = &actor.obs_norm;
-            Ok::<_, String>((
-                to_vec(n.mean.detach().to_kind(Kind::Float))?,
-                to_vec(n.var.detach().to_kind(Kind::Float).sqrt().clamp_min(crate::actor::OBS_NORM_MIN_STD))?,
-            ))
-        })?;
+        let slot = |k: usize| Slot {
+            h: Tensor::zeros([l], (Kind::Float, dev)),
+            c: Tensor::zeros([l], (Kind::Float, dev)),
+            prev_action: [0.0; ACT],
+            noise: NoiseProcess::new(Exploration::White, ACT, seed.wrapping_add(k as u64)),
+        };
         Ok(Self {
             precision,
             w_in,
@@ -184,13 +219,10 @@ impl ActorStep {
             b_fc2,
             w_head,
             b_head,
-            h: Tensor::zeros([l], (Kind::Float, dev)),
-            c: Tensor::zeros([l], (Kind::Float, dev)),
             norm_mean,
             norm_std,
-            prev_action: vec![0.0; cfg.act_dim],
-            input: vec![0.0; (o + a) as usize],
-            noise: NoiseProcess::new(Exploration::White, ACT, seed),
+            slots: (0..slots).map(slot).collect(),
+            input: Vec::with_capacity(slots * (cfg.obs_dim + ACT)),
             seed,
             config: cfg,
         })
@@ -204,6 +236,11 @@ impl ActorStep {
         self.precision
     }
 
+    /// How many episodes this step runs side by side.
+    pub fn slots(&self) -> usize {
+        self.slots.len()
+    }
+
     /// Bytes of weights read per tick.
     pub fn weight_bytes(&self) -> usize {
         let vecs: usize = [&self.b_in, &self.b_gates, &self.b_fc1, &self.b_fc2, &self.w_head, &self.b_head]
@@ -213,76 +250,162 @@ impl ActorStep {
         vecs + [&self.w_in, &self.w_gates, &self.w_fc1, &self.w_fc2].iter().map(|m| m.bytes()).sum::<usize>()
     }
 
-    /// Episode start: LSTM state and previous action to zero, the noise process restarted.
+    /// Episode start of every slot (see [`ActorStep::reset_slot`]).
     pub fn reset(&mut self) {
-        let _ = self.h.zero_();
-        let _ = self.c.zero_();
-        self.prev_action.iter_mut().for_each(|a| *a = 0.0);
-        self.noise.reset();
+        (0..self.slots.len()).for_each(|k| self.reset_slot(k));
     }
 
-    /// How the stochastic action's noise is correlated in time (a fresh process).
+    /// Episode start of one slot: its LSTM state and previous action to zero, its noise
+    /// process restarted. A slot past the end is ignored.
+    pub fn reset_slot(&mut self, slot: usize) {
+        if let Some(s) = self.slots.get_mut(slot) {
+            let _ = s.h.zero_();
+            let _ = s.c.zero_();
+            s.prev_action = [0.0; ACT];
+            s.noise.reset();
+        }
+    }
+
+    /// How the stochastic action's noise is correlated in time (a fresh process per slot).
     pub fn set_exploration(&mut self, e: Exploration) {
-        self.noise = NoiseProcess::new(e, ACT, self.seed);
+        for (k, s) in self.slots.iter_mut().enumerate() {
+            s.noise = NoiseProcess::new(e, ACT, self.seed.wrapping_add(k as u64));
+        }
     }
 
-    /// Overrides the previous action (when what was applied differs from what was chosen).
-    pub fn set_prev_action(&mut self, a: [f32; ACT]) {
-        self.prev_action.copy_from_slice(&a);
-    }
-
-    /// One tick: `obs` is the pipeline's observation (`obs_dim` values), raw: it goes
-    /// through the actor's normaliser here.
+    /// One tick of slot 0.
     pub fn step(&mut self, obs: &[f32], deterministic: bool) -> Result<StepOutput<ACT>, String> {
-        let o = self.config.obs_dim;
-        if obs.len() != o {
-            return Err(format!("observation has {} values, the actor expects {o}", obs.len()));
-        }
-        for (((x, raw), m), s) in self.input[..o].iter_mut().zip(obs).zip(&self.norm_mean).zip(&self.norm_std) {
-            *x = (raw - m) / s;
-        }
-        self.input[o..].copy_from_slice(&self.prev_action);
-        let out = tch::no_grad(|| self.forward());
-        let mut head = [0f32; 2 * ACT];
-        out.f_copy_data(&mut head, 2 * ACT).map_err(|e| format!("reading the actor output: {e}"))?;
-        let mut r = StepOutput { action: [0.0; ACT], mean: [0.0; ACT], log_std: [0.0; ACT] };
-        let mut eps = [0f32; ACT];
-        if !deterministic {
-            self.noise.next_into(&mut eps);
-        }
-        for i in 0..ACT {
-            r.mean[i] = head[i];
-            r.log_std[i] = head[ACT + i].clamp(self.config.log_std_min as f32, self.config.log_std_max as f32);
-            let u = if deterministic { r.mean[i] } else { r.mean[i] + r.log_std[i].exp() * eps[i] };
-            r.action[i] = u.tanh();
-        }
-        if r.action.iter().any(|a| !a.is_finite()) {
-            return Err(format!("the actor produced a non-finite action {:?}", r.action));
-        }
-        self.prev_action.copy_from_slice(&r.action);
-        Ok(r)
+        let mut rows = self.step_batch(&[BatchRow { slot: 0, obs, deterministic }])?;
+        rows.remove(0)
     }
 
-    fn forward(&mut self) -> Tensor {
+    /// One tick of each row's slot (distinct slots), in the rows' order. One row runs the
+    /// matrix-vector path (the fastest batch-1 tick); several run one matrix product per
+    /// layer. A malformed batch (a slot out of range or twice, an observation of the wrong
+    /// length) changes nothing; a row whose action is not finite fails alone, its slot's
+    /// state left where it was.
+    pub fn step_batch(&mut self, rows: &[BatchRow<'_>]) -> Result<Vec<Result<StepOutput<ACT>, String>>, String> {
+        self.fill_input(rows)?;
+        let n = rows.len();
+        let mut head = vec![0f32; n * 2 * ACT];
+        let (hs, cs) = tch::no_grad(|| {
+            let (out, hs, cs) = if n == 1 { self.forward_one(rows[0].slot) } else { self.forward_rows(rows) };
+            out.f_copy_data(&mut head, n * 2 * ACT).map(|_| (hs, cs))
+        })
+        .map_err(|e| format!("reading the actor output: {e}"))?;
+        let mut outs = Vec::with_capacity(n);
+        for (j, row) in rows.iter().enumerate() {
+            let slot = &mut self.slots[row.slot];
+            let out = sample(&head[j * 2 * ACT..(j + 1) * 2 * ACT], &self.config, row.deterministic, &mut slot.noise);
+            if out.action.iter().any(|a| !a.is_finite()) {
+                outs.push(Err(format!("the actor produced a non-finite action {:?} (slot {})", out.action, row.slot)));
+                continue;
+            }
+            slot.prev_action = out.action;
+            slot.h = hs.get(j as i64);
+            slot.c = cs.get(j as i64);
+            outs.push(Ok(out));
+        }
+        Ok(outs)
+    }
+
+    /// Checks the rows and writes their normalised `[obs, prev_action]` into `input`.
+    fn fill_input(&mut self, rows: &[BatchRow<'_>]) -> Result<(), String> {
+        let o = self.config.obs_dim;
+        if rows.is_empty() {
+            return Err("a batch needs at least one row".into());
+        }
+        self.input.clear();
+        for (j, row) in rows.iter().enumerate() {
+            let Some(slot) = self.slots.get(row.slot) else {
+                return Err(format!("row {j}: slot {} of {}", row.slot, self.slots.len()));
+            };
+            if rows[..j].iter().any(|r| r.slot == row.slot) {
+                return Err(format!("row {j}: slot {} appears twice in one batch", row.slot));
+            }
+            if row.obs.len() != o {
+                return Err(format!("row {j}: observation has {} values, the actor expects {o}", row.obs.len()));
+            }
+            let normalised = row.obs.iter().zip(&self.norm_mean).zip(&self.norm_std).map(|((x, m), s)| (x - m) / s);
+            self.input.extend(normalised);
+            self.input.extend_from_slice(&slot.prev_action);
+        }
+        Ok(())
+    }
+
+    /// Batch 1: matrix-vector products. Returns the heads `[2A]` and the slot's new `h`, `c`
+    /// as `[1, L]`.
+    fn forward_one(&self, slot: usize) -> (Tensor, Tensor, Tensor) {
         let kind = self.precision.kind();
         let h = self.config.hidden as i64;
+        let s = &self.slots[slot];
         let x = Tensor::from_slice(&self.input).to_kind(kind);
         let both = self.w_in.affine(&self.b_in, &x).relu_();
-        let ff = both.narrow(0, 0, h);
-        let r = both.narrow(0, h, h);
-        let gates = self.w_gates.affine(&self.b_gates, &Tensor::cat(&[r, self.h.to_kind(kind)], 0));
-        let gates = gates.to_kind(Kind::Float);
-        let g = gates.chunk(4, 0);
-        let (i, f, gg, o) = (g[0].sigmoid(), g[1].sigmoid(), g[2].tanh(), g[3].sigmoid());
-        let c = f * &self.c + i * gg;
-        let hn = o * c.tanh();
-        self.c = c;
-        self.h = hn;
-        let z = Tensor::cat(&[ff, self.h.to_kind(kind)], 0);
+        let (ff, r) = (both.narrow(0, 0, h), both.narrow(0, h, h));
+        let gates = self.w_gates.affine(&self.b_gates, &Tensor::cat(&[r, s.h.to_kind(kind)], 0));
+        let (hn, cn) = lstm_cell(&gates.to_kind(Kind::Float), &s.c, 0);
+        let z = Tensor::cat(&[ff, hn.to_kind(kind)], 0);
         let z = self.w_fc1.affine(&self.b_fc1, &z).relu_();
         let z = self.w_fc2.affine(&self.b_fc2, &z).relu_().to_kind(Kind::Float);
-        self.b_head.addmv(&self.w_head, &z)
+        (self.b_head.addmv(&self.w_head, &z), hn.unsqueeze(0), cn.unsqueeze(0))
     }
+
+    /// Several slots: one matrix product per layer over `[n, K]` rows. Returns the heads
+    /// `[n, 2A]` and the rows' new `h`, `c` as `[n, L]`.
+    fn forward_rows(&self, rows: &[BatchRow<'_>]) -> (Tensor, Tensor, Tensor) {
+        let kind = self.precision.kind();
+        let (n, h) = (rows.len() as i64, self.config.hidden as i64);
+        let x = Tensor::from_slice(&self.input).view([n, -1]).to_kind(kind);
+        let state = |f: fn(&Slot) -> &Tensor| {
+            Tensor::stack(&rows.iter().map(|r| f(&self.slots[r.slot])).collect::<Vec<_>>(), 0)
+        };
+        let (h0, c0) = (state(|s| &s.h), state(|s| &s.c));
+        let both = self.w_in.affine_rows(&self.b_in, &x).relu_();
+        let (ff, r) = (both.narrow(1, 0, h), both.narrow(1, h, h));
+        let gates = self.w_gates.affine_rows(&self.b_gates, &Tensor::cat(&[r, h0.to_kind(kind)], 1));
+        let (hn, cn) = lstm_cell(&gates.to_kind(Kind::Float), &c0, 1);
+        let z = Tensor::cat(&[ff, hn.to_kind(kind)], 1);
+        let z = self.w_fc1.affine_rows(&self.b_fc1, &z).relu_();
+        let z = self.w_fc2.affine_rows(&self.b_fc2, &z).relu_().to_kind(Kind::Float);
+        (self.b_head.addmm(&z, &self.w_head.tr()), hn, cn)
+    }
+}
+
+/// The LSTM cell on gates `[…, 4L]` (i, f, g, o along `dim`) and the previous cell state.
+fn lstm_cell(gates: &Tensor, c: &Tensor, dim: i64) -> (Tensor, Tensor) {
+    let g = gates.chunk(4, dim);
+    let (i, f, gg, o) = (g[0].sigmoid(), g[1].sigmoid(), g[2].tanh(), g[3].sigmoid());
+    let c = f * c + i * gg;
+    (o * c.tanh(), c)
+}
+
+/// One row's action from its heads `[mean; log_std]`: tanh(μ) or tanh(μ + σ·ε).
+fn sample(head: &[f32], cfg: &ActorConfig, deterministic: bool, noise: &mut NoiseProcess) -> StepOutput<ACT> {
+    let mut r = StepOutput { action: [0.0; ACT], mean: [0.0; ACT], log_std: [0.0; ACT] };
+    let mut eps = [0f32; ACT];
+    if !deterministic {
+        noise.next_into(&mut eps);
+    }
+    for i in 0..ACT {
+        r.mean[i] = head[i];
+        r.log_std[i] = head[ACT + i].clamp(cfg.log_std_min as f32, cfg.log_std_max as f32);
+        let u = if deterministic { r.mean[i] } else { r.mean[i] + r.log_std[i].exp() * eps[i] };
+        r.action[i] = u.tanh();
+    }
+    r
+}
+
+/// The actor's observation normaliser as mean and standard deviation per channel.
+fn normaliser(actor: &Actor) -> Result<(Vec<f32>, Vec<f32>), String> {
+    let to_vec =
+        |t: Tensor| Vec::<f32>::try_from(t.to_device(Device::Cpu)).map_err(|e| format!("observation normaliser: {e}"));
+    tch::no_grad(|| {
+        let n = &actor.obs_norm;
+        Ok((
+            to_vec(n.mean.detach().to_kind(Kind::Float))?,
+            to_vec(n.var.detach().to_kind(Kind::Float).sqrt().clamp_min(crate::actor::OBS_NORM_MIN_STD))?,
+        ))
+    })
 }
 
 fn bias(l: &tch::nn::Linear) -> Result<&Tensor, String> {

@@ -33,7 +33,7 @@ pub mod store;
 
 pub use actor::{Actor, ActorConfig, LstmState, Sample};
 pub use checkpoint::{Checkpoint, CheckpointError, Provenance, Sidecar};
-pub use inference::{ActorStep, Precision, StepOutput};
+pub use inference::{ActorStep, BatchRow, Precision, StepOutput};
 pub use obs::{ObsError, ObservationSpec, OBS_DIM};
 
 pub use config::ConfigError;

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use react_rl::actor::{squashed_from_noise, Actor, ActorConfig};
-use react_rl::{ActorStep, Checkpoint, CheckpointError, ObservationSpec, Precision, Provenance};
+use react_rl::{ActorStep, BatchRow, Checkpoint, CheckpointError, ObservationSpec, Precision, Provenance};
 use tch::{Device, Kind, Tensor};
 
 fn actor(seed: i64) -> Actor {
@@ -157,6 +157,67 @@ fn the_fused_tick_path_computes_the_training_network() {
         }
     }
     assert!(worst < 0.05, "int8 path within 0.05 of f32 over 40 ticks: worst {worst}");
+}
+
+/// Four slots stepped as batches (some ticks only some slots, one slot reset midway, two
+/// of them sampling), each against its own one-slot step fed the same ticks.
+fn batch_against_separate_steps(precision: Precision) -> f32 {
+    let a = normalised_actor(8);
+    let obs: Vec<Tensor> = (0..4).map(|k| cp_obs(30 + k, 30)).collect();
+    let mut batch = ActorStep::with_slots(&a, precision, 10, 4).unwrap();
+    // Slot k samples with seed + k: its one-slot twin is seeded so.
+    let mut single: Vec<ActorStep> = (0..4).map(|k| ActorStep::new(&a, precision, 10 + k).unwrap()).collect();
+    let mut worst = 0f32;
+    for t in 0..30 {
+        // Slot 3 skips every third tick; slot 1 restarts its episode at tick 15.
+        let slots: Vec<usize> = (0..4).filter(|&k| k != 3 || t % 3 != 0).collect();
+        if t == 15 {
+            batch.reset_slot(1);
+            single[1].reset();
+        }
+        let o: Vec<Vec<f32>> = slots.iter().map(|&k| values(&obs[k].get(t))).collect();
+        let rows: Vec<BatchRow> =
+            slots.iter().zip(&o).map(|(&slot, obs)| BatchRow { slot, obs, deterministic: slot < 2 }).collect();
+        let got = batch.step_batch(&rows).unwrap();
+        for ((&k, o), got) in slots.iter().zip(&o).zip(got) {
+            let want = single[k].step(o, k < 2).unwrap();
+            let got = got.unwrap();
+            for i in 0..2 {
+                worst = worst.max((got.mean[i] - want.mean[i]).abs()).max((got.action[i] - want.action[i]).abs());
+            }
+        }
+    }
+    worst
+}
+
+#[test]
+fn a_batch_of_slots_computes_what_each_slot_alone_would() {
+    let f32_worst = batch_against_separate_steps(Precision::F32);
+    assert!(f32_worst < 1e-5, "f32: batched and one-slot steps differ by {f32_worst}");
+    // bf16/int8 products accumulate in another order in a matrix product: close, not equal.
+    for p in [Precision::Bf16, Precision::Int8] {
+        let worst = batch_against_separate_steps(p);
+        assert!(worst < 0.02, "{p:?}: batched and one-slot steps differ by {worst}");
+    }
+    // Malformed batches change nothing and say what was wrong.
+    let a = actor(9);
+    let mut s = ActorStep::with_slots(&a, Precision::F32, 0, 2).unwrap();
+    let o = vec![0.1f32; 65];
+    let row = |slot| BatchRow { slot, obs: &o, deterministic: true };
+    let e = s.step_batch(&[row(0), row(0)]).unwrap_err();
+    assert!(e.contains("twice"), "{e}");
+    assert!(s.step_batch(&[row(0), row(2)]).unwrap_err().contains("slot 2 of 2"));
+    assert!(s.step_batch(&[]).is_err());
+    let short = [0.1f32; 64];
+    assert!(s.step_batch(&[row(1), BatchRow { slot: 0, obs: &short, deterministic: true }]).is_err());
+    let first = s.step_batch(&[row(0), row(1)]).unwrap();
+    let mut fresh = ActorStep::with_slots(&a, Precision::F32, 0, 2).unwrap();
+    assert_eq!(
+        first[0].as_ref().unwrap().mean,
+        fresh.step(&o, true).unwrap().mean,
+        "the refused batches left slot 0 at zero"
+    );
+    assert!(ActorStep::with_slots(&a, Precision::F32, 0, 0).is_err());
 }
 
 #[test]

@@ -140,11 +140,32 @@ impl Bus {
         Ok(Subscriber { raw, stats: self.stats.clone(), decode_log: RateLimited::per_second(), _type: PhantomData })
     }
 
+    /// One typed subscriber on several key expressions, their samples in one arrival
+    /// order (`Received::key` says which): a node serving several rigs waits on one queue.
+    pub async fn subscribe_each<M: Message>(&self, keyexprs: &[String]) -> Result<Subscriber<M>> {
+        let raw = self.subscribe_raw_each(keyexprs, SubscribeOptions::default()).await?;
+        Ok(Subscriber { raw, stats: self.stats.clone(), decode_log: RateLimited::per_second(), _type: PhantomData })
+    }
+
     /// A subscriber that hands over payloads undecoded (logger, `react tap`).
     pub async fn subscribe_raw(&self, keyexpr: &str, opts: SubscribeOptions) -> Result<RawSubscriber> {
-        let ke = key_expr(keyexpr)?;
+        self.subscribe_raw_each(&[keyexpr.to_string()], opts).await
+    }
+
+    async fn subscribe_raw_each(&self, keyexprs: &[String], opts: SubscribeOptions) -> Result<RawSubscriber> {
         let (tx, rx) = mpsc::channel(opts.capacity.max(1));
-        let guard = match &self.backend {
+        let (mut guards, mut graph) = (Vec::with_capacity(keyexprs.len()), Vec::with_capacity(keyexprs.len()));
+        for keyexpr in keyexprs {
+            guards.push(self.declare_into(keyexpr, tx.clone()).await?);
+            graph.push(self.announce(Endpoint::Subscriber, keyexpr).await);
+        }
+        Ok(RawSubscriber { rx, _guards: guards, _graph: graph })
+    }
+
+    /// Samples on `keyexpr` delivered into `tx` from the transport callback.
+    async fn declare_into(&self, keyexpr: &str, tx: mpsc::Sender<RawSample>) -> Result<SubscriptionGuard> {
+        let ke = key_expr(keyexpr)?;
+        Ok(match &self.backend {
             Backend::Zenoh(s) => {
                 let stats = self.stats.clone();
                 let log = RateLimited::per_second();
@@ -168,9 +189,7 @@ impl Bus {
                 SubscriptionGuard::Zenoh(sub)
             }
             Backend::Memory(m) => SubscriptionGuard::Memory(m.subscribe(ke, tx, self.stats.clone())),
-        };
-        let graph = self.announce(Endpoint::Subscriber, keyexpr).await;
-        Ok(RawSubscriber { rx, _guard: guard, _graph: graph })
+        })
     }
 
     /// Publishes already-encoded bytes (tools that relay or inject payloads). Waits on a
@@ -540,8 +559,8 @@ enum SubscriptionGuard {
 /// Undecoded samples in arrival order.
 pub struct RawSubscriber {
     rx: mpsc::Receiver<RawSample>,
-    _guard: SubscriptionGuard,
-    _graph: Option<AliveToken>,
+    _guards: Vec<SubscriptionGuard>,
+    _graph: Vec<Option<AliveToken>>,
 }
 
 impl std::fmt::Debug for RawSubscriber {

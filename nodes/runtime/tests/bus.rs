@@ -12,8 +12,11 @@ fn frame(seq: u64) -> SensorFrame {
     SensorFrame::zeroed(seq, react_messages::now_ns(), 15.0, 1.225, 1.5e-5)
 }
 
+/// A rig of this test process alone: a listening peer without `connect` also joins the
+/// loopback router (tcp/127.0.0.1:7447) if a graph runs one, whose sim0 traffic must not
+/// reach these subscribers.
 fn rig() -> RigName {
-    RigName::new("sim0").unwrap()
+    RigName::new(format!("bustest{}", std::process::id())).unwrap()
 }
 
 /// A listening peer and a connecting peer on a fresh loopback port, multicast off.
