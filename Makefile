@@ -34,6 +34,7 @@ bench:
 	  ./target/release/react-wake-sim bench && \
 	  ./target/release/react-policy-server bench && \
 	  ./target/release/react bench tunnel && \
+	  ./target/release/react bench serve && \
 	  ./target/release/react-logger bench && \
 	  ./target/release/react-learner bench --preset small && \
 	  ./target/release/react-rl-info

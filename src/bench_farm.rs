@@ -25,6 +25,9 @@ pub struct BenchFarmOptions {
     pub target_return: Option<f64>,
     /// Where the runs go (kept for inspection); None: a temporary folder.
     pub out: Option<PathBuf>,
+    /// The scaling figure (PNG): episodes and updates per hour against N, beside N × the
+    /// first N's rate.
+    pub figure: Option<PathBuf>,
 }
 
 /// What one N's run measured.
@@ -45,6 +48,7 @@ pub async fn bench_farm(opts: BenchFarmOptions) -> anyhow::Result<()> {
     let root = opts.out.clone().unwrap_or_else(|| tmp.path().to_path_buf());
     let (scenario, deploy) = (std::path::absolute(&opts.scenario)?, std::path::absolute(&opts.deploy)?);
     let mut target = opts.target_return;
+    let mut rates: Vec<(f64, f64, f64)> = Vec::new();
     for &n in &opts.rigs {
         let per_rig = opts.episodes.div_ceil(n);
         let run = run_farm(&scenario, &deploy, n, per_rig, &root.join(format!("rigs-{n}")))?;
@@ -52,6 +56,7 @@ pub async fn bench_farm(opts: BenchFarmOptions) -> anyhow::Result<()> {
         let reached = run.returns.iter().find(|(_, r)| *r >= target).map(|(t, _)| *t);
         let episodes = run.returns.len();
         let hours = run.wall_s / 3600.0;
+        rates.push((n as f64, episodes as f64 / hours, run.updates as f64 / hours));
         println!(
             "{}",
             json!({
@@ -59,12 +64,43 @@ pub async fn bench_farm(opts: BenchFarmOptions) -> anyhow::Result<()> {
                 "updates": run.updates, "versions_released": run.versions, "wall_s": run.wall_s,
                 "episodes_per_hour": episodes as f64 / hours, "updates_per_hour": run.updates as f64 / hours,
                 "target_return": target, "wall_s_to_target": reached,
+                // Start-up of the graph plus one episode: what a short run's rates include.
+                "first_episode_s": run.returns[0].0,
                 "best_return": run.returns.iter().map(|r| r.1).fold(f64::NEG_INFINITY, f64::max),
                 "scenario": opts.scenario, "deploy": opts.deploy,
             })
         );
     }
+    if let Some(path) = &opts.figure {
+        scaling_figure(path, &rates)?;
+    }
     Ok(())
+}
+
+/// Episodes and updates per hour against the number of rigs, each beside linear scaling
+/// from the first N.
+fn scaling_figure(path: &Path, rates: &[(f64, f64, f64)]) -> anyhow::Result<()> {
+    use react_analysis::figures::{panels_png, Panel, Series};
+    let Some(&(n0, e0, u0)) = rates.first() else { bail!("no run to draw") };
+    let panel = |title: &str, y: &str, of: fn(&(f64, f64, f64)) -> f64, base: f64| Panel {
+        title: title.into(),
+        x_label: "simulated rigs N (lockstep)".into(),
+        y_label: y.into(),
+        series: vec![
+            Series { label: "measured".into(), points: rates.iter().map(|r| (r.0, of(r))).collect() },
+            Series {
+                label: format!("N × the rate at N = {n0}"),
+                points: rates.iter().map(|r| (r.0, base * r.0 / n0)).collect(),
+            },
+        ],
+        log_x: false,
+        log_y: false,
+    };
+    let panels = [
+        panel("Learner throughput: episodes", "episodes per hour", |r| r.1, e0),
+        panel("Learner throughput: SAC updates", "updates per hour", |r| r.2, u0),
+    ];
+    panels_png(path, (1100, 420), 2, &panels).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 /// The mean return of the last quarter of the episodes (at least one).

@@ -448,6 +448,9 @@ pub enum BenchCmd {
         /// Keep the runs here (default: a temporary folder).
         #[arg(long)]
         out: Option<std::path::PathBuf>,
+        /// Draw the scaling figure (PNG) here.
+        #[arg(long)]
+        figure: Option<std::path::PathBuf>,
     },
     /// (internal) the receiving process of the TCP floor of `bench bus`.
     #[command(hide = true)]

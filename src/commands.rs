@@ -190,8 +190,8 @@ pub(crate) async fn bench_cmd(which: BenchCmd) -> anyhow::Result<()> {
             let opts = bench_serve::BenchServeOptions { rigs, ticks, rate_hz: rate, rounds, preset, batch_wait_us };
             bench_serve::bench_serve(opts).await?;
         }
-        BenchCmd::Farm { rigs, episodes, scenario, deploy, target_return, out } => {
-            let opts = bench_farm::BenchFarmOptions { rigs, episodes, scenario, deploy, target_return, out };
+        BenchCmd::Farm { rigs, episodes, scenario, deploy, target_return, out, figure } => {
+            let opts = bench_farm::BenchFarmOptions { rigs, episodes, scenario, deploy, target_return, out, figure };
             bench_farm::bench_farm(opts).await?;
         }
         BenchCmd::TcpSink { port, bytes, count } => bench_bus::tcp_sink(port, bytes, count)?,

@@ -116,17 +116,12 @@ impl LearnerConfig {
         if self.rigs.is_empty() {
             return Err(FieldError::new("rigs", "expected at least one rig, e.g. [\"sim0\"]"));
         }
-        let mut names: Vec<RigName> = Vec::with_capacity(self.rigs.len());
-        for (i, r) in self.rigs.iter().enumerate() {
-            let rig = RigName::new(r.clone()).map_err(|e| FieldError::new(format!("rigs[{i}]"), e.to_string()))?;
-            if names.contains(&rig) {
-                return Err(FieldError::new(format!("rigs[{i}]"), format!("{r:?} is listed twice")));
-            }
-            names.push(rig);
-        }
-        Ok(names)
+        react_runtime::rig_list("rigs", &self.rigs, MAX_RIGS)
     }
 }
+
+/// Most rigs one learner takes episodes from by name (the manifest's limit too).
+const MAX_RIGS: usize = 64;
 
 /// Released versions, newest last, as the queryable serves them.
 struct Releases {

@@ -134,18 +134,7 @@ impl PolicyServerConfig {
         if self.rig.is_some() {
             return Err(FieldError::new("rig", "give rig (one rig) or rigs (several), not both"));
         }
-        if self.rigs.len() > MAX_RIGS {
-            return Err(FieldError::new("rigs", format!("at most {MAX_RIGS} rigs, got {}", self.rigs.len())));
-        }
-        let mut names: Vec<RigName> = Vec::with_capacity(self.rigs.len());
-        for (i, r) in self.rigs.iter().enumerate() {
-            let rig = RigName::new(r.clone()).map_err(|e| FieldError::new(format!("rigs[{i}]"), e.to_string()))?;
-            if names.contains(&rig) {
-                return Err(FieldError::new(format!("rigs[{i}]"), format!("{r:?} is listed twice")));
-            }
-            names.push(rig);
-        }
-        Ok(names)
+        react_runtime::rig_list("rigs", &self.rigs, MAX_RIGS)
     }
 }
 

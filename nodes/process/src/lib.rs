@@ -23,7 +23,7 @@ pub mod group;
 
 use std::process::ExitCode;
 
-use react_runtime::{Bus, NodeArgs, Shutdown};
+use react_runtime::NodeArgs;
 use tracing::error;
 
 pub use config::{Kind, Member, MemberSpec, ProcessConfig};
@@ -44,28 +44,16 @@ pub fn main(args: NodeArgs) -> ExitCode {
             return ExitCode::from(2);
         }
     };
-    let runtime = match react_runtime::build_runtime() {
-        Ok(r) => r,
-        Err(e) => {
-            error!("cannot start the async runtime: {e}");
-            return ExitCode::from(1);
-        }
-    };
-    runtime.block_on(run(members, &args))
+    match react_runtime::start_runtime() {
+        Ok(runtime) => runtime.block_on(run(members, &args)),
+        Err(code) => code,
+    }
 }
 
 async fn run(members: Vec<Member>, args: &NodeArgs) -> ExitCode {
-    let shutdown = Shutdown::new();
-    if let Err(e) = shutdown.listen_for_signals() {
-        error!("cannot install signal handlers: {e}");
-        return ExitCode::from(1);
-    }
-    let bus = match Bus::open(&args.bus).await {
-        Ok(b) => b,
-        Err(e) => {
-            error!("{e}");
-            return ExitCode::from(if matches!(e, react_runtime::RuntimeError::Config { .. }) { 2 } else { 1 });
-        }
+    let (shutdown, bus) = match react_runtime::open_bus(args).await {
+        Ok(opened) => opened,
+        Err(code) => return code,
     };
     let failed = group::run_members(members, bus.clone(), shutdown).await;
     if let Err(e) = bus.close(react_runtime::DEFAULT_DRAIN).await {

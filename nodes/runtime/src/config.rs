@@ -31,6 +31,24 @@ impl FieldError {
     }
 }
 
+/// A config's list of rig names (`field`): each a key chunk, none twice, at most `max`.
+/// Errors name the entry (`rigs[2]`).
+pub fn rig_list(field: &str, names: &[String], max: usize) -> Result<Vec<react_messages::RigName>, FieldError> {
+    if names.len() > max {
+        return Err(FieldError::new(field, format!("at most {max} rigs, got {}", names.len())));
+    }
+    let mut rigs: Vec<react_messages::RigName> = Vec::with_capacity(names.len());
+    for (i, r) in names.iter().enumerate() {
+        let entry = || format!("{field}[{i}]");
+        let rig = react_messages::RigName::new(r.clone()).map_err(|e| FieldError::new(entry(), e.to_string()))?;
+        if rigs.contains(&rig) {
+            return Err(FieldError::new(entry(), format!("{r:?} is listed twice")));
+        }
+        rigs.push(rig);
+    }
+    Ok(rigs)
+}
+
 /// A node's config: TOML with defaults for everything, checked once at start-up.
 pub trait NodeConfig: DeserializeOwned + Default + Send + 'static {
     fn validate(&self) -> Result<(), FieldError> {

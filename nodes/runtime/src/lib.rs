@@ -35,10 +35,10 @@ pub use bus::{
     SubscribeOptions, Subscriber,
 };
 pub use certs::{ensure_certificates, missing_certificates, CERTS_DIR, VALID_YEARS};
-pub use config::{load_config, ConfigError, FieldError, NodeConfig};
+pub use config::{load_config, rig_list, ConfigError, FieldError, NodeConfig};
 pub use denials::{Denial, DenialCounter};
 pub use error::RuntimeError;
-pub use node::{run_node, start_config, Node, DEFAULT_DRAIN};
+pub use node::{open_bus, run_node, start_config, start_runtime, Node, DEFAULT_DRAIN};
 pub use ratelimit::RateLimited;
 pub use shutdown::Shutdown;
 pub use stats::{LatencyWindow, StatsRecorder};

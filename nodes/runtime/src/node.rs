@@ -113,6 +113,31 @@ pub fn start_config<C: NodeConfig>(name: &str, args: &NodeArgs) -> std::result::
 ///
 /// `body(config, bus, shutdown)` is the node's `run`; it should return soon after
 /// `shutdown` fires. Exit codes: 0 clean, 1 runtime failure, 2 bad config or arguments.
+/// The async runtime of a node process (exit 1 when it cannot start).
+pub fn start_runtime() -> Result<tokio::runtime::Runtime, ExitCode> {
+    crate::build_runtime().map_err(|e| {
+        error!("cannot start the async runtime: {e}");
+        ExitCode::from(1)
+    })
+}
+
+/// A node process's start on the runtime: signals handled (SIGINT/SIGTERM shut down), the
+/// bus opened. Exit 2 for a bus configuration error, 1 otherwise.
+pub async fn open_bus(args: &NodeArgs) -> Result<(Shutdown, Bus), ExitCode> {
+    let shutdown = Shutdown::new();
+    if let Err(e) = shutdown.listen_for_signals() {
+        error!("cannot install signal handlers: {e}");
+        return Err(ExitCode::from(1));
+    }
+    match Bus::open(&args.bus).await {
+        Ok(bus) => Ok((shutdown, bus)),
+        Err(e) => {
+            error!("{e}");
+            Err(ExitCode::from(if matches!(e, crate::RuntimeError::Config { .. }) { 2 } else { 1 }))
+        }
+    }
+}
+
 pub fn run_node<C, F, Fut>(default_name: &str, args: NodeArgs, body: F) -> ExitCode
 where
     C: NodeConfig,
@@ -132,25 +157,14 @@ where
         Ok(c) => c,
         Err(code) => return code,
     };
-    let runtime = match crate::build_runtime() {
+    let runtime = match start_runtime() {
         Ok(r) => r,
-        Err(e) => {
-            error!("cannot start the async runtime: {e}");
-            return ExitCode::from(1);
-        }
+        Err(code) => return code,
     };
     runtime.block_on(async move {
-        let shutdown = Shutdown::new();
-        if let Err(e) = shutdown.listen_for_signals() {
-            error!("cannot install signal handlers: {e}");
-            return ExitCode::from(1);
-        }
-        let bus = match Bus::open(&args.bus).await {
-            Ok(b) => b,
-            Err(e) => {
-                error!("{e}");
-                return ExitCode::from(if matches!(e, crate::RuntimeError::Config { .. }) { 2 } else { 1 });
-            }
+        let (shutdown, bus) = match open_bus(&args).await {
+            Ok(opened) => opened,
+            Err(code) => return code,
         };
         let node = match Node::join(name, &bus).await {
             Ok(n) => n,

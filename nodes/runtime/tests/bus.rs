@@ -12,20 +12,19 @@ fn frame(seq: u64) -> SensorFrame {
     SensorFrame::zeroed(seq, react_messages::now_ns(), 15.0, 1.225, 1.5e-5)
 }
 
-/// A rig of this test process alone: a listening peer without `connect` also joins the
-/// loopback router (tcp/127.0.0.1:7447) if a graph runs one, whose sim0 traffic must not
-/// reach these subscribers.
+/// A rig of this test process alone, in case a bus of these tests ever reaches a running
+/// graph (whose rig sim0 it would otherwise drive).
 fn rig() -> RigName {
     RigName::new(format!("bustest{}", std::process::id())).unwrap()
 }
 
-/// A listening peer and a connecting peer on a fresh loopback port, multicast off.
+/// A router and a peer connected to it on a fresh loopback port, multicast off: nothing
+/// else on the machine is reached (a peer without `connect` would also join the default
+/// loopback router, a running graph's).
 async fn zenoh_pair() -> (Bus, Bus) {
     let ep = react_runtime::free_loopback_endpoint().unwrap();
     let a =
-        Bus::open(&BusArgs { listen: vec![ep.clone()], connect: vec![], mode: Some(Mode::Peer), ..Default::default() })
-            .await
-            .unwrap();
+        Bus::open(&BusArgs { listen: vec![ep.clone()], mode: Some(Mode::Router), ..Default::default() }).await.unwrap();
     let b = Bus::open(&BusArgs::connect_to(ep, Mode::Peer)).await.unwrap();
     (a, b)
 }

@@ -215,9 +215,9 @@ pub struct ParamError {
 }
 
 impl WakeParams {
-    /// Checks every coefficient; the error names the field.
-    pub fn validate(&self) -> Result<(), ParamError> {
-        let positive: [(&'static str, f64); 22] = [
+    /// The parameters that must be finite and > 0.
+    fn positive_fields(&self) -> [(&'static str, f64); 22] {
+        [
             ("flap_inertia_kgm2", self.flap_inertia_kgm2),
             ("flap_friction_nms_per_rad", self.flap_friction_nms_per_rad),
             ("motor_kt", self.motor_kt),
@@ -240,13 +240,12 @@ impl WakeParams {
             ("drift_tau_s", self.drift_tau_s),
             ("lag_tau_star", self.lag_tau_star),
             ("boat_tail_opt_rad", self.boat_tail_opt_rad),
-        ];
-        for (field, v) in positive {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(ParamError { field, problem: format!("must be finite and > 0, got {v}") });
-            }
-        }
-        let finite: [(&'static str, f64); 24] = [
+        ]
+    }
+
+    /// The parameters that must be finite (of any sign unless checked elsewhere).
+    fn finite_fields(&self) -> [(&'static str, f64); 24] {
+        [
             ("flap_spring_nm_per_rad", self.flap_spring_nm_per_rad),
             ("aero_hinge_m3_per_rad", self.aero_hinge_m3_per_rad),
             ("sigma_y", self.sigma_y),
@@ -271,13 +270,12 @@ impl WakeParams {
             ("sensor_noise_pa", self.sensor_noise_pa),
             ("load_cell_noise_rel", self.load_cell_noise_rel),
             ("drift_rel", self.drift_rel),
-        ];
-        for (field, v) in finite {
-            if !v.is_finite() {
-                return Err(ParamError { field, problem: format!("must be finite, got {v}") });
-            }
-        }
-        for (field, v) in [
+        ]
+    }
+
+    /// The noise levels, each >= 0.
+    fn noise_fields(&self) -> [(&'static str, f64); 7] {
+        [
             ("sigma_y", self.sigma_y),
             ("sigma_a", self.sigma_a),
             ("sigma_v", self.sigma_v),
@@ -285,7 +283,22 @@ impl WakeParams {
             ("sensor_noise_pa", self.sensor_noise_pa),
             ("load_cell_noise_rel", self.load_cell_noise_rel),
             ("drift_rel", self.drift_rel),
-        ] {
+        ]
+    }
+
+    /// Checks every coefficient; the error names the field.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        for (field, v) in self.positive_fields() {
+            if !(v.is_finite() && v > 0.0) {
+                return Err(ParamError { field, problem: format!("must be finite and > 0, got {v}") });
+            }
+        }
+        for (field, v) in self.finite_fields() {
+            if !v.is_finite() {
+                return Err(ParamError { field, problem: format!("must be finite, got {v}") });
+            }
+        }
+        for (field, v) in self.noise_fields() {
             if v < 0.0 {
                 return Err(ParamError { field, problem: format!("a noise level must be >= 0, got {v}") });
             }
