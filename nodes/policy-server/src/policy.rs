@@ -128,11 +128,6 @@ impl PolicyController {
         self.deterministic.len()
     }
 
-    /// Every slot's choice.
-    pub fn set_deterministic(&mut self, d: bool) {
-        self.deterministic.iter_mut().for_each(|x| *x = d);
-    }
-
     /// One slot's choice (a slot past the end is ignored).
     pub fn set_deterministic_of(&mut self, slot: usize, d: bool) {
         if let Some(x) = self.deterministic.get_mut(slot) {
