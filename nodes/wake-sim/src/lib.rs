@@ -29,4 +29,5 @@ pub mod node;
 pub mod piv;
 pub mod probe;
 pub mod pxi;
+mod realtime;
 pub mod simulate;

@@ -25,6 +25,7 @@ use crate::model::{FlowSetting, WakeModel, TICK_S};
 use crate::params::WakeParams;
 use crate::piv::{PivConfig, PivSynth};
 use crate::pxi::{PxiEmulation, PxiLink};
+use crate::realtime::RealtimeClock;
 
 /// How the simulator keeps time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -264,70 +265,6 @@ struct Burst {
     start_tick: u64,
 }
 
-/// Tick-timing summary logged periodically in real time.
-struct Jitter {
-    samples: Vec<f64>,
-    last_log: Instant,
-}
-
-impl Jitter {
-    fn record(&mut self, late_us: f64) {
-        self.samples.push(late_us);
-        if self.last_log.elapsed() >= Duration::from_secs(10) {
-            self.flush();
-        }
-    }
-    fn flush(&mut self) {
-        if self.samples.is_empty() {
-            return;
-        }
-        self.samples.sort_by(f64::total_cmp);
-        let q = |p: f64| self.samples[((self.samples.len() - 1) as f64 * p) as usize];
-        info!(
-            ticks = self.samples.len(),
-            p50_us = format!("{:.0}", q(0.5)),
-            p99_us = format!("{:.0}", q(0.99)),
-            max_us = format!("{:.0}", q(1.0)),
-            "tick wake-up lateness"
-        );
-        self.samples.clear();
-        self.last_log = Instant::now();
-    }
-}
-
-/// The real-time tick grid: absolute deadlines from the start, overruns skipped.
-struct RealtimeClock {
-    start: Duration,
-    period: Duration,
-    tick_index: u64,
-    jitter: Jitter,
-}
-
-impl RealtimeClock {
-    fn new() -> Self {
-        Self {
-            start: monotonic_now(),
-            period: Duration::from_secs_f64(TICK_S),
-            tick_index: 0,
-            jitter: Jitter { samples: Vec::with_capacity(1024), last_log: Instant::now() },
-        }
-    }
-
-    /// Sleeps until the next tick; an overrun skips the ticks that passed, staying on the
-    /// absolute grid.
-    fn wait(&mut self, stats: &StatsRecorder) {
-        self.tick_index += 1;
-        let deadline = self.start + Duration::from_nanos(self.period.as_nanos() as u64 * self.tick_index);
-        sleep_until(deadline);
-        let late = monotonic_now().saturating_sub(deadline);
-        if late > self.period {
-            stats.deadline_miss();
-            self.tick_index += (late.as_nanos() / self.period.as_nanos()) as u64;
-        }
-        self.jitter.record(late.as_secs_f64() * 1e6);
-    }
-}
-
 impl TickLoop {
     fn run(mut self) -> anyhow::Result<()> {
         let mut frame = SensorFrame::zeroed(0, 0, 0.0, 0.0, 0.0);
@@ -364,7 +301,7 @@ impl TickLoop {
             self.stats.record_step(t0.elapsed());
             ticks_done += 1;
         }
-        clock.jitter.flush();
+        clock.flush_log();
         info!(ticks = self.model.seq(), rejected_actions = self.model.rejected_actions(), "wake simulator stopped");
         Ok(())
     }
@@ -541,25 +478,5 @@ async fn recv_opt<M: react_messages::Message>(
     match s {
         Some(s) => s.recv().await,
         None => std::future::pending().await,
-    }
-}
-
-fn monotonic_now() -> Duration {
-    match nix::time::clock_gettime(nix::time::ClockId::CLOCK_MONOTONIC) {
-        Ok(ts) => Duration::new(ts.tv_sec() as u64, ts.tv_nsec() as u32),
-        Err(_) => Duration::ZERO,
-    }
-}
-
-/// Sleeps until an absolute CLOCK_MONOTONIC time (no drift: deadlines are absolute).
-fn sleep_until(deadline: Duration) {
-    use nix::sys::time::TimeSpec;
-    use nix::time::{clock_nanosleep, ClockId, ClockNanosleepFlags};
-    let ts = TimeSpec::from_duration(deadline);
-    // EINTR: retry until the deadline.
-    while clock_nanosleep(ClockId::CLOCK_MONOTONIC, ClockNanosleepFlags::TIMER_ABSTIME, &ts).is_err() {
-        if monotonic_now() >= deadline {
-            break;
-        }
     }
 }
