@@ -412,7 +412,7 @@ mod tests {
     fn the_simulator_and_the_logger_get_the_runs_settings_as_their_own_config_types() {
         let raw = derived(None, &["clock=lockstep".into(), "seed=7".into(), "simulator_model=v2".into()]).unwrap();
         let sim: WakeSimConfig = Value::Table(node_of(&raw, "react-wake-sim")).try_into().unwrap();
-        assert_eq!((sim.clock, sim.seed, sim.model.model), (Clock::Lockstep, 7, react_wake_sim::ModelVersion::V2));
+        assert_eq!((sim.clock, sim.seed, sim.model.model), (Clock::Lockstep, 7, react_wake_model::ModelVersion::V2));
         for n in ["logger", "policy-server", "actuator-bridge", CONDUCTOR] {
             assert!(sim.start_after.iter().any(|a| a == n), "{n} in {:?}", sim.start_after);
         }

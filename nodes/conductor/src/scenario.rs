@@ -179,7 +179,7 @@ pub struct Scenario {
     /// The simulator's model for this experiment (`v1`, `v2`); unset: the manifest's. In
     /// the tunnel (no simulator node) it is ignored with a warning.
     #[serde(default)]
-    pub simulator_model: Option<react_wake_sim::ModelVersion>,
+    pub simulator_model: Option<react_wake_model::ModelVersion>,
     #[serde(default)]
     pub piv: Option<PivPlan>,
     /// How many rigs of a deploy manifest with a `[rigs]` section run (each through every

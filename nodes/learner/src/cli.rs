@@ -36,7 +36,7 @@ enum Cmd {
         baselines: Option<PathBuf>,
         /// The wake model (v1: what in-process training runs).
         #[arg(long, default_value = "v1")]
-        model: react_wake_sim::ModelVersion,
+        model: react_wake_model::ModelVersion,
         #[arg(long, num_args = 1.., default_value = "15")]
         speeds: Vec<f64>,
         /// Measured seconds per run.

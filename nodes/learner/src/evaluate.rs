@@ -23,10 +23,10 @@ use react_messages::SensorFrame;
 use react_policy_server::policy::{load_file, PolicyController};
 use react_policy_server::Controller;
 use react_rl::{Exploration, Precision};
+use react_wake_model::{FlowSetting, ModalState, ModelVersion, WakeModel, WakeParams};
 use react_wake_sim::bench_controllers::{Candidate, Plant};
 use react_wake_sim::headroom::{candidates_from_tuned, run_paired, uncontrolled, Paired};
 use react_wake_sim::simulate::Driver;
-use react_wake_sim::{FlowSetting, ModalState, ModelVersion, WakeModel, WakeParams};
 use serde::Serialize;
 
 /// Bins of the state–action map over ±2.5 standard deviations of CoP_z.

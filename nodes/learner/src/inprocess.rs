@@ -14,7 +14,7 @@ use react_messages::{EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, Sensor
 use react_rl::checkpoint::Provenance;
 use react_rl::obs::{ObservationSpec, OBS_DIM};
 use react_rl::{Actor, Exploration, LstmState, NoiseProcess};
-use react_wake_sim::WakeModel;
+use react_wake_model::WakeModel;
 use serde::Serialize;
 use tch::{Kind, Tensor};
 use tracing::info;

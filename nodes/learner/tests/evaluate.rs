@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use react_learner::evaluate::{evaluate, markdown, EvaluateOptions};
-use react_wake_sim::ModelVersion;
+use react_wake_model::ModelVersion;
 
 fn options(dir: &std::path::Path) -> EvaluateOptions {
     let ck = dir.join("policy.safetensors");

@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use react_messages::rig::RigGeometry;
 use react_messages::{aero, SensorFrame};
 use react_policy_server::controllers::*;
-use react_wake_sim::WakeModel;
+use react_wake_model::WakeModel;
 
 fn rig() -> RigGeometry {
     RigGeometry::default()

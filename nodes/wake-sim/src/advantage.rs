@@ -21,7 +21,7 @@ use react_messages::aero::cop_z;
 use react_messages::reward::{PowerReward, RewardConfig, RewardInput};
 use serde::Serialize;
 
-use crate::model::WakeModel;
+use react_wake_model::model::WakeModel;
 
 /// Which command a deviation moves.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]

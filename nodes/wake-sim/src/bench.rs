@@ -8,9 +8,9 @@ use react_messages::{topics, FlapSetpoint, NodeName, RigName, SensorFrame, Setpo
 use react_runtime::{Bus, BusArgs, Mode, Shutdown};
 use serde_json::json;
 
-use crate::model::{FlowSetting, WakeModel};
 use crate::node::{Clock, WakeSimConfig};
-use crate::params::{ModelVersion, WakeParams};
+use react_wake_model::model::{FlowSetting, WakeModel};
+use react_wake_model::params::{ModelVersion, WakeParams};
 
 /// Ticks per second of `WakeModel::step_into` on one thread.
 pub fn in_process(model: ModelVersion, u: f64, ticks: u64) -> f64 {

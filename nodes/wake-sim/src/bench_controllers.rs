@@ -11,9 +11,9 @@ use react_messages::rig::RigGeometry;
 use react_messages::{SensorFrame, N_TAPS};
 use serde::Serialize;
 
-use crate::model::{ModalState, WakeModel};
 use crate::probe::COP_REF;
 use crate::simulate::Driver;
+use react_wake_model::model::{ModalState, WakeModel};
 
 /// The model under test and what estimators fit to it once (lazily).
 #[derive(Debug)]

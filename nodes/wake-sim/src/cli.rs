@@ -5,8 +5,9 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 use react_runtime::NodeArgs;
+use react_wake_model::{ModelVersion, WakeModel, WakeParams};
 use react_wake_sim::advantage::{self, AdvantageOptions, Axis};
-use react_wake_sim::{bench, calibrate, headroom, node, ModelVersion, WakeModel, WakeParams};
+use react_wake_sim::{bench, calibrate, headroom, node};
 
 #[derive(Debug, Parser)]
 #[command(name = "react-wake-sim", version, about = "Wake simulator: the stand-in for the tunnel")]
@@ -410,10 +411,10 @@ fn run_headroom(
     grids: &headroom::Grids,
     outputs: &HeadroomOutputs,
 ) -> ExitCode {
-    let proto = match react_wake_sim::WakeModel::new(
+    let proto = match WakeModel::new(
         params,
         Default::default(),
-        react_wake_sim::FlowSetting { u_inf_mps: o.u_mps, ..Default::default() },
+        react_wake_model::FlowSetting { u_inf_mps: o.u_mps, ..Default::default() },
         o.seed,
     ) {
         Ok(m) => m,

@@ -21,11 +21,11 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::oneshot;
 use tracing::{info, warn};
 
-use crate::model::{FlowSetting, WakeModel, TICK_S};
-use crate::params::WakeParams;
 use crate::piv::{PivConfig, PivSynth};
 use crate::pxi::{PxiEmulation, PxiLink};
 use crate::realtime::RealtimeClock;
+use react_wake_model::model::{FlowSetting, WakeModel, TICK_S};
+use react_wake_model::params::WakeParams;
 
 /// How the simulator keeps time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -7,7 +7,7 @@ use rand_xoshiro::Xoshiro256PlusPlus;
 use react_messages::PivFrame;
 use serde::{Deserialize, Serialize};
 
-use crate::model::ModalState;
+use react_wake_model::model::ModalState;
 
 /// The PIV field of view, in base widths W behind the base (x) and across it (z).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 use react_runtime::StatsRecorder;
 use tracing::info;
 
-use crate::model::TICK_S;
+use react_wake_model::model::TICK_S;
 
 /// Tick-timing summary logged periodically in real time.
 struct Jitter {

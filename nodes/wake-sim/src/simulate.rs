@@ -7,8 +7,8 @@ use react_messages::N_TAPS;
 use react_messages::rig::RigGeometry;
 use react_messages::SensorFrame;
 
-use crate::model::{FlowSetting, ModalState, WakeModel};
 use crate::probe::Probe;
+use react_wake_model::model::{FlowSetting, ModalState, WakeModel};
 
 /// Everything a calibration check needs from one run.
 #[derive(Debug, Clone, Default)]

@@ -5,10 +5,10 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
+use react_wake_model::{FlowSetting, WakeModel, WakeParams};
 use react_wake_sim::bench_controllers::Plant;
 use react_wake_sim::calibrate::headroom_checks;
 use react_wake_sim::headroom::{grids_from_scenario, study, Grids, HeadroomOptions, Objective};
-use react_wake_sim::{FlowSetting, WakeModel, WakeParams};
 
 /// `(controller, [(parameter, values)])` as the scenario's `[grid.*]` tables give them.
 type GridSpec<'a> = [(&'a str, &'a [(&'a str, &'a [f64])])];

@@ -1,8 +1,8 @@
 //! The model's contract: determinism, robustness, scaling, and every SIMULATOR.md target.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use react_wake_model::{FlowSetting, WakeModel, WakeParams};
 use react_wake_sim::calibrate::{calibrate, CalibrateOptions};
-use react_wake_sim::{FlowSetting, WakeModel, WakeParams};
 
 #[test]
 fn same_seed_same_frames_other_seed_other_frames() {

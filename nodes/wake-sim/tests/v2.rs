@@ -2,11 +2,11 @@
 //! and every v2 target at 6, 15 and 36 m/s, seeded.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use react_wake_model::v2::effective_deflection;
+use react_wake_model::{FlowSetting, ModelVersion, WakeModel, WakeParams};
 use react_wake_sim::calibrate::{calibrate, CalibrateOptions};
 use react_wake_sim::probe::Probe;
 use react_wake_sim::simulate::probed;
-use react_wake_sim::v2::effective_deflection;
-use react_wake_sim::{FlowSetting, ModelVersion, WakeModel, WakeParams};
 
 fn model(p: WakeParams) -> WakeModel {
     WakeModel::new(p, Default::default(), FlowSetting::default(), 1).unwrap()
@@ -75,8 +75,10 @@ fn symmetric_flap_motion_pumps_the_bubble() {
         acc / f64::from(n)
     };
     let pumped = b2(WakeParams::v2());
-    let unpumped =
-        b2(WakeParams { v2: react_wake_sim::params::V2Params { g_b: 0.0, ..Default::default() }, ..WakeParams::v2() });
+    let unpumped = b2(WakeParams {
+        v2: react_wake_model::params::V2Params { g_b: 0.0, ..Default::default() },
+        ..WakeParams::v2()
+    });
     assert!(pumped > 1.1 * unpumped, "⟨b²⟩ {pumped} pumped vs {unpumped}");
 }
 
@@ -119,7 +121,7 @@ fn the_model_is_chosen_by_name_and_bad_v2_coefficients_name_the_field() {
     assert!(serde_json::from_str::<WakeParams>(r#"{"model": "v3"}"#).is_err());
     assert!(serde_json::from_str::<WakeParams>(r#"{"v2": {"bubble_lag": 4.0}}"#).is_err(), "unknown key refused");
     let bad = WakeParams {
-        v2: react_wake_sim::params::V2Params { well_shrink: f64::NAN, ..Default::default() },
+        v2: react_wake_model::params::V2Params { well_shrink: f64::NAN, ..Default::default() },
         ..WakeParams::v2()
     };
     let e = WakeModel::new(bad, Default::default(), FlowSetting::default(), 1).unwrap_err();

@@ -22,13 +22,13 @@ mod publish;
 mod query;
 mod subscribe;
 
+use publish::PublisherInner;
 pub use publish::{Outbox, Publisher};
 pub(crate) use query::Responder;
-pub use query::{AliveToken, IncomingQuery, Queryable, Reply};
-pub use subscribe::{RawSubscriber, Subscriber};
-use publish::PublisherInner;
 use query::{AliveInner, QueryableInner};
+pub use query::{AliveToken, IncomingQuery, Queryable, Reply};
 use subscribe::SubscriptionGuard;
+pub use subscribe::{RawSubscriber, Subscriber};
 
 /// The counters' name of a bus no node has claimed (tools): it announces no graph tokens.
 const UNNAMED: &str = "unnamed";

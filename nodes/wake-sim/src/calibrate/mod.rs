@@ -8,10 +8,10 @@ use serde::Serialize;
 
 use crate::bench_controllers::{Candidate, Plant};
 use crate::headroom::Headroom;
-use crate::model::{FlowSetting, WakeModel};
-use crate::params::{ModelVersion, ParamError, WakeParams};
 use crate::probe::Probe;
 use crate::simulate::{driven, probed, RunRecord, Warmup};
+use react_wake_model::model::{FlowSetting, WakeModel};
+use react_wake_model::params::{ModelVersion, ParamError, WakeParams};
 
 /// One acceptance target with its measured value.
 #[derive(Debug, Clone, Serialize)]

@@ -30,7 +30,6 @@ pub fn grids_from_scenario(path: &std::path::Path) -> Result<Grids, String> {
     Ok(t.grid)
 }
 
-
 /// Controllers the policy server runs, which a bus scenario's `baselines_file` may name.
 const BUS_CONTROLLERS: [&str; 3] = ["proportional", "filtered", "loop-shaped"];
 

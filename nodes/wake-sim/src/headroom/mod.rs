@@ -13,9 +13,9 @@ use react_analysis::{mean, sample_std};
 use serde::Serialize;
 
 use crate::bench_controllers::{Candidate, Plant};
-use crate::model::{FlowSetting, WakeModel};
 use crate::probe::Probe;
 use crate::simulate::{driven, probed, Driver, RunRecord, Warmup};
+use react_wake_model::model::{FlowSetting, WakeModel};
 
 const W: f64 = 0.216;
 const WARMUP_TICKS: u64 = 2_000;
@@ -294,7 +294,6 @@ fn best(candidates: Vec<Candidate>, scores: Vec<f64>) -> Option<(Candidate, f64)
     candidates.into_iter().zip(scores).filter(|(_, s)| s.is_finite()).max_by(|a, b| a.1.total_cmp(&b.1))
 }
 
-
 /// One row of the headroom table: a tuned controller evaluated on fresh seeds.
 #[derive(Debug, Clone, Serialize)]
 pub struct Row {
@@ -333,7 +332,6 @@ impl Headroom {
         self.rows.iter().find(|r| r.role == role)
     }
 }
-
 
 /// Tunes every row, evaluates it on fresh seeds, replays the privileged commands.
 pub fn study(plant: &Plant, o: &HeadroomOptions, grids: &Grids) -> Result<Headroom, String> {
