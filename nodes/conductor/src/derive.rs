@@ -317,7 +317,9 @@ fn logger_node(nodes: &mut Vec<Value>) -> usize {
 }
 
 /// The policy server starts at neutral; its replay baseline plays the commands the
-/// conductor writes into the run folder.
+/// conductor writes into the run folder. Edited as a table, the one node that is: its
+/// config type lives in a libtorch crate, which the conductor (a default member, built
+/// without Python) does not depend on; the server checks these keys when it starts.
 fn start_server_at_neutral(t: &mut Table, deploy: &Path, run_dir: &Path) -> anyhow::Result<()> {
     let name = name_of(t);
     let c = node_config(t, &name, deploy)?;

@@ -57,6 +57,19 @@ impl Harness {
         assert_eq!(c.seq, self.seq, "the command answers the frame");
         c
     }
+
+    /// Ticks until a command from `controller` (a mode takes effect between ticks, once
+    /// the server has read it), at most 400 ticks 5 ms apart.
+    async fn tick_until(&mut self, controller: &str) -> FlapCommand {
+        for _ in 0..400 {
+            let c = self.tick().await;
+            if c.controller == controller {
+                return c;
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        panic!("no command from {controller} within 400 ticks");
+    }
     async fn mode(&self, controller: &str, params: &[(&str, f64)]) {
         let m = ControlMode {
             t_ns: now_ns(),
@@ -80,20 +93,18 @@ async fn every_frame_is_answered_and_modes_switch_between_ticks() {
         assert_eq!((c.controller.as_str(), c.action), ("neutral", [0.0, 0.0]));
     }
     h.mode("proportional", &[("gain", 20.0)]).await;
-    tokio::time::sleep(Duration::from_millis(50)).await;
-    let c = h.tick().await;
-    assert_eq!(c.controller, "proportional");
+    let c = h.tick_until("proportional").await;
     assert!(c.action[0] != 0.0 && c.action[0] == -c.action[1]);
     assert!(c.compute_us >= 0.0 && c.compute_us < 10_000.0);
     // A bad mode is refused and the running controller stays.
     h.mode("loop-shaped", &[("pole1_hz", 90.0)]).await;
     h.mode("magic", &[]).await;
     h.mode("policy", &[]).await; // nothing loaded yet
+    // An absence has no event to wait for: give the refusals time to act.
     tokio::time::sleep(Duration::from_millis(50)).await;
     assert_eq!(h.tick().await.controller, "proportional");
     h.mode("filtered", &[("corner_hz", 3.0)]).await;
-    tokio::time::sleep(Duration::from_millis(50)).await;
-    assert_eq!(h.tick().await.controller, "filtered");
+    h.tick_until("filtered").await;
     assert_eq!(h.node.stats.counts().4, 0, "no frame skipped");
     h.stop().await;
 }
@@ -198,8 +209,7 @@ async fn releases_swap_in_between_ticks_and_bad_ones_keep_the_old_policy() {
 async fn an_episode_start_resets_the_controller_state() {
     let mut h = start(PolicyServerConfig::default()).await;
     h.mode("filtered", &[("corner_hz", 0.5), ("gain", 10.0)]).await;
-    tokio::time::sleep(Duration::from_millis(50)).await;
-    let first = h.tick().await.action;
+    let first = h.tick_until("filtered").await.action;
     let later = {
         for _ in 0..30 {
             h.tick().await;
@@ -249,8 +259,7 @@ async fn a_replay_is_read_off_the_tick_path_and_a_later_mode_supersedes_it() {
         assert_eq!(h.tick().await.controller, "neutral", "ticks go on while the recording is read");
     }
     h.mode("proportional", &[("gain", 20.0)]).await;
-    tokio::time::sleep(Duration::from_millis(50)).await;
-    assert_eq!(h.tick().await.controller, "proportional");
+    h.tick_until("proportional").await;
     // The read ends; the later mode stays.
     let writer = std::thread::spawn(move || std::fs::write(&fifo, "0,0.9,0.9\n1,0.9,0.9\n").unwrap());
     writer.join().unwrap();
@@ -263,8 +272,7 @@ async fn a_replay_is_read_off_the_tick_path_and_a_later_mode_supersedes_it() {
     tokio::time::sleep(Duration::from_millis(100)).await;
     assert_eq!(h.tick().await.controller, "proportional");
     h.modes.put(&replay("quick.csv")).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(300)).await;
-    let c = h.tick().await;
-    assert_eq!((c.controller.as_str(), c.action), ("replay", [0.5, -0.5]));
+    let c = h.tick_until("replay").await;
+    assert_eq!(c.action, [0.5, -0.5]);
     h.stop().await;
 }
