@@ -89,12 +89,17 @@ fn the_smoke_pipeline_writes_every_table_and_resumes() {
     }
     let map = tables_under(&md, "## Mechanism");
     assert_eq!(map.iter().filter(|r| r.first().and_then(|c| number(c)).is_some()).count(), 10, "ten bins: {map:?}");
+    // POD of the uncontrolled wake and of the policy's, each with finite energy shares.
+    let pod = &md[md.find("## Mechanism: POD").expect("a POD section")..];
+    let lines: Vec<&str> = pod.lines().filter(|l| l.starts_with("- ") && l.contains("modes 1–3 hold")).collect();
+    assert_eq!(lines.len(), 2, "uncontrolled and policy: {pod}");
+    assert!(lines[0].starts_with("- uncontrolled:") && !lines.iter().any(|l| l.contains("NaN")), "{lines:?}");
     assert!(out.join("baselines/tuned.toml").is_file() && out.join("train/policy.safetensors").is_file());
     // Each finished task's row names the commit its binaries were built at (this build's).
     let built = format!("`{}`", env!("REACT_BUILD_COMMIT"));
     let tasks = tables_under(&md, "# Reproduction of REACT on the simulator");
     let task_rows: Vec<&Vec<&str>> = tasks.iter().filter(|r| r[0] != "task" && !r[0].starts_with("**")).collect();
-    assert_eq!(task_rows.len(), 19, "every task but compose: {tasks:?}");
+    assert_eq!(task_rows.len(), 20, "every task but compose: {tasks:?}");
     for r in task_rows {
         assert_eq!(r.get(2), Some(&built.as_str()), "{r:?}");
     }
@@ -103,12 +108,13 @@ fn the_smoke_pipeline_writes_every_table_and_resumes() {
     let (status, log) = reproduce(&out, &endpoint, &[]);
     assert!(status.success(), "{status}\n{log}");
     let skipped = log.lines().filter(|l| l.contains("done earlier")).count();
-    assert_eq!(skipped, 19, "every task but compose skipped:\n{log}");
+    assert_eq!(skipped, 20, "every task but compose skipped:\n{log}");
     // A changed command (here the bus endpoint) reruns the bus runs and what reads them.
     let (status, log) = reproduce(&out, &free_endpoint(), &["--check"]);
     assert!(status.success(), "{status}\n{log}");
     let to_run: Vec<&str> =
         log.lines().filter(|l| l.contains(" to run ")).filter_map(|l| l.split_whitespace().nth(1)).collect();
-    let expected = ["bus-benchmark", "bus-replay", "record-15-17", "offline", "evaluate-reynolds", "compose"];
+    let expected =
+        ["bus-benchmark", "bus-replay", "record-15-17", "bus-piv", "offline", "evaluate-reynolds", "compose"];
     assert_eq!(to_run, expected, "\n{log}");
 }

@@ -59,6 +59,7 @@ pub fn write(l: &Layout) -> anyhow::Result<PathBuf> {
     ablations(&mut md, l);
     reynolds(&mut md, l);
     mechanism(&mut md, l, &main);
+    pod(&mut md, l);
     files(&mut md, l);
     let path = l.path("REPRODUCTION.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
@@ -403,6 +404,30 @@ fn mechanism(md: &mut String, l: &Layout, main: &anyhow::Result<Evaluation>) {
         "\nSpectra of CoP_z and of the commands, the tap maps and the time series of the bus runs are in [bus-benchmark/report.md](bus-benchmark/report.md){}.\n",
         if l.path("bus-benchmark/report.md").exists() { "" } else { " (not written)" }
     );
+}
+
+/// The PIV section of the `bus-piv` run's report (POD of the synthetic PIV snapshots, the
+/// uncontrolled wake against REACT), its figure links made relative to this folder.
+fn pod(md: &mut String, l: &Layout) {
+    md.push_str(
+        "## Mechanism: POD of the wake before and after control
+
+",
+    );
+    let path = l.path("bus-piv/report.md");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) => return missing(md, &anyhow::anyhow!("reading {}: {e}", path.display())),
+    };
+    let Some(start) = text.find("## PIV") else {
+        return missing(md, &anyhow::anyhow!("{} has no PIV section (no PIV frames recorded)", path.display()));
+    };
+    let body = &text[start..];
+    let body = body.split_once('\n').map_or("", |(_, rest)| rest);
+    let end = body.find("\n## ").map_or(body.len(), |i| i + 1);
+    md.push_str("Synthetic PIV (the simulator's modal velocity field at 15 Hz) during the uncontrolled phase and under the deterministic policy, on the bus (`react run scenarios/paired-benchmark.toml` with `piv`); from its report ([bus-piv/report.md](bus-piv/report.md)):\n\n");
+    md.push_str(&body[..end].replace("](", "](bus-piv/"));
+    md.push('\n');
 }
 
 fn files(md: &mut String, l: &Layout) {

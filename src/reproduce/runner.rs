@@ -344,7 +344,15 @@ mod tests {
             names.iter().filter(|n| !d.contains(n)).cloned().collect()
         };
         let missing = not_done(&runner.states(&tasks));
-        for n in ["manifest-policy", "bus-benchmark", "bus-replay", "record-15-17", "offline", "evaluate-reynolds"] {
+        for n in [
+            "manifest-policy",
+            "bus-benchmark",
+            "bus-replay",
+            "record-15-17",
+            "bus-piv",
+            "offline",
+            "evaluate-reynolds",
+        ] {
             assert!(missing.contains(&n.to_string()), "{n} must rerun without its inputs: {missing:?}");
         }
         assert!(!missing.iter().any(|n| n.starts_with("ablation-") || n == "train" || n == "evaluate"), "{missing:?}");

@@ -309,6 +309,7 @@ fn bus(b: &Budget, l: &Layout) -> Vec<Task> {
     let (bench_sets, replay_sets) =
         (with_phase(bench_sets, b.bus_phase_seconds), with_phase(replay_sets, b.replay_seconds));
     let record_sets = with_phase(record_sets, b.record_phase_seconds);
+    let piv_sets = with_phase(piv_sets(b.record_phase_seconds), b.record_phase_seconds);
     let out = |n: &str| l.path(n);
     vec![
         manifest("policy", l, policy(l, "train"), true),
@@ -338,6 +339,28 @@ fn bus(b: &Budget, l: &Layout) -> Vec<Task> {
         )
         .after(&["manifest-policy-stochastic"])
         .proven_by(Proof::AnyWithExtension { dir: out("record-15-17"), extension: "mcap" }),
+        exec(
+            "bus-piv",
+            "synthetic PIV of the uncontrolled and the REACT-controlled wake: POD mode energies (bus)",
+            "react",
+            run_args(l, "paired-benchmark.toml", &det, &out("bus-piv"), &piv_sets),
+            Some(out("bus-piv")),
+        )
+        .after(&["manifest-policy"]),
+    ]
+}
+
+/// One 15 Hz PIV burst at the start of each phase of the deterministic policy and of its
+/// uncontrolled reference, over most of the phase after its settle time (at least the 8
+/// snapshots a POD needs, at most 20 s).
+fn piv_sets(phase_seconds: f64) -> Vec<String> {
+    let rate_hz = 15.0;
+    let settle = (phase_seconds / 4.0).min(5.0);
+    let frames = ((phase_seconds - settle) * rate_hz * 0.8).floor().clamp(8.0, 300.0) as u32;
+    vec![
+        "controller=policy".to_string(),
+        "repeats=1".to_string(),
+        format!("piv={{frames={frames}, rate_hz={rate_hz:.1}, bursts=1, interval_s=0.0, kinds=[\"reference\", \"control\"]}}"),
     ]
 }
 
@@ -471,6 +494,25 @@ mod tests {
         assert!(args("evaluate-reynolds").contains("REACT-offline=/r/offline/policy.safetensors"));
         assert!(args("bus-replay").contains("--endpoint tcp/127.0.0.1:7999"));
         assert!(args("bus-benchmark").contains("simulator_model=v1"), "the bus runs the model training ran on");
+        assert!(pos("manifest-policy") < pos("bus-piv") && args("bus-piv").contains("/r/deploy/policy.toml"));
+        assert!(args("bus-piv").contains("--endpoint tcp/127.0.0.1:7999"));
+    }
+
+    /// The PIV burst fits the phase after its settle time, never fewer frames than a POD
+    /// needs, and goes to both the reference and the controlled phase.
+    #[test]
+    fn the_piv_burst_fits_its_phase() {
+        let frames = |seconds: f64| -> u32 {
+            let sets = piv_sets(seconds);
+            let piv = sets.iter().find_map(|s| s.strip_prefix("piv=")).unwrap();
+            let t: toml::Table = toml::from_str(&format!("v = {piv}")).unwrap();
+            let v = t["v"].as_table().unwrap();
+            assert_eq!(v["kinds"].as_array().unwrap().len(), 2, "{piv}");
+            v["frames"].as_integer().unwrap() as u32
+        };
+        assert_eq!(frames(4.0), 36, "smoke: 3 s after the settle at 15 Hz, 80 %");
+        assert_eq!(frames(120.0), 300, "capped at 20 s");
+        assert_eq!(frames(0.5), 8, "at least a POD's 8 snapshots");
     }
 
     #[test]

@@ -99,8 +99,8 @@ async fn every_frame_is_answered_and_modes_switch_between_ticks() {
     // A bad mode is refused and the running controller stays.
     h.mode("loop-shaped", &[("pole1_hz", 90.0)]).await;
     h.mode("magic", &[]).await;
-    h.mode("policy", &[]).await; // nothing loaded yet
-    // An absence has no event to wait for: give the refusals time to act.
+    // Nothing loaded yet. An absence has no event to wait for: give the refusals time to act.
+    h.mode("policy", &[]).await;
     tokio::time::sleep(Duration::from_millis(50)).await;
     assert_eq!(h.tick().await.controller, "proportional");
     h.mode("filtered", &[("corner_hz", 3.0)]).await;
