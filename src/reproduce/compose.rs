@@ -426,7 +426,8 @@ fn pod(md: &mut String, l: &Layout) {
     let body = body.split_once('\n').map_or("", |(_, rest)| rest);
     let end = body.find("\n## ").map_or(body.len(), |i| i + 1);
     md.push_str("Synthetic PIV (the simulator's modal velocity field at 15 Hz) during the uncontrolled phase and under the deterministic policy, on the bus (`react run scenarios/paired-benchmark.toml` with `piv`); from its report ([bus-piv/report.md](bus-piv/report.md)):\n\n");
-    md.push_str(&body[..end].replace("](", "](bus-piv/"));
+    md.push_str(body[..end].trim_start_matches('\n').replace("](", "](bus-piv/").trim_end());
+    md.push('\n');
     md.push('\n');
 }
 
