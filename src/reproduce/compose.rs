@@ -409,11 +409,7 @@ fn mechanism(md: &mut String, l: &Layout, main: &anyhow::Result<Evaluation>) {
 /// The PIV section of the `bus-piv` run's report (POD of the synthetic PIV snapshots, the
 /// uncontrolled wake against REACT), its figure links made relative to this folder.
 fn pod(md: &mut String, l: &Layout) {
-    md.push_str(
-        "## Mechanism: POD of the wake before and after control
-
-",
-    );
+    md.push_str("## Mechanism: POD of the wake before and after control\n\n");
     let path = l.path("bus-piv/report.md");
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,

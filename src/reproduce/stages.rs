@@ -498,8 +498,9 @@ mod tests {
         assert!(args("bus-piv").contains("--endpoint tcp/127.0.0.1:7999"));
     }
 
-    /// The PIV burst fits the phase after its settle time, never fewer frames than a POD
-    /// needs, and goes to both the reference and the controlled phase.
+    /// The PIV burst fits the phase after its settle time and goes to both the reference and
+    /// the controlled phase; it never has fewer frames than a POD needs (so a phase under
+    /// about a second gets a burst longer than itself).
     #[test]
     fn the_piv_burst_fits_its_phase() {
         let frames = |seconds: f64| -> u32 {
