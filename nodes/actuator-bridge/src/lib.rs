@@ -27,6 +27,7 @@
 //! Depends on react-messages and react-runtime. Never on tch.
 
 pub mod backend;
+pub mod config;
 pub mod envelope;
 pub mod gate;
 pub mod latch;
@@ -34,5 +35,6 @@ pub mod node;
 pub mod ticks;
 
 pub use backend::{Backend, BackendKind, PxiOutput};
+pub use config::ActuatorBridgeConfig;
 pub use envelope::{Decision, Envelope, EnvelopeConfig, TickInput};
-pub use node::{run, ActuatorBridgeConfig};
+pub use node::run;

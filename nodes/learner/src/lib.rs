@@ -15,6 +15,7 @@ pub mod inprocess;
 pub mod node;
 pub mod offline;
 pub mod progress;
+mod releases;
 pub mod trainer;
 
 pub use node::{run, LearnerConfig};

@@ -11,23 +11,21 @@
 //! with the version that update released. A rig that stops sending simply stops
 //! contributing; one that starts later is learned from from its first whole episode.
 
-use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
 use react_messages::rig::RigGeometry;
 use react_messages::{
-    encode, now_ns, topics, EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, PolicyCheckpoint, PolicyRelease,
-    RigName, SensorFrame,
+    now_ns, topics, EpisodeEvent, EpisodePhase, FlapCommand, PhaseEvent, PolicyRelease, RigName, SensorFrame,
 };
-use react_rl::checkpoint::Provenance;
 use react_runtime::{Bus, FieldError, IncomingQuery, NodeConfig, Publisher, Shutdown};
 use serde::Deserialize;
 use tracing::{error, info, warn};
 
 use crate::episode::{Assembler, AssemblyConfig, RecordedEpisode};
 use crate::progress::Progress;
+use crate::releases::{newest_release, Releases};
 use crate::trainer::{Trainer, TrainerConfig};
 
 /// `[node.config]` of the learner.
@@ -123,58 +121,6 @@ impl LearnerConfig {
 /// Most rigs one learner takes episodes from by name (the manifest's limit too).
 const MAX_RIGS: usize = 64;
 
-/// Released versions, newest last, as the queryable serves them.
-struct Releases {
-    keep: usize,
-    served: VecDeque<(u64, Vec<u8>)>,
-}
-
-impl Releases {
-    fn bytes_of(&self, version: u64) -> Option<&[u8]> {
-        self.served.iter().find(|(v, _)| *v == version).map(|(_, b)| b.as_slice())
-    }
-}
-
-async fn release(
-    publisher: &Publisher<PolicyRelease>,
-    trainer: &Trainer,
-    version: u64,
-    episode: u64,
-    cfg: &LearnerConfig,
-    rigs: &[RigFeed],
-    releases: &mut Releases,
-) -> anyhow::Result<PolicyRelease> {
-    let provenance = Provenance {
-        source: "online".into(),
-        episodes: episode,
-        updates: trainer.updates_done(),
-        data: rigs.iter().map(|r| format!("rig {}", r.rig)).collect(),
-        software: concat!("react-learner ", env!("CARGO_PKG_VERSION")).into(),
-    };
-    let ck = trainer.policy_checkpoint(version, provenance)?;
-    std::fs::create_dir_all(&cfg.checkpoint_dir)
-        .with_context(|| format!("creating {}", cfg.checkpoint_dir.display()))?;
-    ck.save(&cfg.checkpoint_dir.join(format!("policy-v{version}.safetensors")))?;
-    let msg: PolicyCheckpoint = ck.to_message()?;
-    let bytes = encode(&msg)?;
-    let r = PolicyRelease {
-        t_ns: now_ns(),
-        version,
-        checkpoint_key: topics::learner_checkpoint(version),
-        sha256: ck.sidecar.sha256.clone(),
-        bytes: msg.weights.len() as u64,
-        episode,
-        config: trainer.describe(),
-    };
-    releases.served.push_back((version, bytes));
-    while releases.served.len() > releases.keep {
-        releases.served.pop_front();
-    }
-    publisher.put(&r).await?;
-    info!(version, episode, sha256 = %r.sha256, "policy version released");
-    Ok(r)
-}
-
 /// Runs the learner until shutdown, then finishes the update in progress and saves.
 pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow::Result<()> {
     let rig_names = config.rig_names().map_err(|e| anyhow::anyhow!("{}: {}", e.field, e.problem))?;
@@ -197,12 +143,13 @@ pub async fn run(config: LearnerConfig, bus: Bus, shutdown: Shutdown) -> anyhow:
     }
     let mut queries = bus.queryable(&topics::learner_checkpoint_all()).await?;
     let publisher = bus.publisher::<PolicyRelease>(&topics::learner_policy()).await?;
-    let mut releases = Releases { keep: config.keep_versions, served: VecDeque::new() };
+    let mut releases = Releases::new(config.keep_versions);
     let version = trainer.policy_version();
     // Version `version` is the policy the next interaction runs. It is announced again
     // every second, so a policy server that joins later still gets it (servers skip a
     // version they already run).
-    let latest = release(&publisher, &trainer, version, 0, &config, &rigs, &mut releases).await?;
+    let names: Vec<&RigName> = rigs.iter().map(|r| &r.rig).collect();
+    let latest = releases.release(&publisher, &trainer, (version, 0), &config.checkpoint_dir, &names).await?;
     let mut announce = tokio::time::interval(std::time::Duration::from_secs(1));
     announce.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
     let mut l = Learner {
@@ -342,8 +289,7 @@ impl Learner<'_> {
         }
         self.version += 1;
         t.set_policy_version(self.version);
-        self.latest =
-            release(&self.publisher, &t, self.version, episode, self.config, &self.rigs, &mut self.releases).await?;
+        self.latest = self.release(&t, episode).await?;
         self.progress.update(t.updates_done(), self.version, batch.len());
         for ep in self.waiting.drain(..) {
             add(&mut t, &ep);
@@ -363,6 +309,12 @@ impl Learner<'_> {
             r.ready.put(&msg).await?;
         }
         Ok(())
+    }
+
+    /// Releases the trainer's actor as `self.version` to every rig.
+    async fn release(&mut self, t: &Trainer, episode: u64) -> anyhow::Result<PolicyRelease> {
+        let names: Vec<&RigName> = self.rigs.iter().map(|r| &r.rig).collect();
+        self.releases.release(&self.publisher, t, (self.version, episode), &self.config.checkpoint_dir, &names).await
     }
 
     async fn reannounce(&self) {
@@ -487,26 +439,6 @@ fn add(t: &mut Trainer, ep: &RecordedEpisode) {
     }
 }
 
-/// The highest `policy-vN.safetensors` in `dir`, if any.
-fn newest_release(dir: &std::path::Path) -> anyhow::Result<Option<u64>> {
-    let entries = match std::fs::read_dir(dir) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(anyhow::anyhow!("reading {}: {e}", dir.display())),
-    };
-    let mut newest = None;
-    for entry in entries {
-        let name = entry.with_context(|| format!("reading {}", dir.display()))?.file_name();
-        let version = name
-            .to_str()
-            .and_then(|n| n.strip_prefix("policy-v"))
-            .and_then(|n| n.strip_suffix(".safetensors"))
-            .and_then(|n| n.parse::<u64>().ok());
-        newest = newest.max(version);
-    }
-    Ok(newest)
-}
-
 fn save(trainer: &Trainer, config: &LearnerConfig) -> anyhow::Result<()> {
     let dir = config.checkpoint_dir.join("learner");
     trainer.save(&dir).with_context(|| format!("saving the learner state to {}", dir.display()))?;
@@ -531,18 +463,5 @@ mod tests {
             assert!(e.field.starts_with("rigs"), "{bad:?}: {e}");
         }
         assert!(with(&["sim0", "*"]).validate().unwrap_err().problem.contains("stands alone"));
-    }
-
-    #[test]
-    fn the_newest_release_is_the_highest_policy_file_and_other_files_do_not_count() {
-        let dir = tempfile::tempdir().unwrap();
-        assert_eq!(newest_release(&dir.path().join("absent")).unwrap(), None);
-        assert_eq!(newest_release(dir.path()).unwrap(), None);
-        for name in
-            ["policy-v0.safetensors", "policy-v12.safetensors", "policy-v7.safetensors", "policy-v99.json", "notes"]
-        {
-            std::fs::write(dir.path().join(name), b"").unwrap();
-        }
-        assert_eq!(newest_release(dir.path()).unwrap(), Some(12));
     }
 }
