@@ -211,10 +211,13 @@ fn a_batch_of_slots_computes_what_each_slot_alone_would() {
     let short = [0.1f32; 64];
     assert!(s.step_batch(&[row(1), BatchRow { slot: 0, obs: &short, deterministic: true }]).is_err());
     let first = s.step_batch(&[row(0), row(1)]).unwrap();
+    // The same batch on fresh slots: the same products in the same order (a one-row step
+    // takes another kernel, equal only to ~1e-8).
     let mut fresh = ActorStep::with_slots(&a, Precision::F32, 0, 2).unwrap();
+    let want = fresh.step_batch(&[row(0), row(1)]).unwrap();
     assert_eq!(
         first[0].as_ref().unwrap().mean,
-        fresh.step(&o, true).unwrap().mean,
+        want[0].as_ref().unwrap().mean,
         "the refused batches left slot 0 at zero"
     );
     assert!(ActorStep::with_slots(&a, Precision::F32, 0, 0).is_err());
