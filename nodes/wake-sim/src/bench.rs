@@ -6,11 +6,11 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context};
 use react_messages::{topics, FlapSetpoint, NodeName, RigName, SensorFrame, SetpointReason};
 use react_runtime::{Bus, BusArgs, Mode, Shutdown};
+use react_wake_model::model::{FlowSetting, WakeModel};
+use react_wake_model::params::{ModelVersion, WakeParams};
 use serde_json::json;
 
 use crate::node::{Clock, WakeSimConfig};
-use react_wake_model::model::{FlowSetting, WakeModel};
-use react_wake_model::params::{ModelVersion, WakeParams};
 
 /// Ticks per second of `WakeModel::step_into` on one thread.
 pub fn in_process(model: ModelVersion, u: f64, ticks: u64) -> f64 {

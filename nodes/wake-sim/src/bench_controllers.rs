@@ -9,11 +9,11 @@ use react_controllers::filters::Filter;
 use react_controllers::{oppose_about, BaselineConfig, Controller, CopFeedback, FS_HZ};
 use react_messages::rig::RigGeometry;
 use react_messages::{SensorFrame, N_TAPS};
+use react_wake_model::model::{ModalState, WakeModel};
 use serde::Serialize;
 
 use crate::probe::COP_REF;
 use crate::simulate::Driver;
-use react_wake_model::model::{ModalState, WakeModel};
 
 /// The model under test and what estimators fit to it once (lazily).
 #[derive(Debug)]

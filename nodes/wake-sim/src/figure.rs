@@ -3,11 +3,11 @@
 
 use react_analysis::figures::{panels_png, Panel, Series};
 use react_analysis::{density, moving_mean, psd};
+use react_wake_model::model::{FlowSetting, WakeModel};
+use react_wake_model::params::{ModelVersion, WakeParams};
 
 use crate::probe::Probe;
 use crate::simulate::probed;
-use react_wake_model::model::{FlowSetting, WakeModel};
-use react_wake_model::params::{ModelVersion, WakeParams};
 
 pub fn plot(model: &WakeParams, out: &str, speeds: &[f64], seconds: f64, seed: u64) -> anyhow::Result<()> {
     let params = WakeModel::new(model.clone(), Default::default(), FlowSetting::default(), seed)?;

@@ -17,6 +17,8 @@ use react_messages::{
 use react_runtime::{
     Bus, FieldError, IncomingQuery, NodeConfig, Publisher, Queryable, RateLimited, Shutdown, StatsRecorder, Subscriber,
 };
+use react_wake_model::model::{FlowSetting, WakeModel, TICK_S};
+use react_wake_model::params::WakeParams;
 use serde::{Deserialize, Serialize};
 use tokio::sync::oneshot;
 use tracing::{info, warn};
@@ -24,8 +26,6 @@ use tracing::{info, warn};
 use crate::piv::{PivConfig, PivSynth};
 use crate::pxi::{PxiEmulation, PxiLink};
 use crate::realtime::RealtimeClock;
-use react_wake_model::model::{FlowSetting, WakeModel, TICK_S};
-use react_wake_model::params::WakeParams;
 
 /// How the simulator keeps time.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -6,9 +6,9 @@ use react_messages::N_TAPS;
 
 use react_messages::rig::RigGeometry;
 use react_messages::SensorFrame;
+use react_wake_model::model::{FlowSetting, ModalState, WakeModel};
 
 use crate::probe::Probe;
-use react_wake_model::model::{FlowSetting, ModalState, WakeModel};
 
 /// Everything a calibration check needs from one run.
 #[derive(Debug, Clone, Default)]

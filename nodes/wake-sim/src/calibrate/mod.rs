@@ -4,14 +4,14 @@
 //! and adds those of its mechanisms (README, "The wake simulator").
 
 use react_analysis::{moving_mean, psd, switches};
+use react_wake_model::model::{FlowSetting, WakeModel};
+use react_wake_model::params::{ModelVersion, ParamError, WakeParams};
 use serde::Serialize;
 
 use crate::bench_controllers::{Candidate, Plant};
 use crate::headroom::Headroom;
 use crate::probe::Probe;
 use crate::simulate::{driven, probed, RunRecord, Warmup};
-use react_wake_model::model::{FlowSetting, WakeModel};
-use react_wake_model::params::{ModelVersion, ParamError, WakeParams};
 
 /// One acceptance target with its measured value.
 #[derive(Debug, Clone, Serialize)]

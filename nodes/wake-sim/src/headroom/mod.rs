@@ -10,12 +10,12 @@ use std::collections::BTreeMap;
 
 use react_analysis::spectra::{dominant_strouhal_of, psd, segment_length, DEFAULT_MAX_SEGMENT};
 use react_analysis::{mean, sample_std};
+use react_wake_model::model::{FlowSetting, WakeModel};
 use serde::Serialize;
 
 use crate::bench_controllers::{Candidate, Plant};
 use crate::probe::Probe;
 use crate::simulate::{driven, probed, Driver, RunRecord, Warmup};
-use react_wake_model::model::{FlowSetting, WakeModel};
 
 const W: f64 = 0.216;
 const WARMUP_TICKS: u64 = 2_000;
