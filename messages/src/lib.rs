@@ -31,7 +31,7 @@ pub use control::{
     SimControlRequest,
 };
 pub use learner::{parse_progress, PolicyCheckpoint, PolicyRelease, ProgressLine};
-pub use piv::{PivCommand, PivFrame, PivTrigger};
+pub use piv::{PivCommand, PivFrame, PivStatus, PivTrigger};
 pub use sensor::{FlapCommand, FlapSetpoint, SensorFrame, SetpointReason, N_FLAPS, N_TAPS};
 pub use stats::{LatencySummary, NodeStats};
 pub use topics::{NodeName, RigName};

@@ -68,6 +68,35 @@ impl Message for PivCommand {
     }
 }
 
+/// The PIV trigger's answer on `react/<rig>/piv/status`: whether an acquisition is armed,
+/// what it triggered, and whether its instrument answers (checked by `react check-rig`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct PivStatus {
+    pub t_ns: u64,
+    /// `bus` (the simulator renders the frames) or `tcp <address>` (a delay generator).
+    pub backend: String,
+    /// Bursts still to trigger in the current acquisition (0: none armed).
+    pub bursts_left: u32,
+    /// Acquisitions started since start, by command or by a scenario phase.
+    pub acquisitions: u64,
+    /// Bursts triggered since start, and bursts the instrument did not take.
+    pub bursts_triggered: u64,
+    pub bursts_failed: u64,
+    /// Whether the delay generator answered its last contact (None: the bus backend).
+    pub instrument_answers: Option<bool>,
+    /// The instrument's last error, empty if none.
+    #[serde(default)]
+    pub last_error: String,
+}
+
+impl Message for PivStatus {
+    const TYPE_NAME: &'static str = "PivStatus";
+
+    fn stamp_ns(&self) -> Option<u64> {
+        Some(self.t_ns)
+    }
+}
+
 /// One two-component velocity field on an x–z grid behind the base, row-major
 /// (`index = ix * nz + iz`), velocities in m/s, coordinates in m from the base centre.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]

@@ -8,11 +8,9 @@ use std::fmt;
 
 use serde::{Deserialize, Serialize};
 
-use crate::codec::{decode, DecodeError, Message};
-use crate::{
-    ActuatorStatus, ControlMode, EStop, EStopReset, EpisodeEvent, FlapCommand, FlapSetpoint, FlowConditions, NodeStats,
-    PivCommand, PivFrame, PivTrigger, PolicyRelease, SensorFrame, SimControlReply, SimControlRequest,
-};
+mod kind;
+
+pub use kind::{decode_untyped_to_json, inline_refs, MessageKind};
 
 /// First chunk of every key of the system.
 pub const ROOT: &str = "react";
@@ -132,6 +130,10 @@ pub fn piv_trigger(rig: &RigName) -> String {
 /// `react/<rig>/piv/command`: PivCommand, on demand (start acquisition).
 pub fn piv_command(rig: &RigName) -> String {
     format!("{ROOT}/{rig}/piv/command")
+}
+/// `react/<rig>/piv/status`: queryable, the PIV trigger answers PivStatus.
+pub fn piv_status(rig: &RigName) -> String {
+    format!("{ROOT}/{rig}/piv/status")
 }
 /// `react/<rig>/piv/frame`: PivFrame, burst rate.
 pub fn piv_frame(rig: &RigName) -> String {
@@ -274,231 +276,6 @@ pub fn rig_of_key(key: &str) -> Option<RigName> {
     RigName::new(rig).ok()
 }
 
-/// The message type carried on a key, as `react tap` and the logger need to know it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum MessageKind {
-    SensorFrame,
-    FlapCommand,
-    FlapSetpoint,
-    ControlMode,
-    EpisodeEvent,
-    EStop,
-    EStopReset,
-    PivTrigger,
-    PivFrame,
-    PolicyRelease,
-    NodeStats,
-    SimControlRequest,
-    SimControlReply,
-    FlowConditions,
-    ActuatorStatus,
-    PivCommand,
-}
-
-impl MessageKind {
-    pub const ALL: [MessageKind; 16] = [
-        Self::SensorFrame,
-        Self::FlapCommand,
-        Self::FlapSetpoint,
-        Self::ControlMode,
-        Self::EpisodeEvent,
-        Self::EStop,
-        Self::EStopReset,
-        Self::PivTrigger,
-        Self::PivFrame,
-        Self::PolicyRelease,
-        Self::NodeStats,
-        Self::SimControlRequest,
-        Self::SimControlReply,
-        Self::FlowConditions,
-        Self::ActuatorStatus,
-        Self::PivCommand,
-    ];
-
-    /// The type's name, as in `Message::TYPE_NAME`.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::SensorFrame => SensorFrame::TYPE_NAME,
-            Self::FlapCommand => FlapCommand::TYPE_NAME,
-            Self::FlapSetpoint => FlapSetpoint::TYPE_NAME,
-            Self::ControlMode => ControlMode::TYPE_NAME,
-            Self::EpisodeEvent => EpisodeEvent::TYPE_NAME,
-            Self::EStop => EStop::TYPE_NAME,
-            Self::EStopReset => EStopReset::TYPE_NAME,
-            Self::PivTrigger => PivTrigger::TYPE_NAME,
-            Self::PivFrame => PivFrame::TYPE_NAME,
-            Self::PolicyRelease => PolicyRelease::TYPE_NAME,
-            Self::NodeStats => NodeStats::TYPE_NAME,
-            Self::SimControlRequest => SimControlRequest::TYPE_NAME,
-            Self::SimControlReply => SimControlReply::TYPE_NAME,
-            Self::FlowConditions => FlowConditions::TYPE_NAME,
-            Self::ActuatorStatus => ActuatorStatus::TYPE_NAME,
-            Self::PivCommand => PivCommand::TYPE_NAME,
-        }
-    }
-
-    /// Looks a type up by name (case-insensitive).
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|k| k.name().eq_ignore_ascii_case(name))
-    }
-
-    /// The type published on `key`, if the key is one of the system's topics.
-    pub fn of_key(key: &str) -> Option<Self> {
-        let rest = key.strip_prefix(ROOT)?.strip_prefix('/')?;
-        let chunks: Vec<&str> = rest.split('/').collect();
-        match chunks.as_slice() {
-            ["learner", "policy"] => Some(Self::PolicyRelease),
-            ["stats", _] => Some(Self::NodeStats),
-            [_, "sensors"] => Some(Self::SensorFrame),
-            [_, "cmd"] => Some(Self::FlapCommand),
-            [_, "setpoint"] => Some(Self::FlapSetpoint),
-            [_, "mode"] => Some(Self::ControlMode),
-            [_, "episode"] => Some(Self::EpisodeEvent),
-            [_, "estop"] => Some(Self::EStop),
-            [_, "estop", "reset"] => Some(Self::EStopReset),
-            [_, "piv", "trigger"] => Some(Self::PivTrigger),
-            [_, "piv", "frame"] => Some(Self::PivFrame),
-            [_, "piv", "command"] => Some(Self::PivCommand),
-            [_, "tunnel", "flow"] => Some(Self::FlowConditions),
-            _ => None,
-        }
-    }
-
-    /// The JSON Schema (draft 2020-12) of this type's decoded form: the fields of the
-    /// MessagePack map, as JSON. Used for JSON channels in MCAP exports.
-    pub fn json_schema(self) -> serde_json::Value {
-        fn s<M: schemars::JsonSchema>() -> serde_json::Value {
-            schemars::schema_for!(M).to_value()
-        }
-        match self {
-            Self::SensorFrame => s::<SensorFrame>(),
-            Self::FlapCommand => s::<FlapCommand>(),
-            Self::FlapSetpoint => s::<FlapSetpoint>(),
-            Self::ControlMode => s::<ControlMode>(),
-            Self::EpisodeEvent => s::<EpisodeEvent>(),
-            Self::EStop => s::<EStop>(),
-            Self::EStopReset => s::<EStopReset>(),
-            Self::PivTrigger => s::<PivTrigger>(),
-            Self::PivFrame => s::<PivFrame>(),
-            Self::PolicyRelease => s::<PolicyRelease>(),
-            Self::NodeStats => s::<NodeStats>(),
-            Self::SimControlRequest => s::<SimControlRequest>(),
-            Self::SimControlReply => s::<SimControlReply>(),
-            Self::FlowConditions => s::<FlowConditions>(),
-            Self::ActuatorStatus => s::<ActuatorStatus>(),
-            Self::PivCommand => s::<PivCommand>(),
-        }
-    }
-
-    /// [`MessageKind::json_schema`] with every local `$ref` (`#/$defs/…`) replaced by the
-    /// definition it names and `$defs` dropped: for viewers that do not resolve references.
-    pub fn json_schema_inlined(self) -> serde_json::Value {
-        inline_refs(self.json_schema())
-    }
-
-    /// Decodes a payload of this type (strictly, as nodes do) into JSON.
-    pub fn decode_to_json(self, bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
-        fn typed<M: Message>(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
-            let msg: M = decode(bytes)?;
-            serde_json::to_value(&msg).map_err(|e| DecodeError {
-                type_name: M::TYPE_NAME,
-                len: bytes.len(),
-                problem: format!("not representable as JSON: {e}"),
-            })
-        }
-        match self {
-            Self::SensorFrame => typed::<SensorFrame>(bytes),
-            Self::FlapCommand => typed::<FlapCommand>(bytes),
-            Self::FlapSetpoint => typed::<FlapSetpoint>(bytes),
-            Self::ControlMode => typed::<ControlMode>(bytes),
-            Self::EpisodeEvent => typed::<EpisodeEvent>(bytes),
-            Self::EStop => typed::<EStop>(bytes),
-            Self::EStopReset => typed::<EStopReset>(bytes),
-            Self::PivTrigger => typed::<PivTrigger>(bytes),
-            Self::PivFrame => typed::<PivFrame>(bytes),
-            Self::PolicyRelease => typed::<PolicyRelease>(bytes),
-            Self::NodeStats => typed::<NodeStats>(bytes),
-            Self::SimControlRequest => typed::<SimControlRequest>(bytes),
-            Self::SimControlReply => typed::<SimControlReply>(bytes),
-            Self::FlowConditions => typed::<FlowConditions>(bytes),
-            Self::ActuatorStatus => typed::<ActuatorStatus>(bytes),
-            Self::PivCommand => typed::<PivCommand>(bytes),
-        }
-    }
-
-    /// Encodes a JSON value as this type (used by `react pub`): the JSON is checked
-    /// against the type exactly as a decoder would check the bytes.
-    pub fn encode_from_json(self, value: serde_json::Value) -> Result<Vec<u8>, String> {
-        fn typed<M: Message>(value: serde_json::Value) -> Result<Vec<u8>, String> {
-            let msg: M = serde_json::from_value(value).map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
-            msg.validate().map_err(|e| format!("not a valid {}: {e}", M::TYPE_NAME))?;
-            crate::encode(&msg).map_err(|e| e.to_string())
-        }
-        match self {
-            Self::SensorFrame => typed::<SensorFrame>(value),
-            Self::FlapCommand => typed::<FlapCommand>(value),
-            Self::FlapSetpoint => typed::<FlapSetpoint>(value),
-            Self::ControlMode => typed::<ControlMode>(value),
-            Self::EpisodeEvent => typed::<EpisodeEvent>(value),
-            Self::EStop => typed::<EStop>(value),
-            Self::EStopReset => typed::<EStopReset>(value),
-            Self::PivTrigger => typed::<PivTrigger>(value),
-            Self::PivFrame => typed::<PivFrame>(value),
-            Self::PolicyRelease => typed::<PolicyRelease>(value),
-            Self::NodeStats => typed::<NodeStats>(value),
-            Self::SimControlRequest => typed::<SimControlRequest>(value),
-            Self::SimControlReply => typed::<SimControlReply>(value),
-            Self::FlowConditions => typed::<FlowConditions>(value),
-            Self::ActuatorStatus => typed::<ActuatorStatus>(value),
-            Self::PivCommand => typed::<PivCommand>(value),
-        }
-    }
-}
-
-/// Decodes any MessagePack payload into JSON without knowing its type (for unknown keys).
-/// `schema` with its local `$ref`s inlined from its `$defs` (recursive types are not
-/// expanded past their first repetition: the inner reference is left as `{}`, any value).
-pub fn inline_refs(mut schema: serde_json::Value) -> serde_json::Value {
-    let defs = schema.as_object_mut().and_then(|o| o.remove("$defs")).unwrap_or_default();
-    fn walk(v: &mut serde_json::Value, defs: &serde_json::Value, seen: &mut Vec<String>) {
-        match v {
-            serde_json::Value::Object(o) => {
-                if let Some(name) = o.get("$ref").and_then(|r| r.as_str()).and_then(|r| r.strip_prefix("#/$defs/")) {
-                    let name = name.to_string();
-                    let mut def = if seen.contains(&name) {
-                        serde_json::json!({})
-                    } else {
-                        defs.get(&name).cloned().unwrap_or_else(|| serde_json::json!({}))
-                    };
-                    seen.push(name);
-                    walk(&mut def, defs, seen);
-                    seen.pop();
-                    o.remove("$ref");
-                    if let serde_json::Value::Object(d) = def {
-                        for (k, val) in d {
-                            o.entry(k).or_insert(val);
-                        }
-                    }
-                } else {
-                    o.values_mut().for_each(|c| walk(c, defs, seen));
-                }
-            }
-            serde_json::Value::Array(a) => a.iter_mut().for_each(|c| walk(c, defs, seen)),
-            _ => {}
-        }
-    }
-    walk(&mut schema, &defs, &mut Vec::new());
-    schema
-}
-
-pub fn decode_untyped_to_json(bytes: &[u8]) -> Result<serde_json::Value, DecodeError> {
-    rmp_serde::from_slice(bytes).map_err(|e| DecodeError {
-        type_name: "MessagePack value",
-        len: bytes.len(),
-        problem: e.to_string(),
-    })
-}
-
 #[cfg(test)]
 #[allow(clippy::unwrap_used, clippy::expect_used)]
 mod tests {
@@ -601,32 +378,6 @@ mod tests {
     }
 
     #[test]
-    fn every_type_has_a_json_schema_with_its_fields() {
-        for k in MessageKind::ALL {
-            let s = k.json_schema();
-            assert_eq!(s["type"], "object", "{}", k.name());
-            assert_eq!(s["title"], k.name());
-        }
-        let s = MessageKind::SensorFrame.json_schema();
-        assert_eq!(s["properties"]["pressure_pa"]["minItems"], 64);
-        assert!(s["required"].as_array().expect("required").iter().any(|r| r == "seq"));
-    }
-
-    #[test]
-    fn inlined_schemas_have_no_references_and_keep_the_definitions() {
-        let mut refs = 0;
-        for k in MessageKind::ALL {
-            refs += k.json_schema().to_string().matches("$ref").count();
-            let s = k.json_schema_inlined().to_string();
-            assert!(!s.contains("$ref") && !s.contains("$defs"), "{}: {s}", k.name());
-        }
-        assert!(refs > 0, "no type has a reference: the test would check nothing");
-        // EpisodeEvent's phase is an enum defined once under $defs: inlined, its variants stay.
-        let e = MessageKind::EpisodeEvent.json_schema_inlined().to_string();
-        assert!(e.contains("evaluation") && e.contains("interaction"), "{e}");
-    }
-
-    #[test]
     fn names_reject_wildcards_and_separators() {
         for bad in ["", "a/b", "*", "a**", "@x", "has space", "a$b", "é"] {
             assert!(RigName::new(bad).is_err(), "{bad:?} accepted");
@@ -653,13 +404,5 @@ mod tests {
         assert_eq!(rig_of_key("react/learner/policy"), None);
         assert_eq!(rig_of_key("react/sim0/unknown"), None);
         assert_eq!(rig_of_key("other/sim0/sensors"), None);
-    }
-
-    #[test]
-    fn kind_names_round_trip() {
-        for k in MessageKind::ALL {
-            assert_eq!(MessageKind::from_name(k.name()), Some(k));
-        }
-        assert_eq!(MessageKind::from_name("sensorframe"), Some(MessageKind::SensorFrame));
     }
 }
