@@ -11,7 +11,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use react_messages::rig::RigGeometry;
 use react_messages::{
-    aero, decode, topics, ActuatorStatus, FlapCommand, FlapSetpoint, RigName, SensorFrame, SetpointReason,
+    aero, decode, topics, ActuatorStatus, FlapCommand, FlapSetpoint, Message, PivStatus, RigName, SensorFrame,
+    SetpointReason,
 };
 use react_runtime::{Bus, BusArgs};
 use serde_json::json;
@@ -54,9 +55,10 @@ fn rig_of(m: &Manifest, requested: Option<String>) -> anyhow::Result<(RigName, b
     Ok((RigName::new(rig)?, lockstep))
 }
 
-async fn status(bus: &Bus, rig: &RigName) -> Option<ActuatorStatus> {
-    let replies = bus.query(&topics::actuator_status(rig), None, Duration::from_secs(2)).await.ok()?;
-    replies.into_iter().find_map(|r| r.result.ok().and_then(|b| decode::<ActuatorStatus>(&b).ok()))
+/// The first decodable answer of a status queryable, if any comes within 2 s.
+async fn status<M: Message>(bus: &Bus, key: &str) -> Option<M> {
+    let replies = bus.query(key, None, Duration::from_secs(2)).await.ok()?;
+    replies.into_iter().find_map(|r| r.result.ok().and_then(|b| decode::<M>(&b).ok()))
 }
 
 pub async fn check_rig(opts: CheckOptions<'_>) -> anyhow::Result<bool> {
@@ -90,6 +92,8 @@ struct Observed {
     /// The actuator bridge's status before and after the window.
     before: Option<ActuatorStatus>,
     after: Option<ActuatorStatus>,
+    /// The PIV trigger's status after the window, if one answers.
+    piv: Option<PivStatus>,
     /// Length of the listening window, s.
     elapsed_s: f64,
 }
@@ -112,6 +116,7 @@ async fn run_checks(
     rows.extend(loop_rows(&o.frames, &o.cmds, &o.sps, lockstep, judging));
     rows.extend(alive_rows(&o.alive));
     rows.extend(actuator_rows(o.before.as_ref(), o.after.as_ref(), o.frames.len()));
+    rows.extend(piv_rows(&o.alive, o.piv.as_ref()));
     Ok(rows)
 }
 
@@ -124,7 +129,7 @@ async fn listen(bus: &Bus, rig: &RigName, window: Duration) -> anyhow::Result<Ob
     let alive = bus.alive_nodes(Duration::from_secs(1)).await.context("listing live nodes")?;
     // Skip the first 200 ms: subscriptions settle, a tick in flight may be half seen.
     tokio::time::sleep(Duration::from_millis(200)).await;
-    let before = status(bus, rig).await;
+    let before = status(bus, &topics::actuator_status(rig)).await;
     while frames_sub.try_recv().is_some() || cmds_sub.try_recv().is_some() || sp_sub.try_recv().is_some() {}
     let start = Instant::now();
     let (mut frames, mut cmds, mut sps) = (Vec::new(), BTreeMap::new(), BTreeMap::new());
@@ -138,7 +143,8 @@ async fn listen(bus: &Bus, rig: &RigName, window: Duration) -> anyhow::Result<Ob
         }
     }
     let elapsed_s = start.elapsed().as_secs_f64();
-    let after = status(bus, rig).await;
+    let after = status(bus, &topics::actuator_status(rig)).await;
+    let piv = status(bus, &topics::piv_status(rig)).await;
     // Answers to the last frames may still be in flight.
     let settle = Instant::now();
     while settle.elapsed() < Duration::from_millis(300) {
@@ -148,7 +154,7 @@ async fn listen(bus: &Bus, rig: &RigName, window: Duration) -> anyhow::Result<Ob
             _ = tokio::time::sleep(Duration::from_millis(50)) => {}
         }
     }
-    Ok(Observed { frames, cmds, sps, alive, before, after, elapsed_s })
+    Ok(Observed { frames, cmds, sps, alive, before, after, piv, elapsed_s })
 }
 
 /// 100 Hz ± 5 %; shown, not judged, in lockstep.
@@ -277,6 +283,25 @@ fn actuator_rows(before: Option<&ActuatorStatus>, after: Option<&ActuatorStatus>
         ),
         check("not e-stopped", !a.estopped, a.estopped.to_string(), "false"),
     ]
+}
+
+/// Where the graph has a PIV trigger (a live node named `piv-trigger…`, or one answering):
+/// its status answers, and its instrument answered its last contact. None otherwise: not
+/// every rig has PIV.
+fn piv_rows(alive: &[String], piv: Option<&PivStatus>) -> Vec<Check> {
+    let live = alive.iter().any(|a| a.starts_with("piv-trigger"));
+    match piv {
+        None if live => vec![check("PIV trigger status", false, "no answer on piv/status".into(), "an answer")],
+        None => Vec::new(),
+        Some(p) => {
+            let measured = match p.instrument_answers {
+                None => format!("{} (the simulator renders the frames)", p.backend),
+                Some(true) => format!("{}: answers", p.backend),
+                Some(false) => format!("{}: {}", p.backend, p.last_error),
+            };
+            vec![check("PIV instrument answers", p.instrument_answers != Some(false), measured, "an answer")]
+        }
+    }
 }
 
 /// The loop's rows: a command and a setpoint for every frame, none stale, frame →
@@ -438,6 +463,31 @@ mod tests {
         assert_eq!(failing(&actuator_rows(None, Some(&before), 100)), ["actuator bridge status"]);
         let alive = alive_rows(&["policy-server".to_string()]);
         assert_eq!(failing(&alive), ["actuator bridge alive"]);
+    }
+
+    #[test]
+    fn the_piv_rows_appear_with_a_piv_trigger_and_fail_on_a_silent_one_or_its_instrument() {
+        let st = |answers| PivStatus {
+            t_ns: 1,
+            backend: "tcp 10.0.0.9:5025".into(),
+            bursts_left: 0,
+            acquisitions: 0,
+            bursts_triggered: 0,
+            bursts_failed: 0,
+            instrument_answers: answers,
+            last_error: if answers == Some(false) { "no answer to *OPC? within 1s".into() } else { String::new() },
+        };
+        let live = vec!["piv-trigger".to_string()];
+        assert!(piv_rows(&[], None).is_empty(), "no PIV trigger: no row");
+        assert_eq!(failing(&piv_rows(&live, None)), ["PIV trigger status"]);
+        assert_eq!(
+            passes(&piv_rows(&live, Some(&st(Some(true))))),
+            [("PIV instrument answers".to_string(), Some(true))]
+        );
+        assert_eq!(passes(&piv_rows(&[], Some(&st(None)))), [("PIV instrument answers".to_string(), Some(true))]);
+        let silent = piv_rows(&live, Some(&st(Some(false))));
+        assert_eq!(failing(&silent), ["PIV instrument answers"]);
+        assert!(silent[0].measured.contains("*OPC?"), "{:?}", silent[0]);
     }
 
     #[test]

@@ -307,6 +307,7 @@ async fn check_rig_passes_on_the_simulated_tunnel() {
     let text = String::from_utf8_lossy(&check.stdout);
     let rows: Vec<serde_json::Value> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert!(rows.len() >= 15, "{text}");
+    assert!(rows.iter().any(|r| r["check"] == "PIV instrument answers"), "sim.toml runs a PIV trigger: {text}");
     let shown_only = ["commands in time (not stale)", "frame → setpoint latency"];
     for r in &rows {
         let expected = if shown_only.contains(&r["check"].as_str().unwrap()) { "skip" } else { "pass" };

@@ -64,15 +64,23 @@ impl Harness {
         let replies = self.bus.query(&topics::actuator_status(&rig()), None, WAIT).await.unwrap();
         decode(replies[0].result.as_ref().unwrap()).unwrap()
     }
+    /// Sends an e-stop. The bridge reads e-stops before frames and status queries (and the
+    /// memory bus delivers on put), so the next tick and status already see it.
     async fn engage(&self, engage: bool) {
         let e = EStop { t_ns: now_ns(), engage, source: "test".into(), reason: "drill".into() };
         self.estop.put(&e).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    /// Sends a reset and waits until the bridge has refused it or released its latch (a
+    /// release waits for the latch file's write).
     async fn reset(&self, operator: &str, latch_id: u64) {
+        let refused = self.status().await.resets_refused;
         let r = EStopReset { t_ns: now_ns(), operator: operator.into(), latch_id, reason: String::new() };
         self.resets.put(&r).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(100)).await;
+        eventually(WAIT, "the reset refused or the latch released", || async {
+            let s = self.status().await;
+            (s.resets_refused > refused || s.latch.is_none()).then_some(())
+        })
+        .await;
     }
     /// One tick commanding [0.7, 0.7]: the setpoint's reason.
     async fn tick(&mut self, seq: u64) -> SetpointReason {

@@ -78,13 +78,14 @@ fn on(rigs: &[RigName], key: fn(&RigName) -> String) -> Vec<String> {
 }
 
 /// What every identity may do: engage any rig's e-stop, announce itself, and ask
-/// read-only queryables (the actuator's status, the learner's checkpoints).
+/// read-only queryables (the actuator's and the PIV trigger's status, the learner's
+/// checkpoints).
 fn base_rights(user: &str) -> Rights {
     let own = NodeName::new(user).ok();
     Rights {
         user: user.to_string(),
         publish: [Some(any_rig(topics::estop)), own.as_ref().map(topics::stats)].into_iter().flatten().collect(),
-        query: vec![any_rig(topics::actuator_status), topics::learner_checkpoint_all()],
+        query: vec![any_rig(topics::actuator_status), any_rig(topics::piv_status), topics::learner_checkpoint_all()],
         // Its liveliness token and the graph tokens of its publishers and subscribers.
         alive: own.iter().flat_map(|n| [topics::alive(n), topics::graph_of(n)]).collect(),
         ..Rights::default()
@@ -105,7 +106,7 @@ fn add_role(r: &mut Rights, role: Role, rigs: &[RigName]) {
             vec![topics::learner_checkpoint_all()],
             vec![],
         ),
-        Role::PivTrigger => (on(rigs, topics::piv_trigger), vec![], vec![]),
+        Role::PivTrigger => (on(rigs, topics::piv_trigger), on(rigs, topics::piv_status), vec![]),
         Role::Logger => (vec![], vec![], on(rigs, topics::sim_control)),
         Role::Conductor => (
             [topics::mode, topics::episode, topics::piv_command, topics::tunnel_flow]

@@ -1,14 +1,16 @@
 //! The PIV-trigger node: starts acquisitions on a command or a scenario phase and fires
 //! each burst at a rig tick.
 
+use std::sync::Arc;
+
 use react_messages::{
-    now_ns, topics, EpisodeEvent, EpisodePhase, PhaseEvent, PivCommand, PivTrigger, RigName, SensorFrame,
+    now_ns, topics, EpisodeEvent, EpisodePhase, PhaseEvent, PivCommand, PivStatus, PivTrigger, RigName, SensorFrame,
 };
-use react_runtime::{Bus, FieldError, NodeConfig, Shutdown};
+use react_runtime::{Bus, FieldError, NodeConfig, Shutdown, StatsRecorder};
 use serde::{Deserialize, Serialize};
 use tracing::{error, info, warn};
 
-use crate::backend::{BackendKind, DelayGenerator, TcpConfig};
+use crate::backend::{BackendKind, DelayGenerator, TcpConfig, TriggerError};
 use crate::schedule::Schedule;
 
 /// An acquisition started by a scenario phase.
@@ -70,63 +72,145 @@ pub async fn run(config: PivTriggerConfig, bus: Bus, shutdown: Shutdown) -> anyh
     let mut commands = bus.subscribe::<PivCommand>(&topics::piv_command(&rig)).await?;
     let mut episodes = bus.subscribe::<EpisodeEvent>(&topics::episode(&rig)).await?;
     let triggers = bus.publisher::<PivTrigger>(&topics::piv_trigger(&rig)).await?;
-    let stats = bus.stats().clone();
-    let mut generator = match config.backend {
-        BackendKind::Bus => None,
-        BackendKind::Tcp => {
-            let mut g = DelayGenerator::new(config.tcp.clone());
-            // Say at once if the instrument is not there; triggers retry the connection.
-            if let Err(e) = g.connect().await {
-                error!("{e}");
-            } else {
-                info!(addr = %config.tcp.addr, "delay generator answers");
-            }
-            Some(g)
-        }
-    };
-    let mut schedule: Option<Schedule> = None;
-    let mut burst_id = 0u64;
-    info!(rig = %rig, backend = ?config.backend, "PIV trigger ready");
+    // Declared last and polled last: an answered status query means that every command,
+    // phase and frame that reached the node before it has been handled.
+    let mut status_queries = bus.queryable(&topics::piv_status(&rig)).await?;
+    let mut trigger = Trigger::start(&config, bus.stats().clone()).await;
+    info!(rig = %rig, backend = %trigger.backend, "PIV trigger ready");
     loop {
         tokio::select! {
             biased;
             _ = shutdown.wait() => break,
-            Some(c) = commands.recv() => {
-                let c = c.msg;
-                info!(frames = c.frames, rate_hz = c.rate_hz, bursts = c.bursts, interval_s = c.interval_s, "acquisition requested");
-                if schedule.as_ref().is_some_and(|s| !s.done()) {
-                    warn!("a new acquisition replaces the one in progress");
-                }
-                schedule = Some(Schedule::new(&c));
-            }
-            Some(e) = episodes.recv() => {
-                let e = e.msg;
-                let p = &config.on_phase;
-                if e.event == PhaseEvent::Start && p.phases.contains(&e.phase) {
-                    info!(phase = ?e.phase, episode = e.episode, "acquisition on phase start");
-                    let c = PivCommand { t_ns: now_ns(), frames: p.frames, rate_hz: p.rate_hz, bursts: p.bursts, interval_s: p.interval_s };
-                    schedule = Some(Schedule::new(&c));
-                }
-            }
+            Some(c) = commands.recv() => trigger.arm(&c.msg, "requested"),
+            Some(e) = episodes.recv() => trigger.on_episode(&e.msg, &config.on_phase),
             Some(f) = frames.recv() => {
-                let Some(s) = schedule.as_mut() else { continue };
-                let Some(due) = s.on_frame(f.msg.seq) else { continue };
-                if let Some(g) = generator.as_mut() {
-                    if let Err(e) = g.trigger().await {
-                        stats.rejected();
-                        error!(seq = due.seq, "PIV burst NOT triggered: {e}");
-                        continue;
-                    }
-                }
-                burst_id += 1;
-                let t = PivTrigger { t_ns: now_ns(), seq: due.seq, burst: burst_id, frames: due.frames, rate_hz: due.rate_hz };
+                let Some(t) = trigger.on_frame(f.msg.seq).await else { continue };
                 if let Err(e) = triggers.put(&t).await {
                     warn!("publishing the PIV trigger: {e}");
                 }
-                info!(burst = burst_id, seq = due.seq, frames = due.frames, "PIV burst triggered");
+            }
+            Some(q) = status_queries.recv() => {
+                let status = trigger.status();
+                tokio::spawn(async move { q.reply_message(&status).await });
             }
             else => break,
         }
     }
     Ok(())
+}
+
+/// The acquisition in progress and what the node has done since start.
+struct Trigger {
+    generator: Option<DelayGenerator>,
+    backend: String,
+    schedule: Option<Schedule>,
+    stats: Arc<StatsRecorder>,
+    acquisitions: u64,
+    bursts_triggered: u64,
+    bursts_failed: u64,
+    instrument_answers: Option<bool>,
+    last_error: String,
+}
+
+impl Trigger {
+    async fn start(config: &PivTriggerConfig, stats: Arc<StatsRecorder>) -> Self {
+        let mut t = Trigger {
+            generator: None,
+            backend: "bus".into(),
+            schedule: None,
+            stats,
+            acquisitions: 0,
+            bursts_triggered: 0,
+            bursts_failed: 0,
+            instrument_answers: None,
+            last_error: String::new(),
+        };
+        if config.backend == BackendKind::Tcp {
+            t.backend = format!("tcp {}", config.tcp.addr);
+            let mut g = DelayGenerator::new(config.tcp.clone());
+            // Say at once if the instrument is not there; triggers retry the connection.
+            let answered = g.connect().await;
+            match &answered {
+                Ok(()) => info!(addr = %config.tcp.addr, "delay generator answers"),
+                Err(e) => error!("{e}"),
+            }
+            t.contact(answered);
+            t.generator = Some(g);
+        }
+        t
+    }
+
+    fn arm(&mut self, c: &PivCommand, why: &str) {
+        info!(
+            frames = c.frames,
+            rate_hz = c.rate_hz,
+            bursts = c.bursts,
+            interval_s = c.interval_s,
+            "acquisition {why}"
+        );
+        if self.schedule.as_ref().is_some_and(|s| !s.done()) {
+            warn!("a new acquisition replaces the one in progress");
+        }
+        self.schedule = Some(Schedule::new(c));
+        self.acquisitions += 1;
+    }
+
+    fn on_episode(&mut self, e: &EpisodeEvent, p: &PhaseAcquisition) {
+        if e.event == PhaseEvent::Start && p.phases.contains(&e.phase) {
+            let c = PivCommand {
+                t_ns: now_ns(),
+                frames: p.frames,
+                rate_hz: p.rate_hz,
+                bursts: p.bursts,
+                interval_s: p.interval_s,
+            };
+            self.arm(&c, &format!("on the start of phase {:?} of episode {}", e.phase, e.episode));
+        }
+    }
+
+    /// Fires the burst due at frame `seq`, if any: the trigger to announce.
+    async fn on_frame(&mut self, seq: u64) -> Option<PivTrigger> {
+        let due = self.schedule.as_mut()?.on_frame(seq)?;
+        if let Some(g) = self.generator.as_mut() {
+            let fired = g.trigger().await;
+            let failed = fired.is_err();
+            self.contact(fired);
+            if failed {
+                self.bursts_failed += 1;
+                self.stats.rejected();
+                error!(seq = due.seq, "PIV burst NOT triggered: {}", self.last_error);
+                return None;
+            }
+        }
+        self.bursts_triggered += 1;
+        info!(burst = self.bursts_triggered, seq = due.seq, frames = due.frames, "PIV burst triggered");
+        Some(PivTrigger {
+            t_ns: now_ns(),
+            seq: due.seq,
+            burst: self.bursts_triggered,
+            frames: due.frames,
+            rate_hz: due.rate_hz,
+        })
+    }
+
+    /// Records how the instrument answered a contact.
+    fn contact(&mut self, r: Result<(), TriggerError>) {
+        self.instrument_answers = Some(r.is_ok());
+        if let Err(e) = r {
+            self.last_error = e.to_string();
+        }
+    }
+
+    fn status(&self) -> PivStatus {
+        PivStatus {
+            t_ns: now_ns(),
+            backend: self.backend.clone(),
+            bursts_left: self.schedule.as_ref().map_or(0, Schedule::remaining),
+            acquisitions: self.acquisitions,
+            bursts_triggered: self.bursts_triggered,
+            bursts_failed: self.bursts_failed,
+            instrument_answers: self.instrument_answers,
+            last_error: self.last_error.clone(),
+        }
+    }
 }

@@ -36,6 +36,11 @@ impl Schedule {
         self.remaining == 0
     }
 
+    /// Bursts still to fire.
+    pub fn remaining(&self) -> u32 {
+        self.remaining
+    }
+
     pub fn interval_ticks(&self) -> u64 {
         self.interval_ticks
     }

@@ -10,7 +10,7 @@ use react_piv_trigger::backend::{BackendKind, TcpConfig};
 use react_piv_trigger::node::PhaseAcquisition;
 use react_piv_trigger::{run, PivTriggerConfig};
 use react_runtime::Bus;
-use react_testkit::{spawn_node, NodeTask, WAIT};
+use react_testkit::{eventually, spawn_node, NodeTask, WAIT};
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpListener;
 
@@ -48,9 +48,22 @@ struct Harness {
 async fn start(config: PivTriggerConfig) -> Harness {
     let bus = Bus::memory();
     let node = spawn_node(&bus, "piv-trigger", move |b, s| run(config, b, s));
-    // Its trigger publisher is declared after its subscribers.
-    node.publishing(&[topics::piv_trigger(&rig())], WAIT).await;
+    // Ready once its status queryable, declared after everything else, answers.
+    let key = topics::piv_status(&rig());
+    eventually(WAIT, "the PIV trigger's status", || async {
+        bus.query(&key, None, Duration::from_millis(200)).await.ok().filter(|r| !r.is_empty())
+    })
+    .await;
     Harness { bus, node }
+}
+
+impl Harness {
+    /// The node's status. It polls its status queries after everything else, so the
+    /// answer comes once every command, phase and frame sent before has been handled.
+    async fn status(&self) -> PivStatus {
+        let replies = self.bus.query(&topics::piv_status(&rig()), None, WAIT).await.unwrap();
+        decode(replies[0].result.as_ref().unwrap()).unwrap()
+    }
 }
 
 fn rig() -> RigName {
@@ -83,10 +96,13 @@ async fn bursts_are_sent_to_the_instrument_at_their_ticks() {
     let h = start(tcp(addr, 1000)).await;
     let mut trig = h.bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig())).await.unwrap();
     feed(&h.bus, 1..=5).await;
+    let idle = h.status().await;
+    assert_eq!((idle.bursts_left, idle.acquisitions, idle.instrument_answers), (0, 0, Some(true)), "{idle:?}");
     let cmd = h.bus.publisher::<PivCommand>(&topics::piv_command(&rig())).await.unwrap();
     // 3 frames at 30 Hz last 10 ticks; bursts 0.2 s = 20 ticks apart.
     cmd.put(&PivCommand { t_ns: now_ns(), frames: 3, rate_hz: 30.0, bursts: 2, interval_s: 0.2 }).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(50)).await;
+    let armed = h.status().await;
+    assert_eq!((armed.bursts_left, armed.acquisitions), (2, 1), "armed before the next frame: {armed:?}");
     let sent = feed(&h.bus, 6..=60).await;
     let mut got = Vec::new();
     while got.len() < 2 {
@@ -98,6 +114,8 @@ async fn bursts_are_sent_to_the_instrument_at_their_ticks() {
     let lines: Vec<(String, Instant)> = log.lock().unwrap().clone();
     let names: Vec<&str> = lines.iter().map(|(l, _)| l.as_str()).collect();
     assert_eq!(names, ["*OPC?", "*TRG", "*OPC?", "*TRG", "*OPC?"], "connect check, then trigger + confirm per burst");
+    let done = h.status().await;
+    assert_eq!((done.bursts_left, done.bursts_triggered, done.bursts_failed), (0, 2, 0), "{done:?}");
     // The instrument got each trigger within a few ms of its tick's frame.
     let trg: Vec<Instant> = lines.iter().filter(|(l, _)| l == "*TRG").map(|(_, t)| *t).collect();
     for (t, s) in trg.iter().zip([6u64, 26]) {
@@ -123,11 +141,12 @@ async fn a_silent_or_absent_instrument_is_a_clear_error_and_no_burst_is_announce
         let mut trig = h.bus.subscribe::<PivTrigger>(&topics::piv_trigger(&rig())).await.unwrap();
         let cmd = h.bus.publisher::<PivCommand>(&topics::piv_command(&rig())).await.unwrap();
         cmd.put(&PivCommand { t_ns: now_ns(), frames: 1, rate_hz: 10.0, bursts: 1, interval_s: 0.0 }).await.unwrap();
-        tokio::time::sleep(Duration::from_millis(50)).await;
         feed(&h.bus, 1..=5).await;
-        tokio::time::sleep(Duration::from_millis(300)).await;
+        let s = h.status().await;
         assert!(trig.try_recv().is_none(), "no trigger announced for a burst the instrument did not take");
         assert_eq!(h.node.stats.rejected_count(), 1);
+        assert_eq!((s.bursts_triggered, s.bursts_failed, s.instrument_answers), (0, 1, Some(false)), "{s:?}");
+        assert!(s.last_error.contains("127.0.0.1"), "the error names the instrument: {s:?}");
         h.node.stop(WAIT).await.unwrap();
     }
 }
@@ -157,11 +176,11 @@ async fn a_scenario_phase_starts_an_acquisition_on_the_bus_backend() {
         label: String::new(),
     };
     ep.put(&ev(EpisodePhase::Baseline)).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(50)).await;
     feed(&h.bus, 1..=3).await;
+    let s = h.status().await;
+    assert_eq!((s.acquisitions, s.bursts_triggered, s.instrument_answers), (0, 0, None), "not on other phases: {s:?}");
     assert!(trig.try_recv().is_none(), "not on other phases");
     ep.put(&ev(EpisodePhase::Evaluation)).await.unwrap();
-    tokio::time::sleep(Duration::from_millis(50)).await;
     feed(&h.bus, 4..=8).await;
     let t = tokio::time::timeout(Duration::from_secs(5), trig.recv()).await.unwrap().unwrap().msg;
     assert_eq!((t.seq, t.frames), (4, 5));
