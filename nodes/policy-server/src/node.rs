@@ -246,6 +246,7 @@ pub async fn run(config: PolicyServerConfig, bus: Bus, shutdown: Shutdown) -> an
         replay_tx,
         log: RateLimited::per_second(),
         skip_log: RateLimited::per_second(),
+        fetching: None,
     };
     loop {
         tokio::select! {

@@ -10,7 +10,7 @@ use react_messages::{
 };
 use react_runtime::{Bus, Outbox, RateLimited, Received, StatsRecorder};
 use tokio::sync::mpsc;
-use tracing::{error, info, warn};
+use tracing::{debug, error, info, warn};
 
 use crate::controllers::{self, ControlError, Controller, Replay};
 use crate::node::{replay_path, Active, Factory, PolicyServerConfig};
@@ -78,6 +78,8 @@ pub struct Server<'c> {
     pub stats: std::sync::Arc<StatsRecorder>,
     pub log: RateLimited,
     pub skip_log: RateLimited,
+    /// The newest version being fetched: its re-announcements are not fetched again.
+    pub fetching: Option<u64>,
 }
 
 /// Far enough ahead to mean "no batch is waiting" to a timer.
@@ -93,9 +95,15 @@ impl Server<'_> {
     /// A fetched release: swapped in between two ticks, if newer than the running one.
     pub fn swap_in(&mut self, ready: Ready) {
         let p = match ready {
-            Err(e) => return error!("policy release refused, the running policy is kept: {e}"),
+            Err(e) => {
+                self.fetching = None;
+                return error!("policy release refused, the running policy is kept: {e}");
+            }
             Ok(p) => p,
         };
+        if self.fetching == Some(p.version) {
+            self.fetching = None;
+        }
         if let Some(running) = self.policy.as_ref().map(|r| r.version()).filter(|&v| v >= p.version) {
             return error!(version = p.version, running, "policy release refused: versions only move forward");
         }
@@ -195,11 +203,15 @@ impl Server<'_> {
         if self.policy.as_ref().is_some_and(|p| p.version() == r.version && p.sha256() == r.sha256) {
             return;
         }
+        if self.fetching.is_some_and(|v| v >= r.version) {
+            return debug!(version = r.version, "policy release announced again while a fetch is under way");
+        }
         if let Some(running) = self.policy.as_ref().map(|p| p.version()).filter(|&v| v >= r.version) {
             self.stats.rejected();
             return error!(version = r.version, running, "policy release refused: versions only move forward");
         }
         info!(version = r.version, key = %r.checkpoint_key, "policy release announced; fetching");
+        self.fetching = Some(r.version);
         let (bus, tx) = (self.bus.clone(), self.ready_tx.clone());
         let c = self.config;
         let (timeout, precision, seed, slots) =

@@ -2,6 +2,8 @@
 //! ticks, episode resets, policy releases swapped in (and bad ones refused). No network.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 
 use react_messages::*;
@@ -9,7 +11,7 @@ use react_policy_server::{run, PolicyServerConfig};
 use react_rl::actor::{Actor, ActorConfig};
 use react_rl::{Checkpoint, Provenance};
 use react_runtime::{Bus, Publisher, Subscriber};
-use react_testkit::{spawn_node, NodeTask};
+use react_testkit::{eventually, spawn_node, NodeTask};
 use tch::Device;
 
 const WAIT: Duration = Duration::from_secs(20);
@@ -202,6 +204,63 @@ async fn releases_swap_in_between_ticks_and_bad_ones_keep_the_old_policy() {
         tokio::time::sleep(Duration::from_millis(5)).await;
     }
     assert_eq!(h.node.stats.counts().4, 0, "no frame skipped during the swaps");
+    h.stop().await;
+}
+
+/// Serves `ck` like [`serve`] and counts the queries it answers.
+fn serve_counting(bus: &Bus, ck: Checkpoint) -> Arc<AtomicUsize> {
+    let (bus, count) = (bus.clone(), Arc::new(AtomicUsize::new(0)));
+    let counted = count.clone();
+    tokio::spawn(async move {
+        let mut q = bus.queryable(&topics::learner_checkpoint(ck.sidecar.version)).await.unwrap();
+        let msg = ck.to_message().unwrap();
+        while let Some(query) = q.recv().await {
+            counted.fetch_add(1, Ordering::SeqCst);
+            query.reply_message(&msg).await.unwrap();
+        }
+    });
+    count
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_release_announced_again_while_it_is_fetched_is_fetched_once_and_not_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("v1.safetensors");
+    checkpoint(1, 1).save(&path).unwrap();
+    let cfg =
+        PolicyServerConfig { controller: "policy".into(), checkpoint: Some(path), ..PolicyServerConfig::default() };
+    let mut h = start(cfg).await;
+    assert_eq!(h.tick().await.policy_version, 1);
+    let v2 = checkpoint(2, 2);
+    let queries = serve_counting(&h.bus, v2.clone());
+    eventually(WAIT, "the checkpoint served", || async {
+        h.bus
+            .query(&topics::learner_checkpoint(2), None, Duration::from_millis(200))
+            .await
+            .ok()
+            .filter(|r| !r.is_empty())
+    })
+    .await;
+    let served_before = queries.load(Ordering::SeqCst);
+    // Learners re-announce their newest version; three announcements arrive at once.
+    for _ in 0..3 {
+        h.releases.put(&release(&v2)).await.unwrap();
+    }
+    let mut version = 1;
+    for _ in 0..200 {
+        version = h.tick().await.policy_version;
+        if version == 2 {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(5)).await;
+    }
+    assert_eq!(version, 2, "version 2 swapped in");
+    h.releases.put(&release(&v2)).await.unwrap();
+    for _ in 0..20 {
+        assert_eq!(h.tick().await.policy_version, 2);
+    }
+    assert_eq!(queries.load(Ordering::SeqCst) - served_before, 1, "one fetch for one version");
+    assert_eq!(h.node.stats.rejected_count(), 0, "a repeated announcement is not a refusal");
     h.stop().await;
 }
 
