@@ -1,6 +1,6 @@
 //! The logger node: subscribers on the async side, the MCAP writer on its own thread.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc as std_mpsc;
@@ -289,6 +289,8 @@ struct Recorder<'c> {
     behind_log: RateLimited,
     dropped: u64,
     excluded: u64,
+    /// Releases already given a `policy:v<N>` record: learners re-announce their newest.
+    releases_recorded: BTreeSet<(u64, String)>,
 }
 
 impl<'c> Recorder<'c> {
@@ -302,6 +304,7 @@ impl<'c> Recorder<'c> {
             behind_log: RateLimited::new(Duration::from_secs(5)),
             dropped: 0,
             excluded: 0,
+            releases_recorded: BTreeSet::new(),
         }
     }
 
@@ -321,7 +324,9 @@ impl<'c> Recorder<'c> {
         }
         if MessageKind::of_key(&sample.key) == Some(MessageKind::PolicyRelease) {
             if let Ok(r) = decode::<PolicyRelease>(&sample.payload) {
-                self.metadata(format!("policy:v{}", r.version), release_metadata(r));
+                if self.releases_recorded.insert((r.version, r.sha256.clone())) {
+                    self.metadata(format!("policy:v{}", r.version), release_metadata(r));
+                }
             }
         }
         let item = Item::Message { key: sample.key, payload: sample.payload, recv_ns: sample.recv_ns };
@@ -432,6 +437,34 @@ mod tests {
         assert!(c.validate().is_ok());
         let bad = LoggerConfig { exclude: vec!["react/a b".into()], ..LoggerConfig::default() };
         assert_eq!(bad.validate().map_err(|e| e.field), Err("exclude".to_string()));
+    }
+
+    #[test]
+    fn a_re_announced_release_is_recorded_each_time_and_its_metadata_once() {
+        let config = LoggerConfig::default();
+        let (tx, rx) = std_mpsc::sync_channel(16);
+        let mut rec = Recorder::new(&config, tx, Arc::new(StatsRecorder::new("logger")));
+        let release = |version, sha: &str| react_messages::PolicyRelease {
+            t_ns: 1,
+            version,
+            checkpoint_key: topics::learner_checkpoint(version),
+            sha256: sha.repeat(32),
+            bytes: 10,
+            episode: 1,
+            config: "small".into(),
+        };
+        for r in [release(1, "aa"), release(1, "aa"), release(2, "bb"), release(1, "aa")] {
+            let payload = react_messages::encode(&r).unwrap_or_default();
+            assert!(rec.record(RawSample { key: topics::learner_policy(), payload, recv_ns: 1 }));
+        }
+        let items: Vec<Item> = rx.try_iter().collect();
+        let messages = items.iter().filter(|i| matches!(i, Item::Message { .. })).count();
+        let metadata: Vec<&str> = items
+            .iter()
+            .filter_map(|i| if let Item::Metadata { name, .. } = i { Some(name.as_str()) } else { None })
+            .collect();
+        assert_eq!(messages, 4, "every announcement is a message on the bus, recorded");
+        assert_eq!(metadata, ["policy:v1", "policy:v2"]);
     }
 
     #[test]
