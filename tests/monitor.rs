@@ -84,8 +84,8 @@ fn schema_prints_a_types_json_schema_and_names_the_types_when_it_does_not_know_o
     assert_eq!(schema["properties"]["pressure_pa"]["maxItems"], 64, "{schema}");
     let list = Command::new(react_bin()).arg("schema").output().unwrap();
     let names = String::from_utf8_lossy(&list.stdout);
-    assert_eq!(names.lines().count(), 16, "{names}");
-    assert!(names.lines().any(|l| l == "FlapSetpoint"));
+    assert_eq!(names.lines().count(), 17, "{names}");
+    assert!(names.lines().any(|l| l == "FlapSetpoint") && names.lines().any(|l| l == "PivStatus"), "{names}");
     let bad = Command::new(react_bin()).args(["schema", "Frame"]).output().unwrap();
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(
