@@ -429,6 +429,17 @@ args = ["tap", "react/**"]
         }
         assert!(has("alice", "react/sim0/estop/reset") && has("alice", "react/sim1/estop/reset"));
         assert!(has("conductor", "react/sim0/mode") && has("conductor", "react/sim1/mode"));
+        assert!(watch.query.contains(&"react/*/piv/status".to_string()), "anyone may ask the PIV status");
+    }
+
+    #[test]
+    fn a_piv_trigger_serves_its_rigs_status_only() {
+        let text =
+            format!("{GRAPH}[[node]]\nname = \"piv\"\nbin = \"react-piv-trigger\"\nconfig = {{ rig = \"sim1\" }}\n");
+        let all = identities(&manifest("piv", &text)).unwrap();
+        let piv = rights_of(&all, "piv");
+        assert_eq!(piv.serve, ["react/sim1/piv/status"]);
+        assert!(piv.publish.contains(&"react/sim1/piv/trigger".to_string()), "{piv:?}");
     }
 
     #[test]
