@@ -144,7 +144,6 @@ async fn listen(bus: &Bus, rig: &RigName, window: Duration) -> anyhow::Result<Ob
     }
     let elapsed_s = start.elapsed().as_secs_f64();
     let after = status(bus, &topics::actuator_status(rig)).await;
-    let piv = status(bus, &topics::piv_status(rig)).await;
     // Answers to the last frames may still be in flight.
     let settle = Instant::now();
     while settle.elapsed() < Duration::from_millis(300) {
@@ -154,6 +153,8 @@ async fn listen(bus: &Bus, rig: &RigName, window: Duration) -> anyhow::Result<Ob
             _ = tokio::time::sleep(Duration::from_millis(50)) => {}
         }
     }
+    // Outside the window and its settling: on a rig without PIV this waits for no answer.
+    let piv = status(bus, &topics::piv_status(rig)).await;
     Ok(Observed { frames, cmds, sps, alive, before, after, piv, elapsed_s })
 }
 
