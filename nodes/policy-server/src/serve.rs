@@ -78,7 +78,8 @@ pub struct Server<'c> {
     pub stats: std::sync::Arc<StatsRecorder>,
     pub log: RateLimited,
     pub skip_log: RateLimited,
-    /// The newest version being fetched: its re-announcements are not fetched again.
+    /// The newest version being fetched: while it is, neither it (re-announced) nor an older
+    /// version is fetched.
     pub fetching: Option<u64>,
 }
 
